@@ -1,0 +1,151 @@
+"""Scripted policies for either side, as discrete commands computed from the engine's state.
+
+A policy is a function ``policy(combat, team) -> Commands`` called once per env step; it orders
+the living units of ``team`` and leaves every other unit alone (``NOOP``).
+
+- ``builtin``: the game's own unit AI (OpenBW): attack-move toward the enemy; a unit acquires the
+  closest enemy within its acquisition range and keeps attacking it; a unit that is hit while it
+  has no target in range turns on its attacker, and idle allies within 96 px join it.
+- ``weakest``: every unit attacks the living enemy with the least hit points plus shields.
+- ``closest``: every unit attacks the enemy closest to it.
+- ``hit_and_run``: attack the closest enemy when the weapon is ready; while it cools down, step
+  away from any enemy that threatens to reach it (the kiting a player does against melee units).
+- ``hold``: every unit holds its position and fires at what comes into range.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from combat.engine import ATTACK, ATTACK_MOVE, HOLD, IDLE, MOVE, Combat, Commands
+
+HELP_RADIUS = 96.0  # px: allies this close to a unit that is hit join the fight [openbw]
+_INF = np.float32(np.inf)
+
+
+def _team_commands(combat: Combat, team: int) -> tuple[Commands, np.ndarray]:
+    mine = (combat.table.team == team)[None, :] & combat.on_map
+    return Commands.noop(combat.batch, combat.n_units), mine
+
+
+def _enemy_centroid(combat: Combat, team: int) -> np.ndarray:
+    """(B, 2) centre of the enemy's living units (the map centre when none are left)."""
+    foes = (combat.table.team != team)[None, :] & combat.on_map
+    n = foes.sum(1, keepdims=True)
+    centre = np.array([combat.scenario.width / 2, combat.scenario.height / 2], np.float32)
+    total = (combat.pos * foes[..., None]).sum(1)
+    return np.where(n > 0, total / np.maximum(n, 1), centre).astype(np.float32)
+
+
+def builtin(combat: Combat, team: int) -> Commands:
+    cmd, mine = _team_commands(combat, team)
+    rows, cols = combat._rows, combat._cols
+    attackable = combat.attackable()
+    target_ok = (combat.target >= 0) & attackable[rows, cols, np.maximum(combat.target, 0)]
+    _, _, centre, edge = combat.geometry()
+    in_range = target_ok & (edge[rows, cols, np.maximum(combat.target, 0)]
+                            <= combat.table.max_range[combat.mode, cols, np.maximum(combat.target, 0)])
+
+    # Retaliation: a unit hit since the last decision that is not already shooting turns on its
+    # attacker, and so do idle allies near it.
+    attacker = combat.last_attacker
+    hit_now = mine & (combat.since_hit <= combat.scenario.frame_skip) & (attacker >= 0)
+    hit_now &= attackable[rows, cols, np.maximum(attacker, 0)]
+    turn = hit_now & ~in_range
+    near_hit = (centre <= HELP_RADIUS) & hit_now[:, None, :]  # (B, helper, victim)
+    helper_has = near_hit.any(2)
+    victim = np.argmax(near_hit, axis=2)
+    help_target = attacker[rows, victim]
+    helps = mine & ~target_ok & helper_has & ~turn & attackable[rows, cols, np.maximum(help_target, 0)]
+
+    # Everyone else keeps going: a unit with nothing to shoot attack-moves toward the enemy, unless
+    # its side waits on guard and has not been engaged yet.
+    start = (combat.scenario.ours if team == 0 else combat.scenario.enemy).start
+    engaged = ((combat.since_hit < combat.frame[:, None]) | target_ok) & (combat.table.team == team)
+    waiting = (start == "guard") & ~engaged.any(1, keepdims=True)
+    advance = mine & ~target_ok & ~turn & ~helps & ~waiting & np.isin(combat.order, (IDLE, MOVE, HOLD))
+
+    cmd.order[turn | helps] = ATTACK
+    cmd.target[turn] = attacker[turn]
+    cmd.target[helps] = help_target[helps]
+    cmd.order[advance] = ATTACK_MOVE
+    cmd.point[:] = _enemy_centroid(combat, team)[:, None, :]
+    return cmd
+
+
+def _attack_by_score(combat: Combat, team: int, score: np.ndarray) -> Commands:
+    """Every unit attacks the attackable enemy with the lowest ``score`` (B, U, U)."""
+    cmd, mine = _team_commands(combat, team)
+    attackable = combat.attackable()
+    score = np.where(attackable, score, _INF)
+    choice = score.argmin(2)
+    ok = mine & attackable[combat._rows, combat._cols, choice]
+    cmd.order[ok] = ATTACK
+    cmd.target[ok] = choice[ok]
+    # A unit with nothing it can attack goes toward the enemy and takes what comes.
+    rest = mine & ~ok & (combat.order != ATTACK_MOVE)
+    cmd.order[rest] = ATTACK_MOVE
+    cmd.point[:] = _enemy_centroid(combat, team)[:, None, :]
+    return cmd
+
+
+def weakest(combat: Combat, team: int) -> Commands:
+    health = (combat.hp + combat.shield)[:, None, :]
+    tie = np.arange(combat.n_units, dtype=np.float32) * 1e-3  # lowest index among equals
+    return _attack_by_score(combat, team, np.broadcast_to(health + tie, (combat.batch,) + (combat.n_units,) * 2))
+
+
+def closest(combat: Combat, team: int) -> Commands:
+    return _attack_by_score(combat, team, combat.geometry()[3])
+
+
+KITE_MARGIN = 40.0  # px beyond an enemy's reach at which a kiting unit feels safe (chosen)
+
+
+def hit_and_run(combat: Combat, team: int) -> Commands:
+    cmd = closest(combat, team)
+    t = combat.table
+    rows, cols = combat._rows, combat._cols
+    dx, dy, _, edge = combat.geometry()
+    mine = (t.team == team)[None, :] & combat.on_map
+    # Enemies that can hit me, and how far they are from being able to.
+    threat_to_me = np.swapaxes(combat.attackable(), 1, 2)  # (B, me, enemy): enemy can attack me
+    reach = np.swapaxes(t.max_range[combat.mode, cols], 1, 2)  # enemy's range against me
+    slack = np.where(threat_to_me, edge - reach, _INF)
+    danger = slack.min(2) < KITE_MARGIN + t.speed[combat.mode, cols].max() * combat.scenario.frame_skip
+    cooling = combat.cooldown > combat.scenario.frame_skip
+    run = mine & danger & cooling
+    if run.any():
+        # Flee along the sum of directions away from the threats, bent toward the map centre near walls.
+        w = np.where(threat_to_me, 1.0 / np.maximum(edge, 8.0), 0.0)
+        away = -np.stack([(w * dx).sum(2), (w * dy).sum(2)], -1)
+        size = np.array([combat.scenario.width, combat.scenario.height], np.float32)
+        to_centre = size / 2 - combat.pos
+        wall = np.clip(1.0 - np.minimum(combat.pos, size - combat.pos) / 96.0, 0, 1).max(-1, keepdims=True)
+        away = away / np.maximum(np.linalg.norm(away, axis=-1, keepdims=True), 1e-6)
+        to_centre = to_centre / np.maximum(np.linalg.norm(to_centre, axis=-1, keepdims=True), 1e-6)
+        heading = away + 1.5 * wall * to_centre
+        heading /= np.maximum(np.linalg.norm(heading, axis=-1, keepdims=True), 1e-6)
+        flee_point = combat.pos + heading * 64.0
+        cmd.order[run] = MOVE
+        cmd.point[run] = flee_point[run]
+        cmd.target[run] = -1
+    del rows
+    return cmd
+
+
+def hold(combat: Combat, team: int) -> Commands:
+    cmd, mine = _team_commands(combat, team)
+    cmd.order[mine & (combat.order != HOLD)] = HOLD
+    cmd.point[:] = combat.pos
+    return cmd
+
+
+POLICIES = {"builtin": builtin, "weakest": weakest, "closest": closest, "hit_and_run": hit_and_run, "hold": hold}
+
+
+def get(name: str):
+    try:
+        return POLICIES[name]
+    except KeyError:
+        raise KeyError(f"unknown policy {name!r}; known policies: {', '.join(POLICIES)}") from None
