@@ -36,6 +36,13 @@ NOOP, IDLE, MOVE, ATTACK, ATTACK_MOVE, HOLD, LOAD, UNLOAD, SIEGE, UNSIEGE = rang
 ORDER_NAMES = ("idle", "move", "attack", "attack_move", "hold", "load", "unload", "siege", "unsiege")
 _AUTO_TARGET = (IDLE, ATTACK_MOVE, HOLD)
 
+
+def order_in(order: np.ndarray, codes: tuple[int, ...]) -> np.ndarray:
+    """``order_in(order, codes)`` for order codes, by table lookup (much faster on small ints)."""
+    table = np.zeros(len(ORDER_NAMES) + 1, bool)
+    table[np.asarray(codes) + 1] = True
+    return table[order + 1]
+
 # Transitions that take time (the unit can neither move nor fire meanwhile).
 _NONE, _LOADING, _UNLOADING, _SIEGING, _UNSIEGING = range(5)
 LOAD_FRAMES = 12  # chosen: a short pick-up, as a Dropship hovering over a Tank takes in the game
@@ -166,6 +173,8 @@ class Combat:
         self.last_attacker = np.full((b, u), -1, np.int16)  # who hit this unit last
         self.since_hit = np.full((b, u), 10_000, np.int32)  # frames since that hit
         self.fired_at = np.full((b, u), -1, np.int16)  # target of a shot this frame (for pictures)
+        self._geometry = None  # cache of geometry(), dropped whenever a unit moves
+        self._geometry_pos = None
         self._rows = np.arange(b)[:, None]
         self._cols = np.arange(u)[None, :]
 
@@ -183,6 +192,7 @@ class Combat:
                           rng.uniform(self.seed[index, None], units, 2)], axis=-1)
         jitter = (noise * 2 - 1).astype(np.float32) * self.spawn_jitter[None, :, None]
         self.pos[index] = np.clip(self.spawn_offsets + jitter, self.bounds_low, self.bounds_high)
+        self._geometry = None
         self.hp[index] = t.hp
         self.shield[index] = t.shield
         self.alive[index] = True
@@ -212,15 +222,22 @@ class Combat:
         return self.alive[:, self.table.team == team].any(axis=1)
 
     def geometry(self):
-        """Pairwise (B, U, U) centre offsets dx, dy (from row unit to column unit), centre and edge distances."""
-        d = self.pos[:, None, :, :] - self.pos[:, :, None, :]
-        dx, dy = d[..., 0], d[..., 1]
-        centre = np.sqrt(dx * dx + dy * dy)
-        half = self.table.half
-        gap = np.abs(d) - (half[:, None, :] + half[None, :, :])
-        np.maximum(gap, 0, out=gap)
-        edge = np.sqrt(gap[..., 0] ** 2 + gap[..., 1] ** 2)
-        return dx, dy, centre, edge
+        """Pairwise (B, U, U) centre offsets dx, dy (from row unit to column unit), centre and edge distances.
+
+        Cached until a unit moves, so the policies, the observations and the next frame share it.
+        """
+        if self._geometry is None or not np.array_equal(self._geometry_pos, self.pos):
+            self._geometry_pos = self.pos.copy()
+            half = self.table.half
+            x, y = self.pos[..., 0], self.pos[..., 1]
+            dx = x[:, None, :] - x[:, :, None]
+            dy = y[:, None, :] - y[:, :, None]
+            centre = np.sqrt(dx * dx + dy * dy)
+            gx = np.maximum(np.abs(dx) - (half[:, None, 0] + half[None, :, 0]), 0)
+            gy = np.maximum(np.abs(dy) - (half[:, None, 1] + half[None, :, 1]), 0)
+            edge = np.sqrt(gx * gx + gy * gy)
+            self._geometry = (dx, dy, centre, edge)
+        return self._geometry
 
     def attackable(self) -> np.ndarray:
         """(B, U, U) whether row unit has a weapon for column unit, an enemy on the map."""
@@ -236,7 +253,7 @@ class Combat:
         order = np.where(give, cmd.order, self.order).astype(np.int8)
         target = np.where(give, cmd.target, self.target).astype(np.int16)
         # An order that does not aim at a unit clears the target so that automatic orders acquire anew.
-        target = np.where(give & ~np.isin(cmd.order, (ATTACK, LOAD)), -1, target)
+        target = np.where(give & ~order_in(cmd.order, (ATTACK, LOAD)), -1, target)
         self.point = np.where(give[..., None], cmd.point, self.point)
         siege = give & (cmd.order == SIEGE) & t.can_siege & ~self.sieged
         unsiege = give & (cmd.order == UNSIEGE) & self.sieged
@@ -246,7 +263,7 @@ class Combat:
                                    (unload, _UNLOADING, UNLOAD_FRAMES)):
             self.busy = np.where(mask, frames, self.busy).astype(np.int16)
             self.pending = np.where(mask, kind, self.pending).astype(np.int8)
-        instant = give & np.isin(cmd.order, (SIEGE, UNSIEGE, UNLOAD))
+        instant = give & order_in(cmd.order, (SIEGE, UNSIEGE, UNLOAD))
         order[instant] = IDLE
         self.order, self.target = order, target
 
@@ -313,6 +330,7 @@ class Combat:
             slot = np.arange(len(u)) % 2 * 2 - 1  # riders step off to either side
             self.pos[b, u] = self.pos[b, self.carrier[b, u]] + np.stack([slot * 12.0, np.zeros(len(u))], -1)
             self.carrier[b, u] = -1
+            self._geometry = None
             self.order[b, u] = IDLE
             self.point[b, u] = self.pos[b, u]
             self.target[b, u] = -1
@@ -336,6 +354,7 @@ class Combat:
         push = np.stack([(overlap * ux).sum(2), (overlap * uy).sum(2)], -1) * -0.5
         self.pos += push.astype(np.float32)
         np.clip(self.pos, self.bounds_low, self.bounds_high, out=self.pos)
+        self._geometry = None
 
     def _update_targets(self, edge, attackable, mode) -> None:
         """Automatic orders acquire the closest enemy in reach; an attack on a gone target ends."""
@@ -345,7 +364,7 @@ class Combat:
         valid = (target >= 0) & attackable[self._rows, self._cols, tgt]
         order = self.order
         attack_lost = (order == ATTACK) & ~valid
-        auto = np.isin(order, _AUTO_TARGET)
+        auto = order_in(order, _AUTO_TARGET)
         hold = order == HOLD
         if hold.any():
             d = edge[self._rows, self._cols, tgt]
@@ -367,7 +386,7 @@ class Combat:
     def _target_state(self, edge, attackable, mode):
         """Which units have a live target, and which have it within weapon range."""
         t = self.table
-        attacking = np.isin(self.order, (ATTACK,) + _AUTO_TARGET)
+        attacking = order_in(self.order, (ATTACK,) + _AUTO_TARGET)
         target = self.target
         tgt = np.maximum(target, 0)
         has = attacking & (target >= 0) & attackable[self._rows, self._cols, tgt]
@@ -476,7 +495,7 @@ class Combat:
         order = self.order
         chase = has_target & (order != HOLD)
         goal = np.where(chase[..., None], self.pos[self._rows, target], self.point)
-        going = may_move & (chase | (~has_target & np.isin(order, (MOVE, ATTACK_MOVE, LOAD))))
+        going = may_move & (chase | (~has_target & order_in(order, (MOVE, ATTACK_MOVE, LOAD))))
         if order.max() >= LOAD:
             self._load_reach(centre)
             going &= self.busy == 0
@@ -489,7 +508,8 @@ class Combat:
         scale = np.where(going & (dist > 0), step / np.maximum(dist, 1e-6), 0.0).astype(np.float32)
         self.pos += vec * scale[..., None]
         np.clip(self.pos, self.bounds_low, self.bounds_high, out=self.pos)
-        arrived = going & ~chase & (dist <= speed) & np.isin(order, (MOVE, ATTACK_MOVE))
+        self._geometry = None
+        arrived = going & ~chase & (dist <= speed) & order_in(order, (MOVE, ATTACK_MOVE))
         self.order = np.where(arrived, IDLE, order).astype(np.int8)
         if self.carrier.max() >= 0:
             b, u = np.nonzero(self.carrier >= 0)

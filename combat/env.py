@@ -158,6 +158,6 @@ class CombatEnv:
         c = self.combat
         units = np.flatnonzero(c.table.team == 0)
         others = np.flatnonzero(c.table.team != 0)
-        allies = ob.nearest(c, units, units, self.reward_k, exclude_self=False)[:2]
-        enemies = ob.nearest(c, units, others, self.reward_k, exclude_self=False)[:2]
+        allies = ob.nearest(c, units, units, self.reward_k, exclude_self=False)
+        enemies = ob.nearest(c, units, others, self.reward_k, exclude_self=False)
         return allies, enemies

@@ -87,17 +87,18 @@ def observe(combat: Combat, team: int, k_allies: int, k_enemies: int, time_fract
 
 
 def nearest(combat: Combat, units: np.ndarray, group: np.ndarray, k: int, exclude_self: bool):
-    """Indices (B, N, k) into ``group`` of each unit's k nearest living members, and a present mask."""
-    rel = combat.pos[:, None, group, :] - combat.pos[:, units, None, :]  # (B, N, G, 2)
-    dist = np.sqrt((rel ** 2).sum(-1))
-    valid = np.broadcast_to(combat.alive[:, None, group], dist.shape).copy()
+    """Each unit's k nearest living members of ``group``: global unit indices (B, N, k') and a
+    present mask, k' = min(k, len(group)), by centre distance from the shared geometry."""
+    centre = combat.geometry()[2]
+    dist = centre[:, units][:, :, group]  # (B, N, G)
+    valid = np.broadcast_to(combat.alive[:, None, group], dist.shape)
     if exclude_self:
-        valid &= units[:, None] != group[None, :]
+        valid = valid & (units[:, None] != group[None, :])
     key = np.where(valid, dist, np.inf)
     kk = min(k, len(group))
     order = np.argsort(key, axis=2, kind="stable")[:, :, :kk]
     present = np.take_along_axis(valid, order, 2)
-    return order, present, rel, dist
+    return group[order], present
 
 
 def _neighbours(combat, feats, units, group, k, exclude_self) -> np.ndarray:
@@ -105,17 +106,18 @@ def _neighbours(combat, feats, units, group, k, exclude_self) -> np.ndarray:
     width = len(OTHER) + len(TYPE_NAMES)
     out = np.zeros((b, n, k, width), np.float32)
     if len(group):
-        order, present, rel, dist = nearest(combat, units, group, k, exclude_self)
-        kk = order.shape[2]
-        pick = lambda a: np.take_along_axis(a, order[..., None] if a.ndim == 4 else order, 2)  # noqa: E731
-        member = feats[:, group][:, None].repeat(n, 1)  # (B, N, G, F)
-        block = np.concatenate([
-            present[..., None].astype(np.float32),
-            pick(rel) / SCALE,
-            pick(dist)[..., None] / SCALE,
-            pick(member),
-        ], -1)
-        out[:, :, :kk] = block * present[..., None]
+        idx, present = nearest(combat, units, group, k, exclude_self)
+        kk = idx.shape[2]
+        rows = np.arange(b)[:, None, None]
+        dx, dy, centre, _ = combat.geometry()
+        me = units[None, :, None]
+        slot = out[:, :, :kk]
+        slot[..., 0] = present
+        slot[..., 1] = dx[rows, me, idx] / SCALE
+        slot[..., 2] = dy[rows, me, idx] / SCALE
+        slot[..., 3] = centre[rows, me, idx] / SCALE
+        slot[..., 4:] = feats[rows, idx]
+        slot *= present[..., None]
     return out.reshape(b, n, k * width)
 
 
@@ -135,11 +137,9 @@ def local_reward(prev_health: np.ndarray, combat: Combat, team: int, k: int,
     """
     t = combat.table
     loss = prev_health - health(combat)
-    units = np.flatnonzero(t.team == team)
-    others = np.flatnonzero(t.team != team)
-    ally_idx, ally_ok = near_allies
+    ally_idx, ally_ok = near_allies  # global unit indices (B, N, K)
     enemy_idx, enemy_ok = near_enemies
-    ally_loss = np.take_along_axis(loss[:, None, units].repeat(len(units), 1), ally_idx, 2)
-    enemy_loss = np.take_along_axis(loss[:, None, others].repeat(len(units), 1), enemy_idx, 2)
+    rows = np.arange(loss.shape[0])[:, None, None]
+    ally_loss, enemy_loss = loss[rows, ally_idx], loss[rows, enemy_idx]
     mean = lambda x, ok: (x * ok).sum(2) / np.maximum(ok.sum(2), 1)  # noqa: E731
     return mean(enemy_loss, enemy_ok) - mean(ally_loss, ally_ok)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from combat.engine import ATTACK, ATTACK_MOVE, HOLD, IDLE, MOVE, Combat, Commands
+from combat.engine import ATTACK, ATTACK_MOVE, HOLD, IDLE, MOVE, Combat, Commands, order_in
 
 HELP_RADIUS = 96.0  # px: allies this close to a unit that is hit join the fight [openbw]
 _INF = np.float32(np.inf)
@@ -63,7 +63,7 @@ def builtin(combat: Combat, team: int) -> Commands:
     start = (combat.scenario.ours if team == 0 else combat.scenario.enemy).start
     engaged = ((combat.since_hit < combat.frame[:, None]) | target_ok) & (combat.table.team == team)
     waiting = (start == "guard") & ~engaged.any(1, keepdims=True)
-    advance = mine & ~target_ok & ~turn & ~helps & ~waiting & np.isin(combat.order, (IDLE, MOVE, HOLD))
+    advance = mine & ~target_ok & ~turn & ~helps & ~waiting & order_in(combat.order, (IDLE, MOVE, HOLD))
 
     cmd.order[turn | helps] = ATTACK
     cmd.target[turn] = attacker[turn]

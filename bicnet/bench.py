@@ -1,0 +1,101 @@
+"""``bicnet bench sim``: the simulator's speed and memory, per scenario and batch size.
+
+A benchmark step is what training does: validate a batch of continuous actions, turn them into
+commands, run the enemy's built-in AI, advance ``frame_skip`` frames, compute rewards and the next
+observations. Reported per (scenario, B):
+
+- env-steps/s: combat steps per wall second (B per batched step);
+- unit-game-seconds/s: units x simulated game seconds per wall second (23.81 frames = 1 s), the
+  figure that compares fairly across simulators with different ticks;
+- peak MB: the largest memory numpy held while stepping (tracemalloc), with the process's peak
+  resident size for context.
+
+Run it on one core (the CLI pins BLAS/OpenMP to one thread; numpy's element-wise code is
+single-threaded anyway). Times are medians over repeats.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+import tracemalloc
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from combat import scenarios
+from combat.env import CombatEnv
+from combat.units import FRAMES_PER_SECOND
+
+BATCHES = (1, 64, 1024)
+
+
+def bench_one(name: str, batch: int, seconds: float = 1.0, repeats: int = 3) -> dict:
+    tracemalloc.start()  # the env's own arrays plus the working memory of two steps
+    env = CombatEnv(name, batch, seed=0, stochastic_attack=True)
+    rs = np.random.default_rng(0)
+    space = env.action_space
+    actions = rs.uniform(space.low, space.high, (8, batch, env.n_agents, space.size)).astype(np.float32)
+    env.step(actions[0])
+    env.step(actions[1])
+    peak = tracemalloc.get_traced_memory()[1] - actions.nbytes
+    tracemalloc.stop()
+    rates = []
+    for _ in range(repeats):
+        steps, start = 0, time.perf_counter()
+        while steps < 3 or time.perf_counter() - start < seconds / repeats:
+            env.step(actions[steps % len(actions)])
+            steps += 1
+        rates.append(steps / (time.perf_counter() - start))
+    step_rate = float(np.median(rates))
+    units = env.scenario.n_ours + env.scenario.n_enemy
+    game_seconds_per_step = env.frame_skip / FRAMES_PER_SECOND
+    return {
+        "scenario": name, "batch": batch, "units": units,
+        "ms_per_batched_step": 1000.0 / step_rate,
+        "env_steps_per_s": step_rate * batch,
+        "unit_game_seconds_per_s": step_rate * batch * units * game_seconds_per_step,
+        "peak_mb": peak / 2**20,
+    }
+
+
+def add_arguments(p) -> None:
+    sub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    sim = sub.add_parser("sim", help="simulator speed and memory per scenario and batch size")
+    sim.add_argument("--scenario", action="append", help="only these scenarios (repeatable; default all)")
+    sim.add_argument("--batch", type=int, action="append", help=f"only these batch sizes (default {BATCHES})")
+    sim.add_argument("--seconds", type=float, default=1.0, help="wall time per measurement")
+    sim.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def run(args) -> int:
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    names = args.scenario or scenarios.builtin_names()
+    batches = args.batch or list(BATCHES)
+    rows = []
+    with Progress(disable=args.json, transient=True) as bar:
+        task = bar.add_task("bench", total=len(names) * len(batches))
+        for name in names:
+            for b in batches:
+                bar.update(task, description=f"{name} B={b}")
+                rows.append(bench_one(name, b, args.seconds))
+                bar.advance(task)
+    max_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if args.json:
+        print(json.dumps({"results": rows, "process_max_rss_mb": max_rss_mb}, indent=1))
+        return 0
+    table = Table(title="bicnet bench sim (one core)")
+    for col in ("scenario", "B", "units", "ms/step", "env-steps/s", "unit-game-s/s", "peak MB"):
+        table.add_column(col, justify="left" if col == "scenario" else "right")
+    for r in rows:
+        table.add_row(r["scenario"], str(r["batch"]), str(r["units"]), f"{r['ms_per_batched_step']:.2f}",
+                      f"{r['env_steps_per_s']:,.0f}", f"{r['unit_game_seconds_per_s']:,.0f}", f"{r['peak_mb']:.1f}")
+    console = Console()
+    console.print(table)
+    console.print(f"process peak resident memory: {max_rss_mb:.0f} MB")
+    return 0

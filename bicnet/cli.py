@@ -1,0 +1,44 @@
+"""The ``bicnet`` command line: one subcommand per job, each defined in the module that does it.
+
+A subcommand module exposes ``add_arguments(parser)`` and ``run(args) -> int``; ``main`` only wires
+them together, so each job's flags live next to its code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand -> (module, one-line help)
+SUBCOMMANDS = {
+    "up": ("bicnet.up", "run the main job (today: a scripted demo combat that prints its result and writes a GIF)"),
+    "eval": ("bicnet.evaluate", "win rate of a policy against the built-in AI, or the paper's Table 1 rule grid"),
+    "replay": ("bicnet.record", "record one episode of a scenario as an animated GIF"),
+    "bench": ("bicnet.bench", "benchmarks (bench sim: the simulator's speed and memory)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bicnet", description="BiCNet multi-agent training on Brood War combat.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod = importlib.import_module(module)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except (ValueError, KeyError) as err:  # bad user input: a clear message, no traceback
+        message = err.args[0] if err.args else str(err)
+        print(f"bicnet {args.command}: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

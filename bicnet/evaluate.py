@@ -1,0 +1,148 @@
+"""``bicnet eval``: win rates against the built-in AI, and the paper's rule-based Table 1.
+
+Episode ``e`` of an evaluation seeded ``s`` is the combat keyed ``s + e`` whatever the batch
+size, so a win rate is reproducible and the same with ``--batch 1`` or ``--batch 100``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from combat.env import CombatEnv
+from combat.policies import POLICIES
+
+# Table 1 of the paper: win rates of the rule-based scripts against the built-in AI.
+PAPER_RULES = {
+    "20m_vs_30z": {"builtin": 1.00, "weakest": 0.000, "closest": 0.870},
+    "5m_vs_5m": {"builtin": 0.720, "weakest": 0.900, "closest": 0.700},
+    "15m_vs_16m": {"builtin": 0.610, "weakest": 0.000, "closest": 0.670},
+    "10m_vs_13z": {"builtin": 0.550, "weakest": 0.230, "closest": 0.410},
+    "15w_vs_17w": {"builtin": 0.440, "weakest": 0.000, "closest": 0.300},
+}
+RULES = ("builtin", "weakest", "closest")
+EASY = ("2m_vs_1sz", "3m_vs_1sz", "3m_vs_1zl", "4d_vs_1u")
+EASY_POLICIES = ("builtin", "weakest", "closest", "hit_and_run")
+
+
+@dataclass
+class WinRate:
+    scenario: str
+    policy: str
+    episodes: int
+    wins: int
+    win_rate: float
+    ci_low: float
+    ci_high: float
+    mean_length: float
+
+    def line(self) -> str:
+        return (f"{self.scenario}, policy {self.policy}: win rate {self.win_rate:.3f} "
+                f"(95% CI {self.ci_low:.3f}-{self.ci_high:.3f}) over {self.episodes} episodes, "
+                f"mean length {self.mean_length:.0f} steps")
+
+
+def wilson_interval(wins: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval for a binomial proportion (better than p ± z·se near 0 and 1)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = wins / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def play(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batch: int = 100,
+         on_episode=None, **env_kwargs) -> WinRate:
+    """Play ``episodes`` combats with our side scripted by ``policy``; the enemy plays its own policy."""
+    if policy not in POLICIES:
+        raise KeyError(f"unknown policy {policy!r}; known policies: {', '.join(POLICIES)}")
+    if episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {episodes}")
+    env = CombatEnv(scenario, min(batch, episodes), seed=seed, **env_kwargs)
+    won = np.full(episodes, -1, np.int8)
+    length = np.zeros(episodes, np.int64)
+    while (won < 0).any():
+        episode = env.episode.copy()
+        r = env.step_policy(policy)
+        for slot in np.flatnonzero(r.done & (episode < episodes)):
+            won[episode[slot]], length[episode[slot]] = r.won[slot], r.length[slot]
+            if on_episode:
+                on_episode()
+    wins = int(won.sum())
+    low, high = wilson_interval(wins, episodes)
+    return WinRate(env.scenario.name, policy, episodes, wins, wins / episodes, low, high, float(length.mean()))
+
+
+def rule_table(episodes: int = 100, seed: int = 0, scenarios=tuple(PAPER_RULES), policies=RULES,
+               progress: bool = True) -> list[WinRate]:
+    results = []
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task("playing", total=len(scenarios) * len(policies) * episodes)
+        for name in scenarios:
+            for policy in policies:
+                bar.update(task, description=f"{name} {policy}")
+                results.append(play(name, policy, episodes, seed=seed, on_episode=lambda: bar.advance(task)))
+    return results
+
+
+def mean_abs_difference(results: list[WinRate]) -> float:
+    diffs = [abs(r.win_rate - PAPER_RULES[r.scenario][r.policy]) for r in results if r.scenario in PAPER_RULES]
+    return float(np.mean(diffs))
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--scenario", default="5m_vs_5m", help="scenario name or path of a .toml scenario file")
+    p.add_argument("--policy", default="builtin", help=f"scripted policy: {', '.join(POLICIES)}")
+    p.add_argument("--episodes", type=int, default=100, help="games to play (default 100, as the paper)")
+    p.add_argument("--seed", type=int, default=0, help="episode e plays the combat keyed seed + e")
+    p.add_argument("--batch", type=int, default=100, help="combats simulated at once (does not change results)")
+    p.add_argument("--table", choices=("rule", "easy"),
+                   help="rule: the paper's Table 1 rule grid beside its numbers; easy: plain scripts vs hit-and-run")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+
+
+def run(args) -> int:
+    if args.table:
+        return _run_table(args)
+    result = play(args.scenario, args.policy, args.episodes, seed=args.seed, batch=args.batch)
+    print(json.dumps(asdict(result)) if args.json else result.line())
+    return 0
+
+
+def _run_table(args) -> int:
+    if args.table == "rule":
+        results = rule_table(args.episodes, args.seed, progress=not args.json)
+        mad = mean_abs_difference(results)
+    else:
+        results = rule_table(args.episodes, args.seed, EASY, EASY_POLICIES, progress=not args.json)
+        mad = None
+    if args.json:
+        rows = [asdict(r) | {"paper": PAPER_RULES.get(r.scenario, {}).get(r.policy)} for r in results]
+        print(json.dumps({"table": args.table, "results": rows, "mean_abs_difference": mad}, indent=1))
+        return 0
+    policies = RULES if args.table == "rule" else EASY_POLICIES
+    table = Table(title=f"Win rate against the built-in AI, {args.episodes} games each"
+                  + (" (ours / paper)" if args.table == "rule" else ""))
+    table.add_column("combat")
+    for p in policies:
+        table.add_column(p, justify="right")
+    by_cell = {(r.scenario, r.policy): r for r in results}
+    for name in dict.fromkeys(r.scenario for r in results):
+        cells = []
+        for p in policies:
+            r = by_cell[(name, p)]
+            paper = PAPER_RULES.get(name, {}).get(p)
+            cells.append(f"{r.win_rate:.2f}" + (f" / {paper:.2f}" if paper is not None else ""))
+        table.add_row(name, *cells)
+    console = Console()
+    console.print(table)
+    if mad is not None:
+        console.print(f"mean absolute difference from the paper over {len(results)} cells: {mad:.3f}")
+    return 0
