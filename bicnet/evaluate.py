@@ -27,6 +27,9 @@ PAPER_RULES = {
     "15w_vs_17w": {"builtin": 0.440, "weakest": 0.000, "closest": 0.300},
 }
 RULES = ("builtin", "weakest", "closest")
+#: Env steps between two decisions of a rule script: 4 steps of 2 frames = 8 frames, TorchCraft's
+#: usual frame skip (7 to 9), which the paper's rule baselines ran under (see docs/calibration.md).
+SCRIPT_INTERVAL = 4
 EASY = ("2m_vs_1sz", "3m_vs_1sz", "3m_vs_1zl", "4d_vs_1u")
 EASY_POLICIES = ("builtin", "weakest", "closest", "hit_and_run")
 
@@ -59,8 +62,14 @@ def wilson_interval(wins: int, n: int, z: float = 1.959964) -> tuple[float, floa
 
 
 def play(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batch: int = 100,
-         on_episode=None, **env_kwargs) -> WinRate:
-    """Play ``episodes`` combats with our side scripted by ``policy``; the enemy plays its own policy."""
+         interval: int | None = None, on_episode=None, **env_kwargs) -> WinRate:
+    """Play ``episodes`` combats with our side scripted by ``policy``; the enemy plays its own policy.
+
+    ``interval``: env steps between the script's decisions; by default ``SCRIPT_INTERVAL`` for the
+    paper's rule scripts and 1 (every step) for the others, such as the hit-and-run script.
+    """
+    if interval is None:
+        interval = SCRIPT_INTERVAL if policy in RULES else 1
     if policy not in POLICIES:
         raise KeyError(f"unknown policy {policy!r}; known policies: {', '.join(POLICIES)}")
     if episodes < 1:
@@ -70,7 +79,7 @@ def play(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batc
     length = np.zeros(episodes, np.int64)
     while (won < 0).any():
         episode = env.episode.copy()
-        r = env.step_policy(policy)
+        r = env.step_policy(policy, interval)
         for slot in np.flatnonzero(r.done & (episode < episodes)):
             won[episode[slot]], length[episode[slot]] = r.won[slot], r.length[slot]
             if on_episode:

@@ -49,6 +49,8 @@ LOAD_FRAMES = 12  # chosen: a short pick-up, as a Dropship hovering over a Tank 
 UNLOAD_FRAMES = 16  # chosen
 LOAD_REACH = 24.0  # px between centres at which a transport can pick a unit up (chosen)
 
+GUARD_SCAN_FRAMES = 15  # an idle unit looks for targets once every 15 frames, from a random phase [bwapi AI]
+
 _INF = np.float32(np.inf)
 
 
@@ -172,7 +174,9 @@ class Combat:
         self.carrier = np.full((b, u), -1, np.int16)  # the transport a unit rides in, else -1
         self.last_attacker = np.full((b, u), -1, np.int16)  # who hit this unit last
         self.since_hit = np.full((b, u), 10_000, np.int32)  # frames since that hit
-        self.fired_at = np.full((b, u), -1, np.int16)  # target of a shot this frame (for pictures)
+        self.fired_at = np.full((b, u), -1, np.int16)  # target of a shot this frame
+        self.step_shots = np.full((b, u), -1, np.int16)  # last target shot at during advance() (pictures)
+        self.scan_phase = np.zeros((b, u), np.int16)  # when in the guard cycle an idle unit scans
         self._geometry = None  # cache of geometry(), dropped whenever a unit moves
         self._geometry_pos = None
         self._rows = np.arange(b)[:, None]
@@ -198,7 +202,8 @@ class Combat:
         self.alive[index] = True
         for arr, value in ((self.cooldown, 0), (self.order, IDLE), (self.target, -1), (self.sieged, False),
                            (self.busy, 0), (self.pending, _NONE), (self.carrier, -1),
-                           (self.last_attacker, -1), (self.since_hit, 10_000), (self.fired_at, -1)):
+                           (self.last_attacker, -1), (self.since_hit, 10_000), (self.fired_at, -1),
+                           (self.step_shots, -1)):
             arr[index] = value
         self.point[index] = self.pos[index]
 
@@ -277,6 +282,8 @@ class Combat:
 
     # ---------------------------------------------------------------- the frame
     def advance(self, frames: int, running: np.ndarray | None = None) -> None:
+        """Advance ``frames`` frames; ``step_shots`` then holds each unit's last shot over them."""
+        self.step_shots.fill(-1)
         for _ in range(frames):
             self.step_frame(running)
 
@@ -291,7 +298,7 @@ class Combat:
         mode = self.mode
         on_map = self.on_map
         dx, dy, centre, edge = self.geometry()
-        self._push_apart(dx, dy, centre, on_map, mode)
+        self._push_apart(dx, dy, centre, on_map if running is None else on_map & running[:, None], mode)
 
         attackable = t.can_attack[mode, self._cols] & on_map[:, None, :]
         self._update_targets(edge, attackable, mode)
@@ -319,15 +326,21 @@ class Combat:
         if loading.any():
             b, u = np.nonzero(loading)
             cargo = self.target[b, u]
-            ok = self.alive[b, cargo] & (self.carrier[b, cargo] < 0) & ~self.sieged[b, cargo]
+            ok = (cargo >= 0) & self.alive[b, cargo] & (self.carrier[b, cargo] < 0) & ~self.sieged[b, cargo]
             self.carrier[b[ok], cargo[ok]] = u[ok]
             self.target[b, u] = -1
+            self.order[b, u] = IDLE
         unloading = (kind == _UNLOADING) & self.alive
         if unloading.any():
             rides = self.carrier >= 0
             leaving = rides & unloading[self._rows, np.maximum(self.carrier, 0)]
             b, u = np.nonzero(leaving)
-            slot = np.arange(len(u)) % 2 * 2 - 1  # riders step off to either side
+            # Riders step off to either side, alternating among the riders of each transport (counted
+            # within the combat, so that a combat does not depend on the others of its batch).
+            ship = np.maximum(self.carrier, 0)
+            mates = leaving[:, :, None] & leaving[:, None, :] & (ship[:, :, None] == ship[:, None, :])
+            rank = np.tril(mates, -1).sum(-1)[b, u]  # riders of the same transport before this one
+            slot = rank % 2 * 2 - 1
             self.pos[b, u] = self.pos[b, self.carrier[b, u]] + np.stack([slot * 12.0, np.zeros(len(u))], -1)
             self.carrier[b, u] = -1
             self._geometry = None
@@ -369,12 +382,20 @@ class Combat:
         if hold.any():
             d = edge[self._rows, self._cols, tgt]
             valid &= ~hold | (d <= t.max_range[mode, self._cols, tgt])
-        need = (auto & ~valid) | attack_lost
+        if t.has_siege:  # an automatic target inside the weapon's minimum range (a sieged tank's) is let go
+            d = edge[self._rows, self._cols, tgt]
+            valid &= ~auto | (d >= t.min_range[mode, self._cols, tgt])
+        # Idle (guard) units only look around on their scan frame: the game's reaction delay.
+        scanning = (order != IDLE) | ((self.frame[:, None] + self.scan_phase) % GUARD_SCAN_FRAMES == 0)
+        need = (auto & ~valid & scanning) | attack_lost
         if not need.any():
             return
+        # A holding unit only takes what its weapon reaches; others look as far as they acquire.
         reach = np.where(hold, 0.0, t.acquire[mode, self._cols])[:, :, None]
-        reach = np.maximum(reach, t.max_range[mode, self._cols])  # never less than the weapon's range
+        reach = np.maximum(reach, t.max_range[mode, self._cols])
         cand = attackable & (edge <= reach)
+        if t.has_siege:  # nor is one acquired there: the tank takes what it can fire at
+            cand &= edge >= t.min_range[mode, self._cols]
         dist = np.where(cand, edge, _INF)
         nearest = dist.argmin(axis=2).astype(np.int16)
         found = cand[self._rows, self._cols, nearest]
@@ -400,6 +421,7 @@ class Combat:
         v = target[b, a].astype(np.int64)
         m = mode[b, a]
         self.fired_at[b, a] = v
+        self.step_shots[b, a] = v
         jitter = np.asarray(COOLDOWN_JITTER)[
             (rng.hash64(self.seed[b], self.frame[b], a, 7) % len(COOLDOWN_JITTER)).astype(np.int64)]
         self.cooldown[b, a] = t.cooldown[m, a, v] + jitter
@@ -494,11 +516,13 @@ class Combat:
         t = self.table
         order = self.order
         chase = has_target & (order != HOLD)
-        goal = np.where(chase[..., None], self.pos[self._rows, target], self.point)
+        fetch = (order == LOAD) & (self.target >= 0)  # a transport on a LOAD order flies to its cargo
+        goal = np.where((chase | fetch)[..., None], self.pos[self._rows, target], self.point)
         going = may_move & (chase | (~has_target & order_in(order, (MOVE, ATTACK_MOVE, LOAD))))
         if order.max() >= LOAD:
             self._load_reach(centre)
-            going &= self.busy == 0
+            order = self.order  # _load_reach ends the LOAD orders it cannot carry out
+            going &= (self.busy == 0) & (chase | order_in(order, (MOVE, ATTACK_MOVE, LOAD)))
         speed = t.speed[mode, self._cols]
         if self.carrier.max() >= 0:
             going &= self.carrier < 0
@@ -530,7 +554,8 @@ class Combat:
         reached = ok & (centre[rows, cols, cargo] <= LOAD_REACH)
         self.busy = np.where(reached, LOAD_FRAMES, self.busy).astype(np.int16)
         self.pending = np.where(reached, _LOADING, self.pending).astype(np.int8)
-        self.order = np.where(reached, IDLE, self.order).astype(np.int8)
+        # The order stays LOAD while loading: it keeps the cargo in ``target`` (an IDLE order would
+        # drop it, as a target that is no enemy); the transition ends the order.
 
     def _die(self) -> None:
         dead = self.alive & (self.hp <= 0)
@@ -547,7 +572,7 @@ class Combat:
 def _spawn_layout(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     """(U, 2) start positions of the units before jitter, and (U,) jitter amplitudes."""
     positions, jitter = [], []
-    for team in (scenario.ours, scenario.enemy):
+    for facing, team in ((1.0, scenario.ours), (-1.0, scenario.enemy)):
         for g in team.groups:
             k = np.arange(g.count, dtype=np.float32)
             if g.formation == "column":
@@ -559,6 +584,9 @@ def _spawn_layout(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
                 col, row = k // rows, k % rows
                 off = np.stack([(col - (np.ceil(g.count / rows) - 1) / 2) * g.spacing,
                                 (row - (rows - 1) / 2) * g.spacing], -1)
+            # A team's formation faces the other (ours look east, the enemy west): a grid fills from
+            # its back row, so unit order runs from the rear to the front of the enemy's ranks.
+            off[:, 0] *= -facing
             positions.append(off + np.array([g.x, g.y], np.float32))
             jitter.append(np.full(g.count, g.jitter, np.float32))
     return np.concatenate(positions).astype(np.float32), np.concatenate(jitter)

@@ -7,12 +7,15 @@ its scripted policy (``builtin`` unless the scenario says otherwise). One env st
 
 Combats end independently: when one side is eliminated (won or lost) or after ``max_steps``
 steps (truncated, counted as not won). A finished combat is reset at once with the next episode
-number; ``StepResult.next_obs`` holds the observation the step ended in and ``obs`` the one
-to act on next, so transitions for replay are ``(obs_before, action, reward, next_obs, done)``.
+number (with ``auto_reset=False`` it stays frozen in its final state until ``reset``);
+``StepResult.next_obs`` holds the observation the step ended in and ``obs`` the one to act on
+next, so transitions for replay are ``(obs_before, action, reward, next_obs, done)``.
 
 Randomness: episode ``e`` of an env seeded ``s`` draws everything from the key ``s + e``, and
-slot ``i`` of a fresh batch plays episode ``i`` first. A batch of B combats with seed ``s`` is
-therefore the same as B separate runs of one combat with seeds ``s, s + 1, ..., s + B - 1``.
+slot ``i`` of a fresh batch plays episode ``i`` first, and finished slots take the next episode
+numbers in slot order. The first episodes of a batch of B combats with seed ``s`` are therefore
+the same as B separate runs of one combat with seeds ``s, s + 1, ..., s + B - 1``, and every
+episode ``e`` is the same combat whatever the batch size.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ class CombatEnv:
     def __init__(self, scenario: str | sc.Scenario, batch_size: int = 1, *, seed: int = 0,
                  frame_skip: int | None = None, max_steps: int | None = None, reward: str = "global",
                  reward_k: int = 3, k_allies: int = 5, k_enemies: int = 5, aim_radius: float = 320.0,
-                 stochastic_attack: bool = False, enemy_policy: str | None = None):
+                 stochastic_attack: bool = False, enemy_policy: str | None = None, auto_reset: bool = True):
         self.scenario = scenario if isinstance(scenario, sc.Scenario) else sc.load(scenario)
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; known rewards: {', '.join(REWARDS)}")
@@ -63,11 +66,13 @@ class CombatEnv:
         self.aim_radius = aim_radius
         self.stochastic_attack = stochastic_attack
         self.enemy_policy = policies.get(enemy_policy or self.scenario.enemy.policy)
+        self.auto_reset = auto_reset
         self.combat = Combat(self.scenario, batch_size)
         self.action_space = act.action_space(self.combat, team=0)
         self.n_agents = self.scenario.n_ours
         self.obs_dim = len(ob.feature_names(k_allies, k_enemies))
         self.steps = np.zeros(batch_size, np.int64)
+        self.finished = np.zeros(batch_size, bool)  # over and frozen (only without auto_reset)
         self.episode = np.zeros(batch_size, np.int64)
         self._returns = np.zeros(batch_size, np.float64)
         self._next_episode = 0
@@ -91,6 +96,7 @@ class CombatEnv:
         self._next_episode += len(index)
         self.episode[index] = episodes
         self.steps[index] = 0
+        self.finished[index] = False
         self._returns[index] = 0
         self.combat.reset(index, self.seed + episodes)
 
@@ -116,9 +122,13 @@ class CombatEnv:
         commands.order[:, ~mine] = -1
         return self._advance(commands)
 
-    def step_policy(self, name: str) -> StepResult:
-        """One step with our side played by the scripted policy ``name``."""
-        return self._advance(policies.get(name)(self.combat, 0))
+    def step_policy(self, name: str, interval: int = 1) -> StepResult:
+        """One step with our side played by the scripted policy ``name``, which decides on every
+        ``interval``-th step of each combat and leaves its orders standing in between."""
+        cmd = policies.get(name)(self.combat, 0)
+        if interval > 1:
+            cmd.order[self.steps % interval != 0] = -1
+        return self._advance(cmd)
 
     def _advance(self, ours: Commands) -> StepResult:
         c = self.combat
@@ -129,9 +139,11 @@ class CombatEnv:
         prev_health = ob.health(c)
         if self.reward_kind == "local":
             near = self._top_k()
+        running = ~self.finished
+        merged.order[~running] = -1
         c.command(merged)
-        c.advance(self.frame_skip)
-        self.steps += 1
+        c.advance(self.frame_skip, running)
+        self.steps += running
         if self.reward_kind == "global":
             reward = np.repeat(ob.global_reward(prev_health, c, 0)[:, None], self.n_agents, 1)
         else:
@@ -141,17 +153,19 @@ class CombatEnv:
         won = ours_alive & ~theirs_alive
         eliminated = ~ours_alive | ~theirs_alive
         truncated = ~eliminated & (self.steps >= self.max_steps)
-        done = eliminated | truncated
+        done = (eliminated | truncated) & running
+        reward *= running[:, None]
         self._returns += reward.mean(1)
         next_obs, next_alive = self.observe(), self.alive
         length = np.where(done, self.steps, 0)
         episode_return = np.where(done, self._returns, 0.0)
         finished = np.flatnonzero(done)
-        if finished.size:
+        obs, alive = next_obs, next_alive
+        if not self.auto_reset:
+            self.finished |= done
+        elif finished.size:
             self._reset_slots(finished)
             obs, alive = self.observe(), self.alive
-        else:
-            obs, alive = next_obs, next_alive
         return StepResult(obs, alive, reward, done, truncated, won, next_obs, next_alive, length, episode_return)
 
     def _top_k(self):

@@ -162,8 +162,8 @@ class GuessingEnv:
         """Score the guesses (B, N, 1) against the round's sum and start the next round."""
         guess = self._validate(actions)[..., 0]
         error = guess - self.targets
-        reward = -np.abs(error) if self.reward_kind == "abs" else -(error ** 2)
-        reward = reward.astype(np.float32)
+        loss = np.abs(error) if self.reward_kind == "abs" else error ** 2
+        reward = (0.0 - loss).astype(np.float32)  # 0.0 - x: a perfect guess scores 0, not -0
         next_obs, alive = self.observe(), self.alive
         self._new_rounds()
         b = self.batch_size

@@ -135,7 +135,6 @@ def local_reward(prev_health: np.ndarray, combat: Combat, team: int, k: int,
     The top-K lists are the K nearest living units of each side at the start of the step, the
     agent itself counted among its allies (the paper's "agents it interacts with").
     """
-    t = combat.table
     loss = prev_health - health(combat)
     ally_idx, ally_ok = near_allies  # global unit indices (B, N, K)
     enemy_idx, enemy_ok = near_enemies

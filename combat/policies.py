@@ -56,21 +56,32 @@ def builtin(combat: Combat, team: int) -> Commands:
     helper_has = near_hit.any(2)
     victim = np.argmax(near_hit, axis=2)
     help_target = attacker[rows, victim]
-    helps = mine & ~target_ok & helper_has & ~turn & attackable[rows, cols, np.maximum(help_target, 0)]
+    # Only allies with no enemy of their own within weapon range answer the call (those that have
+    # one take it when they next look around), so a call for help brings reinforcements rather
+    # than turning the whole group on one unit.
+    busy_nearby = (attackable & (edge <= combat.table.max_range[combat.mode, cols])).any(2)
+    helps = (mine & ~target_ok & helper_has & ~turn & ~busy_nearby
+             & attackable[rows, cols, np.maximum(help_target, 0)])
 
     # Everyone else keeps going: a unit with nothing to shoot attack-moves toward the enemy, unless
-    # its side waits on guard and has not been engaged yet.
+    # its side stands on guard (units placed on a map without an attack order), where it waits.
     start = (combat.scenario.ours if team == 0 else combat.scenario.enemy).start
-    engaged = ((combat.since_hit < combat.frame[:, None]) | target_ok) & (combat.table.team == team)
-    waiting = (start == "guard") & ~engaged.any(1, keepdims=True)
-    advance = mine & ~target_ok & ~turn & ~helps & ~waiting & order_in(combat.order, (IDLE, MOVE, HOLD))
+    advance = mine & ~target_ok & ~turn & ~helps & (start != "guard") & order_in(combat.order, (IDLE, MOVE, HOLD))
 
     cmd.order[turn | helps] = ATTACK
     cmd.target[turn] = attacker[turn]
     cmd.target[helps] = help_target[helps]
     cmd.order[advance] = ATTACK_MOVE
-    cmd.point[:] = _enemy_centroid(combat, team)[:, None, :]
+    cmd.point[:] = _nearest_enemy_position(combat, team, centre)
     return cmd
+
+
+def _nearest_enemy_position(combat: Combat, team: int, centre: np.ndarray) -> np.ndarray:
+    """(B, U, 2) where each unit's nearest living enemy stands (its own position if none is left)."""
+    foes = np.broadcast_to((combat.table.team != team)[None, None, :] & combat.on_map[:, None, :], centre.shape)
+    nearest = np.where(foes, centre, _INF).argmin(2)
+    found = foes[combat._rows, combat._cols, nearest]
+    return np.where(found[..., None], combat.pos[combat._rows, nearest], combat.pos)
 
 
 def _attack_by_score(combat: Combat, team: int, score: np.ndarray) -> Commands:
@@ -112,7 +123,7 @@ def hit_and_run(combat: Combat, team: int) -> Commands:
     threat_to_me = np.swapaxes(combat.attackable(), 1, 2)  # (B, me, enemy): enemy can attack me
     reach = np.swapaxes(t.max_range[combat.mode, cols], 1, 2)  # enemy's range against me
     slack = np.where(threat_to_me, edge - reach, _INF)
-    danger = slack.min(2) < KITE_MARGIN + t.speed[combat.mode, cols].max() * combat.scenario.frame_skip
+    danger = slack.min(2) < KITE_MARGIN + t.speed.max() * combat.scenario.frame_skip
     cooling = combat.cooldown > combat.scenario.frame_skip
     run = mine & danger & cooling
     if run.any():

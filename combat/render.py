@@ -7,7 +7,7 @@ A frame shows one combat slot of a ``Combat`` as the map seen from above, one ma
   red) with a letter for its type; air units are outlined ellipses, so the ground under them
   stays readable; a sieged Siege Tank is a diamond, because its weapon and reach change;
 - a hit-point bar above each unit, and a shield bar above that for types with shields;
-- a line from each unit that fired this frame to its target (``Combat.fired_at``);
+- a line from each unit that fired during the last env step to its target (``Combat.step_shots``);
 - units riding in a transport are not drawn; the transport shows ``+n`` riders instead;
 - dead units are a faint X where they fell;
 - optional aimed points (an agent's continuous action) as small crosses tied to their unit;
@@ -35,7 +35,9 @@ GRID: Colour = (40, 45, 50)  # one line per 32 px tile, so distances can be read
 CAPTION_BAND: Colour = (14, 16, 18)
 TEXT: Colour = (240, 240, 240)
 BAR_EMPTY: Colour = (70, 20, 20)
-HP_COLOURS: tuple[tuple[float, Colour], ...] = ((0.5, (60, 200, 80)), (0.25, (230, 200, 50)), (0.0, (230, 60, 50)))
+#: The hit-point bar's colour by the fraction left: green above a half, yellow above a quarter, else red.
+HP_COLOURS: tuple[tuple[float, Colour], ...] = ((0.5, (60, 200, 80)), (0.25, (230, 200, 50)),
+                                               (0.0, (230, 60, 50)))
 SHIELD: Colour = (90, 190, 255)
 AIM: Colour = (250, 230, 90)
 
@@ -69,7 +71,8 @@ def glyph(type_name: str) -> str:
     return GLYPHS.get(type_name, type_name[:2].capitalize())
 
 
-def render_frame(combat: Combat, index: int = 0, *, scale: float = 1.0, aims: np.ndarray | None = None) -> Image.Image:
+def render_frame(combat: Combat, index: int = 0, *, scale: float = 1.0,
+                 aims: np.ndarray | None = None) -> Image.Image:
     """Combat slot ``index`` as an RGB image of the map's size times ``scale``.
 
     ``aims`` is an optional (k, 2) array of aimed map points for units 0..k-1 (ours come first,
@@ -102,7 +105,7 @@ class _SlotState:
         self.hp = combat.hp[index]
         self.shield = combat.shield[index]
         self.types = [TYPE_NAMES[i] for i in combat.type_index()[index]]
-        self.fired_at = combat.fired_at[index]
+        self.fired_at = combat.step_shots[index]
         alive, carrier = combat.alive[index], combat.carrier[index]
         self.shown = np.flatnonzero(alive & (carrier < 0))
         self.dead = np.flatnonzero(~alive)
@@ -144,7 +147,8 @@ class _Pen:
         v = int(st.fired_at[u])
         if v < 0:
             return
-        self.draw.line([self.xy(st.pos[u]), self.xy(st.pos[v])], fill=TEAM_SHOT[st.table.team[u]], width=self.thin)
+        colour = TEAM_SHOT[st.table.team[u]]
+        self.draw.line([self.xy(st.pos[u]), self.xy(st.pos[v])], fill=colour, width=self.thin)
 
     def unit(self, st: _SlotState, u: int) -> None:
         t, team, name = st.table, st.table.team[u], st.types[u]
@@ -154,17 +158,17 @@ class _Pen:
             diamond = [(x, box[1]), (box[2], y), (x, box[3]), (box[0], y)]
             self.draw.polygon(diamond, fill=TEAM_FILL[team], outline=TEAM_EDGE[team], width=self.thin)
         elif t.is_air[u]:
-            self.draw.ellipse(box, fill=AIR_FILL[team], outline=TEAM_EDGE[team], width=max(1, round(2 * self.s)))
+            thick = max(1, round(2 * self.s))
+            self.draw.ellipse(box, fill=AIR_FILL[team], outline=TEAM_EDGE[team], width=thick)
         else:
             self.draw.rectangle(box, fill=TEAM_FILL[team], outline=TEAM_EDGE[team], width=self.thin)
-        self.label(self.xy(st.pos[u]), glyph(name), box[3] - box[1])
+        self.label(self.xy(st.pos[u]), glyph(name), _label_size(glyph(name), box, self.s))
         self.bars(st, u, box)
         if st.riders[u]:
-            self.label((box[2] + 6 * self.s, box[1] + 4 * self.s), f"+{st.riders[u]}", 12 * self.s)
+            self.label((box[2] + 7 * self.s, box[1] + 4 * self.s), f"+{st.riders[u]}", round(10 * self.s))
 
-    def label(self, centre, text: str, height: float) -> None:
-        size = max(6, round(height * 0.55))
-        self.draw.text(centre, text, fill=TEXT, font=_font(size), anchor="mm")
+    def label(self, centre, text: str, size: int) -> None:
+        self.draw.text(centre, text, fill=TEXT, font=_font(max(6, size)), anchor="mm")
 
     def bars(self, st: _SlotState, u: int, box) -> None:
         """Hit points just above the unit, shields above the hit points (as in the game)."""
@@ -198,6 +202,12 @@ class _Pen:
         left, top, right, bottom = self.draw.textbbox((4, 3), text, font=font)
         self.draw.rectangle((0, 0, right + 4, bottom + 3), fill=CAPTION_BAND)
         self.draw.text((4, 3), text, fill=TEXT, font=font)
+
+
+def _label_size(text: str, box, scale: float) -> int:
+    """A font size at which ``text`` fits inside ``box``, and never larger than 14 map px."""
+    width, height = box[2] - box[0], box[3] - box[1]
+    return round(min(0.55 * height, 1.1 * width / max(1, len(text)), 14 * scale))
 
 
 def _hp_colour(fraction: float) -> Colour:
@@ -236,6 +246,11 @@ def _palette_image() -> Image.Image:
 _PALETTE = _palette_image()
 
 
+def to_palette(image: Image.Image) -> Image.Image:
+    """``image`` in the recorder's fixed palette (a third of RGB's memory; the same colours every frame)."""
+    return image.quantize(palette=_PALETTE, dither=Image.Dither.NONE)
+
+
 class Recorder:
     """Collects the frames of one episode, then writes them as an animated GIF or a PNG.
 
@@ -258,8 +273,7 @@ class Recorder:
 
     def capture(self, combat: Combat, index: int = 0, aims: np.ndarray | None = None) -> None:
         """Render combat slot ``index`` now (call it after each env step)."""
-        frame = render_frame(combat, index, scale=self.scale, aims=aims)
-        frame = frame.quantize(palette=_PALETTE, dither=Image.Dither.NONE)  # a third of RGB's memory
+        frame = to_palette(render_frame(combat, index, scale=self.scale, aims=aims))
         keep = self.captures % self.stride == 0
         self.captures += 1
         self._latest, self._latest_kept = frame, keep

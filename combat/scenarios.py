@@ -120,7 +120,7 @@ class _Reader:
         for key in data:
             if key not in allowed:
                 self.fail(f"{path}.{key}" if path else key, f"unknown field; allowed: {', '.join(sorted(allowed))}")
-        for key in required:
+        for key in sorted(required):
             if key not in data:
                 self.fail(f"{path}.{key}" if path else key, "is required")
         return data
@@ -152,7 +152,8 @@ class _Reader:
         return value
 
     def scenario(self, data: dict) -> Scenario:
-        self.table(data, "", {"name", "description", "map", "episode", "ours", "enemy"}, {"name", "map", "ours", "enemy"})
+        self.table(data, "", {"name", "description", "map", "episode", "ours", "enemy"},
+                   {"name", "map", "ours", "enemy"})
         if not isinstance(data["name"], str) or not data["name"]:
             self.fail("name", "must be a non-empty string")
         mp = self.table(data["map"], "map", {"width", "height"}, {"width", "height"})

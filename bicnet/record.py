@@ -1,0 +1,123 @@
+"""``bicnet replay``: play one episode of a scenario with a scripted policy and record it as a GIF.
+
+``play_and_record`` is the one function that plays and records an episode; ``bicnet replay`` and
+``bicnet up`` both call it.
+
+The last frame of the GIF is the combat's terminal state (the frame the last side fell, or the
+step limit): the env runs with ``auto_reset=False``, so after the step that ends the episode the
+combat stays as it ended and is captured and counted directly.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from combat import policies
+from combat.engine import Combat
+from combat.env import CombatEnv
+from combat.render import Recorder
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """How a recorded episode ended, counted on its terminal state."""
+
+    scenario: str
+    policy: str
+    seed: int
+    steps: int
+    won: bool
+    truncated: bool
+    ours_alive: int
+    ours_total: int
+    enemies_alive: int
+    enemies_total: int
+    gif: Path
+    png: Path | None = None
+
+    @property
+    def outcome(self) -> str:
+        return "won" if self.won else "ran out of steps" if self.truncated else "lost"
+
+    def summary(self) -> str:
+        """One line, e.g. ``5m_vs_5m, policy builtin, seed 0: won in 87 steps (...) -> replay.gif``."""
+        return (f"{self.scenario}, policy {self.policy}, seed {self.seed}: {self.outcome} in {self.steps} "
+                f"steps ({self.ours_alive} of {self.ours_total} ours alive, {self.enemies_alive} of "
+                f"{self.enemies_total} enemies) -> {self.gif}")
+
+
+def _alive_counts(combat: Combat, index: int = 0) -> tuple[int, int, int, int]:
+    """(ours alive, ours, enemies alive, enemies) in combat slot ``index``."""
+    team, alive = combat.table.team, combat.alive[index]
+    return (int(alive[team == 0].sum()), int((team == 0).sum()),
+            int(alive[team == 1].sum()), int((team == 1).sum()))
+
+
+def play_and_record(scenario: str, policy: str, seed: int, out: str | Path, *, max_steps: int | None = None,
+                    png: bool = False, fps: float = 20.0, scale: float = 1.0,
+                    progress: bool = True) -> EpisodeResult:
+    """Play one episode with our side on scripted ``policy`` against the scenario's enemy; write the GIF.
+
+    The GIF's first frame is the start, its last the terminal state; with ``png`` the last frame is
+    also written beside the GIF (same name, ``.png``). Parent folders of ``out`` are created.
+    """
+    policies.get(policy)  # an unknown name fails here, before any work, with the known names
+    env = CombatEnv(scenario, 1, seed=seed, max_steps=max_steps, auto_reset=False)
+    recorder = Recorder(scale=scale)
+    recorder.capture(env.combat, 0)
+    with _progress(progress) as bar:
+        task = bar.add_task(env.scenario.name, total=env.max_steps)
+        while True:
+            result = env.step_policy(policy)
+            bar.advance(task)
+            recorder.capture(env.combat, 0)  # after the last step: the terminal state
+            if result.done[0]:
+                break
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    recorder.save_gif(out, fps=fps)
+    png_path = recorder.save_png(out.with_suffix(".png")) if png else None
+    return EpisodeResult(env.scenario.name, policy, seed, int(result.length[0]), bool(result.won[0]),
+                         bool(result.truncated[0]), *_alive_counts(env.combat), gif=out, png=png_path)
+
+
+def _progress(enabled: bool) -> Progress:
+    """A progress bar on stderr, shown only on a terminal and erased when the episode ends."""
+    console = Console(stderr=True)
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=console, transient=True, disable=not (enabled and console.is_terminal))
+
+
+def add_episode_arguments(parser: argparse.ArgumentParser, *, policy: str, out: str) -> None:
+    """The flags that pick and record an episode, shared by ``bicnet replay`` and ``bicnet up``."""
+    parser.add_argument("--scenario", default="5m_vs_5m",
+                        help="scenario name or .toml path (default: %(default)s)")
+    parser.add_argument("--policy", default=policy,
+                        help=f"our side's scripted policy: {', '.join(policies.POLICIES)} "
+                             "(default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="episode seed (default: %(default)s)")
+    parser.add_argument("--out", default=out, help="GIF to write (default: %(default)s)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_episode_arguments(parser, policy="builtin", out="replay.gif")
+    parser.add_argument("--png", action="store_true",
+                        help="also write the last frame as a PNG beside the GIF")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="end the episode after this many steps (default: the scenario's limit)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValueError(f"--max-steps must be at least 1, got {args.max_steps}")
+    result = play_and_record(args.scenario, args.policy, args.seed, args.out,
+                             max_steps=args.max_steps, png=args.png)
+    print(result.summary())
+    if result.png is not None:
+        print(f"last frame -> {result.png}")
+    return 0
