@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from combat import rng
+from combat import kernels, rng
 from combat.engine import ATTACK, HOLD, LOAD, MOVE, SIEGE, UNLOAD, UNSIEGE, Combat, Commands
 
 ACTION_NAMES = ("act", "angle", "distance", "mode")
@@ -104,21 +104,23 @@ def to_commands(combat: Combat, actions: np.ndarray, *, team: int = 0, aim_radiu
     mode_wish = actions[..., 3] > 0.5 if actions.shape[2] > 3 else np.zeros((b_count, n), bool)
 
     # The unit (enemy to attack, or own cargo to load) nearest to each aimed point.
-    gap = np.abs(combat.pos[:, None, :, :] - aim[:, :, None, :]) - t.half[None, None]
-    dist = np.sqrt((np.maximum(gap, 0) ** 2).sum(-1))  # (B, N, U): aimed point to each unit's box
     attackable = combat.attackable()[:, units]
-    enemy = np.where(attackable, dist, _INF).argmin(2)
-    can_attack = attackable.any(2)
-    loadable = (combat.on_map & ~combat.sieged & (t.cargo_size > 0) & (t.team == team))[:, None, :]
-    cargo = np.where(loadable, dist, _INF).argmin(2)
-    can_load = loadable.any(2) & (t.capacity[units] > 0)
+    enemy = kernels.nearest_to_points(aim, combat.pos, t.half, attackable)
+    can_attack = enemy >= 0
+    transport = t.capacity[units] > 0
+    can_load = np.zeros((b_count, n), bool)
+    cargo = np.full((b_count, n), -1, np.int64)
+    if transport.any():
+        loadable = combat.on_map & ~combat.sieged & (t.cargo_size > 0) & (t.team == team)
+        candidates = np.broadcast_to(loadable[:, None, :] & transport[None, :, None], attackable.shape)
+        cargo = kernels.nearest_to_points(aim, combat.pos, t.half, np.ascontiguousarray(candidates))
+        can_load = cargo >= 0
 
     order = np.full((b_count, n), MOVE, np.int8)
     target = np.full((b_count, n), -1, np.int16)
     attack = act & can_attack
     order[attack] = ATTACK
     target[attack] = enemy[attack]
-    transport = t.capacity[units] > 0
     load = transport & act & can_load
     order[load] = LOAD
     target[load] = cargo[load]

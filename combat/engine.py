@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from combat import rng
+from combat import kernels, rng
 from combat.scenarios import Scenario
 from combat.units import COOLDOWN_JITTER, SIZE_MULTIPLIER, TYPE_INDEX, UNIT_TYPES, UnitType, Weapon
 
@@ -218,6 +218,14 @@ class Combat:
         """(B, U) alive and not riding in a transport: can act and be targeted."""
         return self.alive & (self.carrier < 0)
 
+    def by_mode(self, arr: np.ndarray, mode: np.ndarray) -> np.ndarray:
+        """``arr[mode, unit, ...]`` for every (combat, unit); (1, U, ...) when no unit changes mode."""
+        return arr[0][None] if not self.table.has_siege else arr[mode, self._cols]
+
+    def pick(self, arr: np.ndarray, mode: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """``arr[mode, unit, other[b, unit]]`` for a (mode, unit, unit) table, as (B, U)."""
+        return arr[0][self._cols, other] if not self.table.has_siege else arr[mode, self._cols, other]
+
     def type_index(self) -> np.ndarray:
         """(B, U) index into ``units.TYPE_NAMES`` (sieged tanks have their own type)."""
         return self.table.type_index[self.mode, self._cols]
@@ -233,20 +241,12 @@ class Combat:
         """
         if self._geometry is None or not np.array_equal(self._geometry_pos, self.pos):
             self._geometry_pos = self.pos.copy()
-            half = self.table.half
-            x, y = self.pos[..., 0], self.pos[..., 1]
-            dx = x[:, None, :] - x[:, :, None]
-            dy = y[:, None, :] - y[:, :, None]
-            centre = np.sqrt(dx * dx + dy * dy)
-            gx = np.maximum(np.abs(dx) - (half[:, None, 0] + half[None, :, 0]), 0)
-            gy = np.maximum(np.abs(dy) - (half[:, None, 1] + half[None, :, 1]), 0)
-            edge = np.sqrt(gx * gx + gy * gy)
-            self._geometry = (dx, dy, centre, edge)
+            self._geometry = kernels.pairwise(self.pos, self.table.half)
         return self._geometry
 
     def attackable(self) -> np.ndarray:
         """(B, U, U) whether row unit has a weapon for column unit, an enemy on the map."""
-        return self.table.can_attack[self.mode, self._cols][:, :, :] & self.on_map[:, None, :]
+        return self.by_mode(self.table.can_attack, self.mode) & self.on_map[:, None, :]
 
     # ---------------------------------------------------------------- commands
     def command(self, cmd: Commands) -> None:
@@ -300,7 +300,7 @@ class Combat:
         dx, dy, centre, edge = self.geometry()
         self._push_apart(dx, dy, centre, on_map if running is None else on_map & running[:, None], mode)
 
-        attackable = t.can_attack[mode, self._cols] & on_map[:, None, :]
+        attackable = self.by_mode(t.can_attack, mode) & on_map[:, None, :]
         self._update_targets(edge, attackable, mode)
         has_target, in_range, target = self._target_state(edge, attackable, mode)
         free = on_map & (self.busy == 0)
@@ -352,22 +352,11 @@ class Combat:
     def _push_apart(self, dx, dy, centre, on_map, mode) -> None:
         """Separate overlapping ground units: each moves half the overlap away from the other."""
         t = self.table
-        ground = on_map & ~t.is_air & (t.speed[mode, self._cols] > 0)
-        reach = t.radius[:, None] + t.radius[None, :]
-        overlap = np.maximum(reach - centre, 0)
-        overlap *= ground[:, :, None] & (on_map & ~t.is_air)[:, None, :]
-        idx = np.arange(self.n_units)
-        overlap[:, idx, idx] = 0
-        if not overlap.any():
-            return
-        # Coincident centres get a fixed direction by unit order so the push is deterministic.
-        safe = np.where(centre > 1e-3, centre, 1.0)
-        ux = np.where(centre > 1e-3, dx / safe, np.sign(idx[None, :] - idx[:, None]).astype(np.float32))
-        uy = np.where(centre > 1e-3, dy / safe, 0.0)
-        push = np.stack([(overlap * ux).sum(2), (overlap * uy).sum(2)], -1) * -0.5
-        self.pos += push.astype(np.float32)
-        np.clip(self.pos, self.bounds_low, self.bounds_high, out=self.pos)
-        self._geometry = None
+        obstacle = on_map & ~t.is_air
+        movable = obstacle & (self.by_mode(t.speed, mode) > 0)
+        if kernels.push_apart(self.pos, dx, dy, centre, t.radius, movable, obstacle):
+            np.clip(self.pos, self.bounds_low, self.bounds_high, out=self.pos)
+            self._geometry = None
 
     def _update_targets(self, edge, attackable, mode) -> None:
         """Automatic orders acquire the closest enemy in reach; an attack on a gone target ends."""
@@ -381,25 +370,19 @@ class Combat:
         hold = order == HOLD
         if hold.any():
             d = edge[self._rows, self._cols, tgt]
-            valid &= ~hold | (d <= t.max_range[mode, self._cols, tgt])
+            valid &= ~hold | (d <= self.pick(t.max_range, mode, tgt))
         if t.has_siege:  # an automatic target inside the weapon's minimum range (a sieged tank's) is let go
             d = edge[self._rows, self._cols, tgt]
-            valid &= ~auto | (d >= t.min_range[mode, self._cols, tgt])
+            valid &= ~auto | (d >= self.pick(t.min_range, mode, tgt))
         # Idle (guard) units only look around on their scan frame: the game's reaction delay.
         scanning = (order != IDLE) | ((self.frame[:, None] + self.scan_phase) % GUARD_SCAN_FRAMES == 0)
         need = (auto & ~valid & scanning) | attack_lost
         if not need.any():
             return
         # A holding unit only takes what its weapon reaches; others look as far as they acquire.
-        reach = np.where(hold, 0.0, t.acquire[mode, self._cols])[:, :, None]
-        reach = np.maximum(reach, t.max_range[mode, self._cols])
-        cand = attackable & (edge <= reach)
-        if t.has_siege:  # nor is one acquired there: the tank takes what it can fire at
-            cand &= edge >= t.min_range[mode, self._cols]
-        dist = np.where(cand, edge, _INF)
-        nearest = dist.argmin(axis=2).astype(np.int16)
-        found = cand[self._rows, self._cols, nearest]
-        new_target = np.where(found, nearest, -1).astype(np.int16)
+        reach = np.where(hold, np.float32(0), np.broadcast_to(self.by_mode(t.acquire, mode), hold.shape))
+        new_target = kernels.acquire(edge, attackable, need & auto, reach.astype(np.float32),
+                                     mode, t.max_range, t.min_range)
         self.target = np.where(need & auto, new_target, target).astype(np.int16)
         self.target[attack_lost] = -1
         self.order = np.where(attack_lost, IDLE, order).astype(np.int8)
@@ -412,7 +395,7 @@ class Combat:
         tgt = np.maximum(target, 0)
         has = attacking & (target >= 0) & attackable[self._rows, self._cols, tgt]
         d = edge[self._rows, self._cols, tgt]
-        in_range = has & (d <= t.max_range[mode, self._cols, tgt]) & (d >= t.min_range[mode, self._cols, tgt])
+        in_range = has & (d <= self.pick(t.max_range, mode, tgt)) & (d >= self.pick(t.min_range, mode, tgt))
         return has, in_range, tgt
 
     def _fire(self, fire, target, mode, centre, attackable) -> None:
@@ -523,15 +506,11 @@ class Combat:
             self._load_reach(centre)
             order = self.order  # _load_reach ends the LOAD orders it cannot carry out
             going &= (self.busy == 0) & (chase | order_in(order, (MOVE, ATTACK_MOVE, LOAD)))
-        speed = t.speed[mode, self._cols]
+        speed = self.by_mode(t.speed, mode)
         if self.carrier.max() >= 0:
             going &= self.carrier < 0
-        vec = goal - self.pos
-        dist = np.sqrt((vec ** 2).sum(-1))
-        step = np.minimum(speed, dist)
-        scale = np.where(going & (dist > 0), step / np.maximum(dist, 1e-6), 0.0).astype(np.float32)
-        self.pos += vec * scale[..., None]
-        np.clip(self.pos, self.bounds_low, self.bounds_high, out=self.pos)
+        dist = kernels.move_toward(self.pos, goal.astype(np.float32), np.broadcast_to(speed, going.shape),
+                                   going, self.bounds_low, self.bounds_high)
         self._geometry = None
         arrived = going & ~chase & (dist <= speed) & order_in(order, (MOVE, ATTACK_MOVE))
         self.order = np.where(arrived, IDLE, order).astype(np.int8)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from combat import kernels
 from combat.engine import Combat
 from combat.units import TYPE_NAMES
 
@@ -52,73 +53,36 @@ def _unit_features(combat: Combat) -> np.ndarray:
 
 
 def observe(combat: Combat, team: int, k_allies: int, k_enemies: int, time_fraction: np.ndarray) -> np.ndarray:
-    """(B, N, D) observations of ``team``'s agents."""
+    """(B, N, D) observations of ``team``'s agents, laid out as ``feature_names`` lists them."""
     t = combat.table
     units = np.flatnonzero(t.team == team)
     others = np.flatnonzero(t.team != team)
     feats = _unit_features(combat)
-    mode = combat.mode
-    size = np.array([combat.scenario.width, combat.scenario.height], np.float32)
-    alive = combat.alive[:, units]
-    max_range = t.max_range[mode[:, units], units[None, :]].max(-1) if len(units) else 0
-    own = np.concatenate([
-        alive[..., None].astype(np.float32),
-        feats[:, units, :3],
-        combat.pos[:, units] / size,
-        feats[:, units, 3:5],
-        (combat.busy[:, units] > 0)[..., None],
-        (max_range / SCALE)[..., None],
-        (t.speed[mode[:, units], units] / 8.0)[..., None],
-        feats[:, units, 5:],
-    ], -1).astype(np.float32)
-    blocks = [own]
+    mode = combat.mode[:, units]
+    b, n = combat.batch, len(units)
+    n_types = len(TYPE_NAMES)
+    obs = np.empty((b, n, len(OWN) + n_types + (k_allies + k_enemies) * (len(OTHER) + n_types) + len(GLOBAL)),
+                   np.float32)
+    dx, dy, centre, _ = combat.geometry()
+    col = len(OWN) + n_types
     for group, k, exclude_self in ((units, k_allies, True), (others, k_enemies, False)):
-        blocks.append(_neighbours(combat, feats, units, group, k, exclude_self))
-    h = health(combat)
-    n_ours, n_them = max(len(units), 1), max(len(others), 1)
-    summary = np.stack([
-        combat.alive[:, units].sum(1) / n_ours, combat.alive[:, others].sum(1) / n_them,
-        h[:, units].mean(1), h[:, others].mean(1), time_fraction,
-    ], -1).astype(np.float32)
-    blocks.append(np.broadcast_to(summary[:, None, :], (combat.batch, len(units), summary.shape[-1])))
-    obs = np.concatenate(blocks, -1)
-    obs *= alive[..., None]
+        idx, _ = nearest(combat, units, group, k, exclude_self)
+        kernels.neighbour_block(idx, dx, dy, centre, feats, units, np.float32(SCALE), obs, col)
+        col += k * (len(OTHER) + n_types)
+    size = np.array([combat.scenario.width, combat.scenario.height], np.float32)
+    max_range = t.max_range[mode, units[None, :]].max(-1)
+    kernels.own_and_summary(obs, feats, combat.pos, size, combat.alive, combat.busy, max_range,
+                            t.speed[mode, units], health(combat), units, others,
+                            np.asarray(time_fraction, np.float32), np.float32(SCALE), col)
     return obs
 
 
 def nearest(combat: Combat, units: np.ndarray, group: np.ndarray, k: int, exclude_self: bool):
-    """Each unit's k nearest living members of ``group``: global unit indices (B, N, k') and a
-    present mask, k' = min(k, len(group)), by centre distance from the shared geometry."""
+    """Each unit's k nearest living members of ``group`` by centre distance: global unit indices
+    (B, N, k), -1 where there are fewer, and the mask of filled slots."""
     centre = combat.geometry()[2]
-    dist = centre[:, units][:, :, group]  # (B, N, G)
-    valid = np.broadcast_to(combat.alive[:, None, group], dist.shape)
-    if exclude_self:
-        valid = valid & (units[:, None] != group[None, :])
-    key = np.where(valid, dist, np.inf)
-    kk = min(k, len(group))
-    order = np.argsort(key, axis=2, kind="stable")[:, :, :kk]
-    present = np.take_along_axis(valid, order, 2)
-    return group[order], present
-
-
-def _neighbours(combat, feats, units, group, k, exclude_self) -> np.ndarray:
-    b, n = combat.batch, len(units)
-    width = len(OTHER) + len(TYPE_NAMES)
-    out = np.zeros((b, n, k, width), np.float32)
-    if len(group):
-        idx, present = nearest(combat, units, group, k, exclude_self)
-        kk = idx.shape[2]
-        rows = np.arange(b)[:, None, None]
-        dx, dy, centre, _ = combat.geometry()
-        me = units[None, :, None]
-        slot = out[:, :, :kk]
-        slot[..., 0] = present
-        slot[..., 1] = dx[rows, me, idx] / SCALE
-        slot[..., 2] = dy[rows, me, idx] / SCALE
-        slot[..., 3] = centre[rows, me, idx] / SCALE
-        slot[..., 4:] = feats[rows, idx]
-        slot *= present[..., None]
-    return out.reshape(b, n, k * width)
+    idx = kernels.nearest_k(centre, combat.alive, units, group, k, exclude_self)
+    return idx, idx >= 0
 
 
 def global_reward(prev_health: np.ndarray, combat: Combat, team: int) -> np.ndarray:

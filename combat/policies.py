@@ -43,8 +43,8 @@ def builtin(combat: Combat, team: int) -> Commands:
     attackable = combat.attackable()
     target_ok = (combat.target >= 0) & attackable[rows, cols, np.maximum(combat.target, 0)]
     _, _, centre, edge = combat.geometry()
-    in_range = target_ok & (edge[rows, cols, np.maximum(combat.target, 0)]
-                            <= combat.table.max_range[combat.mode, cols, np.maximum(combat.target, 0)])
+    tgt = np.maximum(combat.target, 0)
+    in_range = target_ok & (edge[rows, cols, tgt] <= combat.pick(combat.table.max_range, combat.mode, tgt))
 
     # Retaliation: a unit hit since the last decision that is not already shooting turns on its
     # attacker, and so do idle allies near it.
@@ -59,7 +59,7 @@ def builtin(combat: Combat, team: int) -> Commands:
     # Only allies with no enemy of their own within weapon range answer the call (those that have
     # one take it when they next look around), so a call for help brings reinforcements rather
     # than turning the whole group on one unit.
-    busy_nearby = (attackable & (edge <= combat.table.max_range[combat.mode, cols])).any(2)
+    busy_nearby = (attackable & (edge <= combat.by_mode(combat.table.max_range, combat.mode))).any(2)
     helps = (mine & ~target_ok & helper_has & ~turn & ~busy_nearby
              & attackable[rows, cols, np.maximum(help_target, 0)])
 
@@ -116,12 +116,11 @@ KITE_MARGIN = 40.0  # px beyond an enemy's reach at which a kiting unit feels sa
 def hit_and_run(combat: Combat, team: int) -> Commands:
     cmd = closest(combat, team)
     t = combat.table
-    rows, cols = combat._rows, combat._cols
     dx, dy, _, edge = combat.geometry()
     mine = (t.team == team)[None, :] & combat.on_map
     # Enemies that can hit me, and how far they are from being able to.
     threat_to_me = np.swapaxes(combat.attackable(), 1, 2)  # (B, me, enemy): enemy can attack me
-    reach = np.swapaxes(t.max_range[combat.mode, cols], 1, 2)  # enemy's range against me
+    reach = np.swapaxes(combat.by_mode(t.max_range, combat.mode), 1, 2)  # enemy's range against me
     slack = np.where(threat_to_me, edge - reach, _INF)
     danger = slack.min(2) < KITE_MARGIN + t.speed.max() * combat.scenario.frame_skip
     cooling = combat.cooldown > combat.scenario.frame_skip
@@ -141,7 +140,6 @@ def hit_and_run(combat: Combat, team: int) -> Commands:
         cmd.order[run] = MOVE
         cmd.point[run] = flee_point[run]
         cmd.target[run] = -1
-    del rows
     return cmd
 
 

@@ -1,0 +1,240 @@
+"""Compiled kernels for the simulator's pairwise work, the part numpy does slowly.
+
+Pairwise arrays are ``(B, U, U)`` with a short last axis (the units of one combat), where numpy's
+per-call overhead dominates; these loops, compiled by Numba, do the same arithmetic in float32
+in one pass. Each kernel is a pure function of its arrays (ties go to the lowest unit index), so
+combats stay independent of each other and of the batch size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_F32_INF = np.float32(np.inf)
+
+
+@njit(cache=True)
+def pairwise(pos, half):
+    """Offsets dx, dy from row unit to column unit, centre distances and box edge-to-edge distances."""
+    b_count, u_count = pos.shape[0], pos.shape[1]
+    dx = np.empty((b_count, u_count, u_count), np.float32)
+    dy = np.empty_like(dx)
+    centre = np.empty_like(dx)
+    edge = np.empty_like(dx)
+    zero = np.float32(0.0)
+    for b in range(b_count):
+        for i in range(u_count):
+            xi, yi = pos[b, i, 0], pos[b, i, 1]
+            for j in range(u_count):
+                ddx = pos[b, j, 0] - xi
+                ddy = pos[b, j, 1] - yi
+                dx[b, i, j] = ddx
+                dy[b, i, j] = ddy
+                centre[b, i, j] = np.sqrt(ddx * ddx + ddy * ddy)
+                gx = max(abs(ddx) - (half[i, 0] + half[j, 0]), zero)
+                gy = max(abs(ddy) - (half[i, 1] + half[j, 1]), zero)
+                edge[b, i, j] = np.sqrt(gx * gx + gy * gy)
+    return dx, dy, centre, edge
+
+
+@njit(cache=True)
+def push_apart(pos, dx, dy, centre, radius, movable, obstacle):
+    """Move each movable ground unit half the overlap away from every obstacle it overlaps.
+
+    Coincident centres are pushed along x, away from the other unit's index, so the result is
+    deterministic. Returns whether anything moved.
+    """
+    b_count, u_count = pos.shape[0], pos.shape[1]
+    moved = False
+    half = np.float32(0.5)
+    for b in range(b_count):
+        for i in range(u_count):
+            if not movable[b, i]:
+                continue
+            px = np.float32(0.0)
+            py = np.float32(0.0)
+            for j in range(u_count):
+                if j == i or not obstacle[b, j]:
+                    continue
+                overlap = radius[i] + radius[j] - centre[b, i, j]
+                if overlap <= 0:
+                    continue
+                d = centre[b, i, j]
+                if d > 1e-3:
+                    px -= overlap * dx[b, i, j] / d
+                    py -= overlap * dy[b, i, j] / d
+                else:
+                    px -= overlap * (np.float32(1.0) if j > i else np.float32(-1.0))
+            if px != 0 or py != 0:
+                pos[b, i, 0] += px * half
+                pos[b, i, 1] += py * half
+                moved = True
+    return moved
+
+
+@njit(cache=True)
+def nearest_k(centre, valid, units, group, k, exclude_self):
+    """For each unit of ``units``: the ``k`` nearest members of ``group`` with ``valid[b, member]``
+    (itself left out when ``exclude_self``), as global indices (-1 where there are fewer), by
+    centre distance, closest first; equal distances keep the lower index first."""
+    b_count, n, g = centre.shape[0], units.shape[0], group.shape[0]
+    idx = np.full((b_count, n, k), -1, np.int64)
+    best = np.empty(k, np.float32)
+    for b in range(b_count):
+        for a in range(n):
+            me = units[a]
+            count = 0
+            for m in range(g):
+                j = group[m]
+                if (exclude_self and j == me) or not valid[b, j]:
+                    continue
+                d = centre[b, me, j]
+                if count == k and not d < best[k - 1]:
+                    continue
+                q = count if count < k else k - 1  # the free (or dropped) slot at the end
+                while q > 0 and best[q - 1] > d:
+                    best[q] = best[q - 1]
+                    idx[b, a, q] = idx[b, a, q - 1]
+                    q -= 1
+                best[q] = d
+                idx[b, a, q] = j
+                if count < k:
+                    count += 1
+    return idx
+
+
+@njit(cache=True)
+def neighbour_block(idx, dx, dy, centre, feats, units, scale, out, offset):
+    """Write, from column ``offset`` of ``out`` (B, N, D), k slots of [present, dx, dy, distance,
+    unit features] for the neighbours ``idx`` (B, N, k) of each agent (zeros for empty slots)."""
+    b_count, n, k = idx.shape
+    f_count = feats.shape[2]
+    width = 4 + f_count
+    for b in range(b_count):
+        for a in range(n):
+            me = units[a]
+            for s in range(k):
+                c = offset + s * width
+                j = idx[b, a, s]
+                if j < 0:
+                    for f in range(width):
+                        out[b, a, c + f] = 0
+                    continue
+                out[b, a, c] = 1
+                out[b, a, c + 1] = dx[b, me, j] / scale
+                out[b, a, c + 2] = dy[b, me, j] / scale
+                out[b, a, c + 3] = centre[b, me, j] / scale
+                for f in range(f_count):
+                    out[b, a, c + 4 + f] = feats[b, j, f]
+
+
+@njit(cache=True)
+def nearest_to_points(points, pos, half, candidate):
+    """For each (b, n) aimed point: the candidate unit whose box is nearest to it (-1 if none).
+
+    ``candidate`` is (B, N, U): which units each agent may pick."""
+    b_count, n, u_count = candidate.shape
+    out = np.full((b_count, n), -1, np.int64)
+    zero = np.float32(0.0)
+    for b in range(b_count):
+        for a in range(n):
+            x, y = points[b, a, 0], points[b, a, 1]
+            best = _F32_INF
+            for j in range(u_count):
+                if not candidate[b, a, j]:
+                    continue
+                gx = max(abs(pos[b, j, 0] - x) - half[j, 0], zero)
+                gy = max(abs(pos[b, j, 1] - y) - half[j, 1], zero)
+                d = np.sqrt(gx * gx + gy * gy)
+                if d < best:
+                    best = d
+                    out[b, a] = j
+    return out
+
+
+@njit(cache=True)
+def own_and_summary(obs, feats, pos, size, alive, busy, max_range, speed, health, units, others, time_fraction,
+                    scale, summary_col):
+    """Write each agent's own block (columns 0 .. 10 + F - 5, as ``observations.OWN`` and the type
+    one-hot) and the team's global summary (from ``summary_col``) into ``obs`` (B, N, D)."""
+    b_count, n = obs.shape[0], units.shape[0]
+    f_count = feats.shape[2]
+    m = others.shape[0]
+    for b in range(b_count):
+        ours_alive = 0.0
+        ours_health = 0.0
+        for a in range(n):
+            ours_alive += alive[b, units[a]]
+            ours_health += health[b, units[a]]
+        theirs_alive = 0.0
+        theirs_health = 0.0
+        for e in range(m):
+            theirs_alive += alive[b, others[e]]
+            theirs_health += health[b, others[e]]
+        for a in range(n):
+            u = units[a]
+            row = obs[b, a]
+            row[0] = alive[b, u]
+            row[1] = feats[b, u, 0]
+            row[2] = feats[b, u, 1]
+            row[3] = feats[b, u, 2]
+            row[4] = pos[b, u, 0] / size[0]
+            row[5] = pos[b, u, 1] / size[1]
+            row[6] = feats[b, u, 3]
+            row[7] = feats[b, u, 4]
+            row[8] = 1.0 if busy[b, u] > 0 else 0.0
+            row[9] = max_range[b, a] / scale
+            row[10] = speed[b, a] / 8.0
+            for f in range(5, f_count):
+                row[6 + f] = feats[b, u, f]
+            row[summary_col] = ours_alive / max(n, 1)
+            row[summary_col + 1] = theirs_alive / max(m, 1)
+            row[summary_col + 2] = ours_health / max(n, 1)
+            row[summary_col + 3] = theirs_health / max(m, 1)
+            row[summary_col + 4] = time_fraction[b]
+            if not alive[b, u]:
+                row[:] = 0
+
+
+@njit(cache=True)
+def acquire(edge, attackable, need, reach, mode, max_range, min_range):
+    """For each unit with ``need``: the closest attackable enemy within max(``reach``, weapon range)
+    and not inside the weapon's minimum range, else -1. Others get -1 too (the caller keeps theirs)."""
+    b_count, u_count = need.shape
+    out = np.full((b_count, u_count), -1, np.int16)
+    for b in range(b_count):
+        for i in range(u_count):
+            if not need[b, i]:
+                continue
+            m = mode[b, i]
+            best = _F32_INF
+            for j in range(u_count):
+                if not attackable[b, i, j]:
+                    continue
+                d = edge[b, i, j]
+                if d > max(reach[b, i], max_range[m, i, j]) or d < min_range[m, i, j]:
+                    continue
+                if d < best:
+                    best = d
+                    out[b, i] = j
+    return out
+
+
+@njit(cache=True)
+def move_toward(pos, goal, speed, going, low, high):
+    """Move each ``going`` unit up to ``speed`` px toward its goal, inside the map; returns the
+    distance each unit had to its goal before the move."""
+    b_count, u_count = going.shape
+    dist = np.empty((b_count, u_count), np.float32)
+    for b in range(b_count):
+        for i in range(u_count):
+            vx = goal[b, i, 0] - pos[b, i, 0]
+            vy = goal[b, i, 1] - pos[b, i, 1]
+            d = np.sqrt(vx * vx + vy * vy)
+            dist[b, i] = d
+            if going[b, i] and d > 0:
+                scale = min(speed[b, i], d) / max(d, np.float32(1e-6))
+                pos[b, i, 0] = min(max(pos[b, i, 0] + vx * scale, low[i, 0]), high[i, 0])
+                pos[b, i, 1] = min(max(pos[b, i, 1] + vy * scale, low[i, 1]), high[i, 1])
+    return dist
