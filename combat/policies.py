@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from combat import kernels
 from combat.engine import ATTACK, ATTACK_MOVE, HOLD, IDLE, MOVE, Combat, Commands, order_in
 
 HELP_RADIUS = 96.0  # px: allies this close to a unit that is hit join the fight [openbw]
@@ -77,11 +78,14 @@ def builtin(combat: Combat, team: int) -> Commands:
 
 
 def _nearest_enemy_position(combat: Combat, team: int, centre: np.ndarray) -> np.ndarray:
-    """(B, U, 2) where each unit's nearest living enemy stands (its own position if none is left)."""
-    foes = np.broadcast_to((combat.table.team != team)[None, None, :] & combat.on_map[:, None, :], centre.shape)
-    nearest = np.where(foes, centre, _INF).argmin(2)
-    found = foes[combat._rows, combat._cols, nearest]
-    return np.where(found[..., None], combat.pos[combat._rows, nearest], combat.pos)
+    """(B, U, 2) where each of ``team``'s units' nearest living enemy stands (its own position if none)."""
+    t = combat.table
+    units, foes = np.flatnonzero(t.team == team), np.flatnonzero(t.team != team)
+    nearest = kernels.nearest_k(centre, combat.on_map, units, foes, 1, False)[..., 0]
+    point = combat.pos.copy()
+    found = nearest >= 0
+    point[:, units] = np.where(found[..., None], combat.pos[combat._rows, np.maximum(nearest, 0)], point[:, units])
+    return point
 
 
 def _attack_by_score(combat: Combat, team: int, score: np.ndarray) -> Commands:
