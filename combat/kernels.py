@@ -238,3 +238,56 @@ def move_toward(pos, goal, speed, going, low, high):
                 pos[b, i, 0] = min(max(pos[b, i, 0] + vx * scale, low[i, 0]), high[i, 0])
                 pos[b, i, 1] = min(max(pos[b, i, 1] + vy * scale, low[i, 1]), high[i, 1])
     return dist
+
+
+@njit(cache=True)
+def builtin_ai(mine, foe, target, attacker, since_hit, order, attackable, edge, centre, mode, max_range, pos,
+               react_frames, help_radius, guard, advance_orders, attack_code, attack_move_code):
+    """The game's unit AI for one side (see ``combat.policies.builtin``): returns the order (-1 to
+    keep the current one), the target and the point for every unit."""
+    b_count, u_count = mine.shape
+    new_order = np.full((b_count, u_count), -1, np.int8)
+    new_target = np.full((b_count, u_count), -1, np.int16)
+    point = pos.copy()
+    hit_now = np.zeros(u_count, np.bool_)
+    for b in range(b_count):
+        for i in range(u_count):
+            a = attacker[b, i]
+            hit_now[i] = mine[b, i] and since_hit[b, i] <= react_frames and a >= 0 and attackable[b, i, a]
+        for i in range(u_count):
+            if not mine[b, i]:
+                continue
+            m = mode[b, i]
+            t = target[b, i]
+            target_ok = t >= 0 and attackable[b, i, t]
+            in_range = target_ok and edge[b, i, t] <= max_range[m, i, t]
+            # the nearest enemy on the map, where an attack-move heads
+            best = np.float32(np.inf)
+            nearest = -1
+            busy_nearby = False
+            for j in range(u_count):
+                if attackable[b, i, j] and edge[b, i, j] <= max_range[m, i, j]:
+                    busy_nearby = True
+                if foe[b, j] and centre[b, i, j] < best:
+                    best = centre[b, i, j]
+                    nearest = j
+            if nearest >= 0:
+                point[b, i, 0] = pos[b, nearest, 0]
+                point[b, i, 1] = pos[b, nearest, 1]
+            if hit_now[i] and not in_range:  # turn on the attacker
+                new_order[b, i] = attack_code
+                new_target[b, i] = attacker[b, i]
+                continue
+            if not target_ok and not busy_nearby:  # answer the first nearby ally's call for help
+                for v in range(u_count):
+                    if hit_now[v] and centre[b, i, v] <= help_radius:
+                        h = attacker[b, v]
+                        if attackable[b, i, h]:
+                            new_order[b, i] = attack_code
+                            new_target[b, i] = h
+                        break
+                if new_order[b, i] == attack_code:
+                    continue
+            if not target_ok and not guard and advance_orders[order[b, i] + 1]:
+                new_order[b, i] = attack_move_code
+    return new_order, new_target, point

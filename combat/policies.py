@@ -39,42 +39,28 @@ def _enemy_centroid(combat: Combat, team: int) -> np.ndarray:
 
 
 def builtin(combat: Combat, team: int) -> Commands:
-    cmd, mine = _team_commands(combat, team)
-    rows, cols = combat._rows, combat._cols
-    attackable = combat.attackable()
-    target_ok = (combat.target >= 0) & attackable[rows, cols, np.maximum(combat.target, 0)]
+    """Retaliation, calls for help and attack-move, per unit, in a compiled kernel:
+
+    - a unit hit since the last decision that has no target in weapon range turns on its attacker;
+    - a unit with no target and no enemy of its own within weapon range answers the first ally
+      within ``HELP_RADIUS`` that was hit (those that have one take it when they next look around,
+      so a call for help brings reinforcements rather than turning the whole group on one unit);
+    - everyone else with nothing to shoot attack-moves toward its nearest enemy, unless its side
+      stands on guard (units placed on a map without an attack order), where it waits.
+    """
+    t = combat.table
     _, _, centre, edge = combat.geometry()
-    tgt = np.maximum(combat.target, 0)
-    in_range = target_ok & (edge[rows, cols, tgt] <= combat.pick(combat.table.max_range, combat.mode, tgt))
-
-    # Retaliation: a unit hit since the last decision that is not already shooting turns on its
-    # attacker, and so do idle allies near it.
-    attacker = combat.last_attacker
-    hit_now = mine & (combat.since_hit <= combat.scenario.frame_skip) & (attacker >= 0)
-    hit_now &= attackable[rows, cols, np.maximum(attacker, 0)]
-    turn = hit_now & ~in_range
-    near_hit = (centre <= HELP_RADIUS) & hit_now[:, None, :]  # (B, helper, victim)
-    helper_has = near_hit.any(2)
-    victim = np.argmax(near_hit, axis=2)
-    help_target = attacker[rows, victim]
-    # Only allies with no enemy of their own within weapon range answer the call (those that have
-    # one take it when they next look around), so a call for help brings reinforcements rather
-    # than turning the whole group on one unit.
-    busy_nearby = (attackable & (edge <= combat.by_mode(combat.table.max_range, combat.mode))).any(2)
-    helps = (mine & ~target_ok & helper_has & ~turn & ~busy_nearby
-             & attackable[rows, cols, np.maximum(help_target, 0)])
-
-    # Everyone else keeps going: a unit with nothing to shoot attack-moves toward the enemy, unless
-    # its side stands on guard (units placed on a map without an attack order), where it waits.
+    mine = (t.team == team)[None, :] & combat.on_map
+    foe = (t.team != team)[None, :] & combat.on_map
     start = (combat.scenario.ours if team == 0 else combat.scenario.enemy).start
-    advance = mine & ~target_ok & ~turn & ~helps & (start != "guard") & order_in(combat.order, (IDLE, MOVE, HOLD))
+    order, target, point = kernels.builtin_ai(
+        mine, foe, combat.target, combat.last_attacker, combat.since_hit, combat.order, combat.attackable(),
+        edge, centre, combat.mode, t.max_range, combat.pos, combat.scenario.frame_skip, np.float32(HELP_RADIUS),
+        start == "guard", _ADVANCE_FROM, ATTACK, ATTACK_MOVE)
+    return Commands(order, target, point)
 
-    cmd.order[turn | helps] = ATTACK
-    cmd.target[turn] = attacker[turn]
-    cmd.target[helps] = help_target[helps]
-    cmd.order[advance] = ATTACK_MOVE
-    cmd.point[:] = _nearest_enemy_position(combat, team, centre)
-    return cmd
+
+_ADVANCE_FROM = order_in(np.arange(-1, 9), (IDLE, MOVE, HOLD))  # orders (+1) that give way to an attack-move
 
 
 def _nearest_enemy_position(combat: Combat, team: int, centre: np.ndarray) -> np.ndarray:
