@@ -105,31 +105,6 @@ def nearest_k(centre, valid, units, group, k, exclude_self):
 
 
 @njit(cache=True)
-def neighbour_block(idx, dx, dy, centre, feats, units, scale, out, offset):
-    """Write, from column ``offset`` of ``out`` (B, N, D), k slots of [present, dx, dy, distance,
-    unit features] for the neighbours ``idx`` (B, N, k) of each agent (zeros for empty slots)."""
-    b_count, n, k = idx.shape
-    f_count = feats.shape[2]
-    width = 4 + f_count
-    for b in range(b_count):
-        for a in range(n):
-            me = units[a]
-            for s in range(k):
-                c = offset + s * width
-                j = idx[b, a, s]
-                if j < 0:
-                    for f in range(width):
-                        out[b, a, c + f] = 0
-                    continue
-                out[b, a, c] = 1
-                out[b, a, c + 1] = dx[b, me, j] / scale
-                out[b, a, c + 2] = dy[b, me, j] / scale
-                out[b, a, c + 3] = centre[b, me, j] / scale
-                for f in range(f_count):
-                    out[b, a, c + 4 + f] = feats[b, j, f]
-
-
-@njit(cache=True)
 def nearest_to_points(points, pos, half, candidate):
     """For each (b, n) aimed point: the candidate unit whose box is nearest to it (-1 if none).
 
@@ -154,28 +129,75 @@ def nearest_to_points(points, pos, half, candidate):
 
 
 @njit(cache=True)
-def own_and_summary(obs, feats, pos, size, alive, busy, max_range, speed, health, units, others, time_fraction,
-                    scale, summary_col):
-    """Write each agent's own block (columns 0 .. 10 + F - 5, as ``observations.OWN`` and the type
-    one-hot) and the team's global summary (from ``summary_col``) into ``obs`` (B, N, D)."""
+def _nearest_into(centre, alive, b, me, group, exclude_self, k, idx, best):
+    """The k nearest living members of ``group`` to unit ``me`` into ``idx`` (closest first, -1 pad)."""
+    count = 0
+    for m in range(group.shape[0]):
+        j = group[m]
+        if (exclude_self and j == me) or not alive[b, j]:
+            continue
+        d = centre[b, me, j]
+        if count == k and not d < best[k - 1]:
+            continue
+        q = count if count < k else k - 1
+        while q > 0 and best[q - 1] > d:
+            best[q] = best[q - 1]
+            idx[q] = idx[q - 1]
+            q -= 1
+        best[q] = d
+        idx[q] = j
+        if count < k:
+            count += 1
+    for q in range(count, k):
+        idx[q] = -1
+
+
+@njit(cache=True)
+def _write_neighbours(row, col, idx, b, me, dx, dy, centre, feats, scale):
+    width = 4 + feats.shape[2]
+    for s in range(idx.shape[0]):
+        c = col + s * width
+        j = idx[s]
+        if j < 0:
+            for f in range(width):
+                row[c + f] = 0
+            continue
+        row[c] = 1
+        row[c + 1] = dx[b, me, j] / scale
+        row[c + 2] = dy[b, me, j] / scale
+        row[c + 3] = centre[b, me, j] / scale
+        for f in range(feats.shape[2]):
+            row[c + 4 + f] = feats[b, j, f]
+
+
+@njit(cache=True)
+def observe(obs, feats, pos, size, alive, busy, max_range, speed, health, units, others, dx, dy, centre,
+            k_allies, k_enemies, time_fraction, scale):
+    """Every agent's observation row, in the layout of ``observations.feature_names``: the own
+    block, the k nearest living allies and enemies, and the team's summary; zeros for the dead."""
     b_count, n = obs.shape[0], units.shape[0]
     f_count = feats.shape[2]
     m = others.shape[0]
+    width = 4 + f_count
+    summary_col = 6 + f_count + (k_allies + k_enemies) * width
+    ally_idx = np.empty(max(k_allies, 1), np.int64)
+    enemy_idx = np.empty(max(k_enemies, 1), np.int64)
+    best = np.empty(max(k_allies, k_enemies, 1), np.float32)
     for b in range(b_count):
-        ours_alive = 0.0
-        ours_health = 0.0
+        ours_alive, ours_health, theirs_alive, theirs_health = 0.0, 0.0, 0.0, 0.0
         for a in range(n):
             ours_alive += alive[b, units[a]]
             ours_health += health[b, units[a]]
-        theirs_alive = 0.0
-        theirs_health = 0.0
         for e in range(m):
             theirs_alive += alive[b, others[e]]
             theirs_health += health[b, others[e]]
         for a in range(n):
             u = units[a]
             row = obs[b, a]
-            row[0] = alive[b, u]
+            if not alive[b, u]:
+                row[:] = 0
+                continue
+            row[0] = 1
             row[1] = feats[b, u, 0]
             row[2] = feats[b, u, 1]
             row[3] = feats[b, u, 2]
@@ -188,13 +210,17 @@ def own_and_summary(obs, feats, pos, size, alive, busy, max_range, speed, health
             row[10] = speed[b, a] / 8.0
             for f in range(5, f_count):
                 row[6 + f] = feats[b, u, f]
+            col = 6 + f_count
+            _nearest_into(centre, alive, b, u, units, True, k_allies, ally_idx[:k_allies], best)
+            _write_neighbours(row, col, ally_idx[:k_allies], b, u, dx, dy, centre, feats, scale)
+            col += k_allies * width
+            _nearest_into(centre, alive, b, u, others, False, k_enemies, enemy_idx[:k_enemies], best)
+            _write_neighbours(row, col, enemy_idx[:k_enemies], b, u, dx, dy, centre, feats, scale)
             row[summary_col] = ours_alive / max(n, 1)
             row[summary_col + 1] = theirs_alive / max(m, 1)
             row[summary_col + 2] = ours_health / max(n, 1)
             row[summary_col + 3] = theirs_health / max(m, 1)
             row[summary_col + 4] = time_fraction[b]
-            if not alive[b, u]:
-                row[:] = 0
 
 
 @njit(cache=True)

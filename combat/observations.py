@@ -64,16 +64,11 @@ def observe(combat: Combat, team: int, k_allies: int, k_enemies: int, time_fract
     obs = np.empty((b, n, len(OWN) + n_types + (k_allies + k_enemies) * (len(OTHER) + n_types) + len(GLOBAL)),
                    np.float32)
     dx, dy, centre, _ = combat.geometry()
-    col = len(OWN) + n_types
-    for group, k, exclude_self in ((units, k_allies, True), (others, k_enemies, False)):
-        idx, _ = nearest(combat, units, group, k, exclude_self)
-        kernels.neighbour_block(idx, dx, dy, centre, feats, units, np.float32(SCALE), obs, col)
-        col += k * (len(OTHER) + n_types)
     size = np.array([combat.scenario.width, combat.scenario.height], np.float32)
     max_range = t.max_range[mode, units[None, :]].max(-1)
-    kernels.own_and_summary(obs, feats, combat.pos, size, combat.alive, combat.busy, max_range,
-                            t.speed[mode, units], health(combat), units, others,
-                            np.asarray(time_fraction, np.float32), np.float32(SCALE), col)
+    kernels.observe(obs, feats, combat.pos, size, combat.alive, combat.busy, max_range, t.speed[mode, units],
+                    health(combat), units, others, dx, dy, centre, k_allies, k_enemies,
+                    np.asarray(time_fraction, np.float32), np.float32(SCALE))
     return obs
 
 
