@@ -52,6 +52,7 @@ LOAD_REACH = 24.0  # px between centres at which a transport can pick a unit up 
 GUARD_SCAN_FRAMES = 15  # an idle unit looks for targets once every 15 frames, from a random phase [bwapi AI]
 
 _INF = np.float32(np.inf)
+_TARGET_CODES = np.array([IDLE, ATTACK, ATTACK_MOVE, HOLD], np.int64)
 
 
 @dataclass
@@ -301,8 +302,10 @@ class Combat:
         self._push_apart(dx, dy, centre, on_map if running is None else on_map & running[:, None], mode)
 
         attackable = self.by_mode(t.can_attack, mode) & on_map[:, None, :]
-        self._update_targets(edge, attackable, mode)
-        has_target, in_range, target = self._target_state(edge, attackable, mode)
+        has_target, in_range = kernels.update_targets(
+            self.order, self.target, edge, attackable, mode, t.max_range, t.min_range, t.acquire, self.frame,
+            self.scan_phase, GUARD_SCAN_FRAMES, _TARGET_CODES)
+        target = np.maximum(self.target, 0)
         free = on_map & (self.busy == 0)
         if running is not None:
             free &= running[:, None]
@@ -357,46 +360,6 @@ class Combat:
         if kernels.push_apart(self.pos, dx, dy, centre, t.radius, movable, obstacle):
             np.clip(self.pos, self.bounds_low, self.bounds_high, out=self.pos)
             self._geometry = None
-
-    def _update_targets(self, edge, attackable, mode) -> None:
-        """Automatic orders acquire the closest enemy in reach; an attack on a gone target ends."""
-        t = self.table
-        target = self.target
-        tgt = np.maximum(target, 0)
-        valid = (target >= 0) & attackable[self._rows, self._cols, tgt]
-        order = self.order
-        attack_lost = (order == ATTACK) & ~valid
-        auto = order_in(order, _AUTO_TARGET)
-        hold = order == HOLD
-        if hold.any():
-            d = edge[self._rows, self._cols, tgt]
-            valid &= ~hold | (d <= self.pick(t.max_range, mode, tgt))
-        if t.has_siege:  # an automatic target inside the weapon's minimum range (a sieged tank's) is let go
-            d = edge[self._rows, self._cols, tgt]
-            valid &= ~auto | (d >= self.pick(t.min_range, mode, tgt))
-        # Idle (guard) units only look around on their scan frame: the game's reaction delay.
-        scanning = (order != IDLE) | ((self.frame[:, None] + self.scan_phase) % GUARD_SCAN_FRAMES == 0)
-        need = (auto & ~valid & scanning) | attack_lost
-        if not need.any():
-            return
-        # A holding unit only takes what its weapon reaches; others look as far as they acquire.
-        reach = np.where(hold, np.float32(0), np.broadcast_to(self.by_mode(t.acquire, mode), hold.shape))
-        new_target = kernels.acquire(edge, attackable, need & auto, reach.astype(np.float32),
-                                     mode, t.max_range, t.min_range)
-        self.target = np.where(need & auto, new_target, target).astype(np.int16)
-        self.target[attack_lost] = -1
-        self.order = np.where(attack_lost, IDLE, order).astype(np.int8)
-
-    def _target_state(self, edge, attackable, mode):
-        """Which units have a live target, and which have it within weapon range."""
-        t = self.table
-        attacking = order_in(self.order, (ATTACK,) + _AUTO_TARGET)
-        target = self.target
-        tgt = np.maximum(target, 0)
-        has = attacking & (target >= 0) & attackable[self._rows, self._cols, tgt]
-        d = edge[self._rows, self._cols, tgt]
-        in_range = has & (d <= self.pick(t.max_range, mode, tgt)) & (d >= self.pick(t.min_range, mode, tgt))
-        return has, in_range, tgt
 
     def _fire(self, fire, target, mode, centre, attackable) -> None:
         t = self.table

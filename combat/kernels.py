@@ -317,3 +317,51 @@ def builtin_ai(mine, foe, target, attacker, since_hit, order, attackable, edge, 
             if not target_ok and not guard and advance_orders[order[b, i] + 1]:
                 new_order[b, i] = attack_move_code
     return new_order, new_target, point
+
+
+@njit(cache=True)
+def update_targets(order, target, edge, attackable, mode, max_range, min_range, acquire_range, frame,
+                   scan_phase, scan_frames, codes):
+    """Targets for one frame (see ``Combat._update_targets``), in place on ``order`` and ``target``;
+    returns which units have a live target and which have it within weapon range.
+
+    ``codes`` = (IDLE, ATTACK, ATTACK_MOVE, HOLD)."""
+    idle, attack, attack_move, hold = codes[0], codes[1], codes[2], codes[3]
+    b_count, u_count = order.shape
+    has = np.zeros((b_count, u_count), np.bool_)
+    in_range = np.zeros((b_count, u_count), np.bool_)
+    for b in range(b_count):
+        for i in range(u_count):
+            o = order[b, i]
+            t = target[b, i]
+            m = mode[b, i]
+            auto = o == idle or o == attack_move or o == hold
+            valid = t >= 0 and attackable[b, i, t]
+            if valid and o == hold and edge[b, i, t] > max_range[m, i, t]:
+                valid = False  # a holding unit lets go of what left its range
+            if valid and auto and edge[b, i, t] < min_range[m, i, t]:
+                valid = False  # nor keeps an automatic target inside its minimum range
+            if o == attack and not valid:  # the ordered target is gone: the unit stands idle
+                order[b, i] = idle
+                target[b, i] = -1
+                continue
+            if auto and not valid and (o != idle or (frame[b] + scan_phase[b, i]) % scan_frames == 0):
+                reach = np.float32(0.0) if o == hold else acquire_range[m, i]
+                best = np.float32(np.inf)
+                t = -1
+                for j in range(u_count):
+                    if not attackable[b, i, j]:
+                        continue
+                    d = edge[b, i, j]
+                    if d > max(reach, max_range[m, i, j]) or d < min_range[m, i, j]:
+                        continue
+                    if d < best:
+                        best = d
+                        t = j
+                target[b, i] = t
+                valid = t >= 0
+            if (auto or o == attack) and valid:
+                has[b, i] = True
+                d = edge[b, i, t]
+                in_range[b, i] = min_range[m, i, t] <= d <= max_range[m, i, t]
+    return has, in_range
