@@ -11,7 +11,8 @@ observations. Reported per (scenario, B):
   resident size for context.
 
 Run it on one core (the CLI pins BLAS/OpenMP to one thread; numpy's element-wise code is
-single-threaded anyway). Times are medians over repeats.
+single-threaded anyway). Each batched step is timed on its own and the median is reported (with
+the best step beside it), so the stalls of a shared machine do not skew the figure.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ from combat.units import FRAMES_PER_SECOND
 BATCHES = (1, 64, 1024)
 
 
-def bench_one(name: str, batch: int, seconds: float = 1.0, repeats: int = 3) -> dict:
+def bench_one(name: str, batch: int, seconds: float = 1.0) -> dict:
+    CombatEnv(name, 1).step_policy("builtin")  # compile (or load) the kernels outside the measurement
     tracemalloc.start()  # the env's own arrays plus the working memory of two steps
     env = CombatEnv(name, batch, seed=0, stochastic_attack=True)
     rs = np.random.default_rng(0)
@@ -44,21 +46,21 @@ def bench_one(name: str, batch: int, seconds: float = 1.0, repeats: int = 3) -> 
     env.step(actions[1])
     peak = tracemalloc.get_traced_memory()[1] - actions.nbytes
     tracemalloc.stop()
-    rates = []
-    for _ in range(repeats):
-        steps, start = 0, time.perf_counter()
-        while steps < 3 or time.perf_counter() - start < seconds / repeats:
-            env.step(actions[steps % len(actions)])
-            steps += 1
-        rates.append(steps / (time.perf_counter() - start))
-    step_rate = float(np.median(rates))
+    times = []
+    start = time.perf_counter()
+    while len(times) < 5 or time.perf_counter() - start < seconds:
+        t0 = time.perf_counter()
+        env.step(actions[len(times) % len(actions)])
+        times.append(time.perf_counter() - t0)
+    step_time = float(np.median(times))  # the median step: robust to a shared machine's stalls
     units = env.scenario.n_ours + env.scenario.n_enemy
     game_seconds_per_step = env.frame_skip / FRAMES_PER_SECOND
     return {
-        "scenario": name, "batch": batch, "units": units,
-        "ms_per_batched_step": 1000.0 / step_rate,
-        "env_steps_per_s": step_rate * batch,
-        "unit_game_seconds_per_s": step_rate * batch * units * game_seconds_per_step,
+        "scenario": name, "batch": batch, "units": units, "steps_timed": len(times),
+        "ms_per_batched_step": 1000.0 * step_time,
+        "best_ms_per_batched_step": 1000.0 * min(times),
+        "env_steps_per_s": batch / step_time,
+        "unit_game_seconds_per_s": batch / step_time * units * game_seconds_per_step,
         "peak_mb": peak / 2**20,
     }
 
@@ -90,10 +92,11 @@ def run(args) -> int:
         print(json.dumps({"results": rows, "process_max_rss_mb": max_rss_mb}, indent=1))
         return 0
     table = Table(title="bicnet bench sim (one core)")
-    for col in ("scenario", "B", "units", "ms/step", "env-steps/s", "unit-game-s/s", "peak MB"):
+    for col in ("scenario", "B", "units", "ms/step", "best ms", "env-steps/s", "unit-game-s/s", "peak MB"):
         table.add_column(col, justify="left" if col == "scenario" else "right")
     for r in rows:
         table.add_row(r["scenario"], str(r["batch"]), str(r["units"]), f"{r['ms_per_batched_step']:.2f}",
+                      f"{r['best_ms_per_batched_step']:.2f}",
                       f"{r['env_steps_per_s']:,.0f}", f"{r['unit_game_seconds_per_s']:,.0f}", f"{r['peak_mb']:.1f}")
     console = Console()
     console.print(table)

@@ -101,8 +101,9 @@ class CombatEnv:
         self.combat.reset(index, self.seed + episodes)
 
     # ------------------------------------------------------------ views
-    def observe(self) -> np.ndarray:
-        return ob.observe(self.combat, 0, self.k_allies, self.k_enemies, self.steps / self.max_steps)
+    def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """(B, N, D) observations of our agents (only of the combats ``rows`` when given)."""
+        return ob.observe(self.combat, 0, self.k_allies, self.k_enemies, self.steps / self.max_steps, rows)
 
     @property
     def alive(self) -> np.ndarray:
@@ -163,9 +164,10 @@ class CombatEnv:
         obs, alive = next_obs, next_alive
         if not self.auto_reset:
             self.finished |= done
-        elif finished.size:
+        elif finished.size:  # the fresh episodes' first observations replace the final ones
             self._reset_slots(finished)
-            obs, alive = self.observe(), self.alive
+            obs, alive = next_obs.copy(), self.alive
+            obs[finished] = self.observe(finished)
         return StepResult(obs, alive, reward, done, truncated, won, next_obs, next_alive, length, episode_return)
 
     def _top_k(self):

@@ -41,34 +41,40 @@ def health(combat: Combat) -> np.ndarray:
     return (combat.hp + combat.shield) / (t.hp + t.shield)
 
 
-def _unit_features(combat: Combat) -> np.ndarray:
-    """(B, U, F) state of every unit, shared by the own and the neighbour blocks."""
+def _unit_features(combat: Combat, rows) -> np.ndarray:
+    """(b, U, F) state of every unit of the combats ``rows``, shared by the own and neighbour blocks."""
     t = combat.table
-    types = np.eye(len(TYPE_NAMES), dtype=np.float32)[combat.type_index()]
-    hp = combat.hp / t.hp
-    shield = np.where(t.shield > 0, combat.shield / np.maximum(t.shield, 1), 0)
-    cooldown = combat.cooldown / COOLDOWN_SCALE
-    base = np.stack([hp, shield, cooldown, combat.sieged, combat.carrier >= 0], -1).astype(np.float32)
+    types = np.eye(len(TYPE_NAMES), dtype=np.float32)[combat.type_index()[rows]]
+    hp = combat.hp[rows] / t.hp
+    shield = np.where(t.shield > 0, combat.shield[rows] / np.maximum(t.shield, 1), 0)
+    cooldown = combat.cooldown[rows] / COOLDOWN_SCALE
+    base = np.stack([hp, shield, cooldown, combat.sieged[rows], combat.carrier[rows] >= 0], -1).astype(np.float32)
     return np.concatenate([base, types], -1)
 
 
-def observe(combat: Combat, team: int, k_allies: int, k_enemies: int, time_fraction: np.ndarray) -> np.ndarray:
-    """(B, N, D) observations of ``team``'s agents, laid out as ``feature_names`` lists them."""
+def observe(combat: Combat, team: int, k_allies: int, k_enemies: int, time_fraction: np.ndarray,
+            rows: np.ndarray | None = None) -> np.ndarray:
+    """(B, N, D) observations of ``team``'s agents, laid out as ``feature_names`` lists them; only
+    of the combats ``rows`` (b, N, D) when given, as after resetting a few of them."""
     t = combat.table
     units = np.flatnonzero(t.team == team)
     others = np.flatnonzero(t.team != team)
-    feats = _unit_features(combat)
-    mode = combat.mode[:, units]
-    b, n = combat.batch, len(units)
+    if rows is None:
+        rows = slice(None)
+        dx, dy, centre, _ = combat.geometry()
+    else:
+        dx, dy, centre, _ = kernels.pairwise(combat.pos[rows], t.half)
+    feats = _unit_features(combat, rows)
+    pos, alive, busy = combat.pos[rows], combat.alive[rows], combat.busy[rows]
+    mode = combat.mode[rows][:, units]
     n_types = len(TYPE_NAMES)
-    obs = np.empty((b, n, len(OWN) + n_types + (k_allies + k_enemies) * (len(OTHER) + n_types) + len(GLOBAL)),
-                   np.float32)
-    dx, dy, centre, _ = combat.geometry()
+    width = len(OWN) + n_types + (k_allies + k_enemies) * (len(OTHER) + n_types) + len(GLOBAL)
+    obs = np.empty((len(pos), len(units), width), np.float32)
     size = np.array([combat.scenario.width, combat.scenario.height], np.float32)
     max_range = t.max_range[mode, units[None, :]].max(-1)
-    kernels.observe(obs, feats, combat.pos, size, combat.alive, combat.busy, max_range, t.speed[mode, units],
-                    health(combat), units, others, dx, dy, centre, k_allies, k_enemies,
-                    np.asarray(time_fraction, np.float32), np.float32(SCALE))
+    kernels.observe(obs, feats, pos, size, alive, busy, max_range, t.speed[mode, units],
+                    health(combat)[rows], units, others, dx, dy, centre, k_allies, k_enemies,
+                    np.asarray(time_fraction, np.float32)[rows], np.float32(SCALE))
     return obs
 
 
