@@ -98,7 +98,7 @@ def run(args) -> int:
         table.add_row(r["scenario"], str(r["batch"]), str(r["units"]), f"{r['ms_per_batched_step']:.2f}",
                       f"{r['best_ms_per_batched_step']:.2f}",
                       f"{r['env_steps_per_s']:,.0f}", f"{r['unit_game_seconds_per_s']:,.0f}", f"{r['peak_mb']:.1f}")
-    console = Console()
+    console = Console(width=max(Console().width, 120))  # wide enough for every column
     console.print(table)
     console.print(f"process peak resident memory: {max_rss_mb:.0f} MB")
     return 0

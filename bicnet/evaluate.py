@@ -114,6 +114,7 @@ def add_arguments(p) -> None:
     p.add_argument("--batch", type=int, default=100, help="combats simulated at once (does not change results)")
     p.add_argument("--table", choices=("rule", "easy"),
                    help="rule: the paper's Table 1 rule grid beside its numbers; easy: plain scripts vs hit-and-run")
+    p.add_argument("--png", help="with --table: also draw the grid as a bar chart into this PNG file")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
 
 
@@ -132,6 +133,8 @@ def _run_table(args) -> int:
     else:
         results = rule_table(args.episodes, args.seed, EASY, EASY_POLICIES, progress=not args.json)
         mad = None
+    if args.png:
+        plot_table(results, args.png, f"{args.table} table, {args.episodes} games per cell")
     if args.json:
         rows = [asdict(r) | {"paper": PAPER_RULES.get(r.scenario, {}).get(r.policy)} for r in results]
         print(json.dumps({"table": args.table, "results": rows, "mean_abs_difference": mad}, indent=1))
@@ -150,8 +153,38 @@ def _run_table(args) -> int:
             paper = PAPER_RULES.get(name, {}).get(p)
             cells.append(f"{r.win_rate:.2f}" + (f" / {paper:.2f}" if paper is not None else ""))
         table.add_row(name, *cells)
-    console = Console()
+    console = Console(width=max(Console().width, 120))  # wide enough for every column
     console.print(table)
     if mad is not None:
         console.print(f"mean absolute difference from the paper over {len(results)} cells: {mad:.3f}")
     return 0
+
+
+def plot_table(results: list[WinRate], path: str, title: str) -> None:
+    """Grouped bars of our win rates (95 % intervals as error bars), the paper's as black ticks."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(r.scenario for r in results))
+    policies = list(dict.fromkeys(r.policy for r in results))
+    width = 0.8 / len(policies)
+    fig, ax = plt.subplots(figsize=(1.8 * len(names) + 2, 4))
+    for k, policy in enumerate(policies):
+        cells = [next(r for r in results if r.scenario == n and r.policy == policy) for n in names]
+        x = np.arange(len(names)) + (k - (len(policies) - 1) / 2) * width
+        err = [[c.win_rate - c.ci_low for c in cells], [c.ci_high - c.win_rate for c in cells]]
+        ax.bar(x, [c.win_rate for c in cells], width, yerr=err, capsize=2, label=policy)
+        paper = [PAPER_RULES.get(n, {}).get(policy) for n in names]
+        for xi, p in zip(x, paper, strict=True):
+            if p is not None:
+                ax.hlines(p, xi - width / 2, xi + width / 2, colors="black", linewidth=2.5)
+    ax.set_xticks(np.arange(len(names)), names)
+    ax.set_ylim(-0.03, 1.05)
+    ax.set_ylabel("win rate vs built-in AI")
+    ax.set_title(title + (" (black: the paper's Table 1)" if any(n in PAPER_RULES for n in names) else ""))
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

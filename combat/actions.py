@@ -86,7 +86,7 @@ def validate(actions, batch: int, space: ActionSpace) -> np.ndarray:
 
 
 def to_commands(combat: Combat, actions: np.ndarray, *, team: int = 0, aim_radius: float = 320.0,
-                stochastic: bool = False, step: np.ndarray | None = None) -> Commands:
+                stochastic: bool = False) -> Commands:
     """Commands for ``team`` from validated actions (B, N, A)."""
     t = combat.table
     units = np.flatnonzero(t.team == team)
@@ -104,16 +104,17 @@ def to_commands(combat: Combat, actions: np.ndarray, *, team: int = 0, aim_radiu
     mode_wish = actions[..., 3] > 0.5 if actions.shape[2] > 3 else np.zeros((b_count, n), bool)
 
     # The unit (enemy to attack, or own cargo to load) nearest to each aimed point.
-    attackable = combat.attackable()[:, units]
-    enemy = kernels.nearest_to_points(aim, combat.pos, t.half, attackable)
+    attackable = combat.attackable()
+    enemy = kernels.nearest_to_points(aim, combat.pos, t.half, attackable, units)
     can_attack = enemy >= 0
     transport = t.capacity[units] > 0
     can_load = np.zeros((b_count, n), bool)
     cargo = np.full((b_count, n), -1, np.int64)
     if transport.any():
         loadable = combat.on_map & ~combat.sieged & (t.cargo_size > 0) & (t.team == team)
-        candidates = np.broadcast_to(loadable[:, None, :] & transport[None, :, None], attackable.shape)
-        cargo = kernels.nearest_to_points(aim, combat.pos, t.half, np.ascontiguousarray(candidates))
+        candidates = np.zeros(attackable.shape, bool)
+        candidates[:, units[transport]] = loadable[:, None, :]
+        cargo = kernels.nearest_to_points(aim, combat.pos, t.half, candidates, units)
         can_load = cargo >= 0
 
     order = np.full((b_count, n), MOVE, np.int8)

@@ -105,11 +105,10 @@ def nearest_k(centre, valid, units, group, k, exclude_self):
 
 
 @njit(cache=True)
-def nearest_to_points(points, pos, half, candidate):
-    """For each (b, n) aimed point: the candidate unit whose box is nearest to it (-1 if none).
-
-    ``candidate`` is (B, N, U): which units each agent may pick."""
-    b_count, n, u_count = candidate.shape
+def nearest_to_points(points, pos, half, candidate, agents):
+    """For each (b, n) aimed point of agent ``agents[n]``: the unit whose box is nearest to it among
+    those ``candidate[b, agents[n]]`` allows (-1 if none)."""
+    b_count, n, u_count = points.shape[0], agents.shape[0], candidate.shape[2]
     out = np.full((b_count, n), -1, np.int64)
     zero = np.float32(0.0)
     for b in range(b_count):
@@ -117,7 +116,7 @@ def nearest_to_points(points, pos, half, candidate):
             x, y = points[b, a, 0], points[b, a, 1]
             best = _F32_INF
             for j in range(u_count):
-                if not candidate[b, a, j]:
+                if not candidate[b, agents[a], j]:
                     continue
                 gx = max(abs(pos[b, j, 0] - x) - half[j, 0], zero)
                 gy = max(abs(pos[b, j, 1] - y) - half[j, 1], zero)

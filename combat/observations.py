@@ -42,14 +42,18 @@ def health(combat: Combat) -> np.ndarray:
 
 
 def _unit_features(combat: Combat, rows) -> np.ndarray:
-    """(b, U, F) state of every unit of the combats ``rows``, shared by the own and neighbour blocks."""
+    """(b, U, F) state of every unit of the combats ``rows``, shared by the own and neighbour blocks:
+    hp, shield, cooldown, sieged, riding, then the type one-hot."""
     t = combat.table
-    types = np.eye(len(TYPE_NAMES), dtype=np.float32)[combat.type_index()[rows]]
-    hp = combat.hp[rows] / t.hp
-    shield = np.where(t.shield > 0, combat.shield[rows] / np.maximum(t.shield, 1), 0)
-    cooldown = combat.cooldown[rows] / COOLDOWN_SCALE
-    base = np.stack([hp, shield, cooldown, combat.sieged[rows], combat.carrier[rows] >= 0], -1).astype(np.float32)
-    return np.concatenate([base, types], -1)
+    hp = combat.hp[rows]
+    feats = np.zeros(hp.shape + (5 + len(TYPE_NAMES),), np.float32)
+    feats[..., 0] = hp / t.hp
+    feats[..., 1] = combat.shield[rows] / np.maximum(t.shield, 1)  # 0 for units without shields
+    feats[..., 2] = combat.cooldown[rows] / np.float32(COOLDOWN_SCALE)
+    feats[..., 3] = combat.sieged[rows]
+    feats[..., 4] = combat.carrier[rows] >= 0
+    np.put_along_axis(feats, 5 + combat.type_index()[rows][..., None].astype(np.int64), 1.0, axis=-1)
+    return feats
 
 
 def observe(combat: Combat, team: int, k_allies: int, k_enemies: int, time_fraction: np.ndarray,
