@@ -107,8 +107,10 @@ def mean_abs_difference(results: list[WinRate]) -> float:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--scenario", default="5m_vs_5m", help="scenario name or path of a .toml scenario file")
+    p.add_argument("--scenario", help="scenario name or path of a .toml scenario file (default: 5m_vs_5m, or the "
+                   "checkpoint's own)")
     p.add_argument("--policy", default="builtin", help=f"scripted policy: {', '.join(POLICIES)}")
+    p.add_argument("--checkpoint", help="evaluate the greedy policy of a training checkpoint instead of a script")
     p.add_argument("--episodes", type=int, default=100, help="games to play (default 100, as the paper)")
     p.add_argument("--seed", type=int, default=0, help="episode e plays the combat keyed seed + e")
     p.add_argument("--batch", type=int, default=100, help="combats simulated at once (does not change results)")
@@ -121,8 +123,36 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     if args.table:
         return _run_table(args)
-    result = play(args.scenario, args.policy, args.episodes, seed=args.seed, batch=args.batch)
+    if args.checkpoint:
+        return _run_checkpoint(args)
+    result = play(args.scenario or "5m_vs_5m", args.policy, args.episodes, seed=args.seed, batch=args.batch)
     print(json.dumps(asdict(result)) if args.json else result.line())
+    return 0
+
+
+def _run_checkpoint(args) -> int:
+    """A trained policy's greedy win rate, on its own scenario or another (parameter sharing lets a
+    BiCNet trained on 5 Marines command 15)."""
+    from dataclasses import replace
+
+    from bicnet import config as cfgmod
+    from bicnet.checkpoint import load_checkpoint
+    from bicnet.train import build_env, build_learner, evaluate_policy
+
+    payload = load_checkpoint(args.checkpoint)
+    cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), payload["config"])
+    cfg = replace(cfg, scenario=args.scenario or cfg.scenario)
+    learner = build_learner(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
+    state = payload["state"]["learner"]
+    learner.actor.load_state_dict(state["actor"])
+    win = evaluate_policy(learner, cfg, args.episodes, seed=args.seed)
+    wins = round(win * args.episodes)
+    low, high = wilson_interval(wins, args.episodes)
+    result = {"scenario": cfg.scenario, "checkpoint": args.checkpoint, "model": cfg.model, "episodes": args.episodes,
+              "wins": wins, "win_rate": win, "ci_low": low, "ci_high": high}
+    print(json.dumps(result) if args.json else
+          f"{cfg.scenario}, {cfg.model} from {args.checkpoint}: win rate {win:.3f} (95% CI {low:.3f}-{high:.3f}) "
+          f"over {args.episodes} episodes")
     return 0
 
 

@@ -1,0 +1,375 @@
+"""One typed training configuration, from defaults, a TOML file and command-line flags.
+
+``TrainConfig`` is a flat dataclass; every field carries a one-line docstring right below it
+(CleanRL style), which is also the help text of its command-line flag. Defaults follow the paper
+(Peng et al. 2017, "Parameter Tuning") where it gives a value: Adam with learning rate 0.002,
+batch size 32, at most 800 steps per episode, frame skip 2.
+
+Precedence, lowest first: the dataclass defaults (or a ``base`` config), a TOML file
+(``--config path``), then explicit flags. Every source is checked the same way: an unknown key or
+a value of the wrong type is rejected with an error that names the key and the reason, and the
+merged result goes through ``validate``.
+
+    parser = argparse.ArgumentParser()
+    add_cli_flags(parser)
+    cfg = from_args(parser.parse_args())
+    save(cfg, Path(cfg.run_dir) / "config.toml")
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import difflib
+import inspect
+import json
+import math
+import os
+import re
+import tempfile
+import tomllib
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+MODELS = ("bicnet", "commnet", "ind", "fc", "gmezo")
+RNNS = ("gru", "lstm")
+REWARDS = ("global", "local")
+
+
+class ConfigError(ValueError):
+    """A configuration source holds an unknown key, a value of the wrong type, or an invalid value."""
+
+
+@dataclass
+class TrainConfig:
+    # --- task ---
+    scenario: str = "5m_vs_5m"
+    """combat scenario: a built-in scenario name or the path of a scenario .toml file"""
+    max_steps: int = 800
+    """maximum env steps per episode before truncation (paper: 800)"""
+    frame_skip: int = 2
+    """engine frames per env step (paper: skip frame 2)"""
+    reward: Literal["global", "local"] = "global"
+    """reward: 'global' (one team reward) or 'local' (eq. 4: per agent, over its reward_k nearest allies and enemies)"""
+    reward_k: int = 3
+    """K, the nearest allies and enemies each agent's 'local' reward counts"""
+    stochastic_attack: bool = True
+    """training actions attack with probability action[0] (else attack when action[0] > 0.5)"""
+
+    # --- model ---
+    model: Literal["bicnet", "commnet", "ind", "fc", "gmezo"] = "bicnet"
+    """agent architecture: bicnet, commnet, ind (independent), fc (fully connected) or gmezo"""
+    rnn: Literal["gru", "lstm"] = "gru"
+    """recurrent cell of the bidirectional communication layer"""
+    hidden: int = 64
+    """hidden units per layer (and per RNN direction)"""
+
+    # --- optimisation (Algorithm 1) ---
+    batch_size: int = 32
+    """transitions per gradient update (paper: 32)"""
+    actor_lr: float = 0.002
+    """Adam learning rate of the actor (paper: 0.002)"""
+    critic_lr: float = 0.002
+    """Adam learning rate of the critic (paper: 0.002)"""
+    gamma: float = 0.99
+    """discount factor (the paper's lambda), in (0, 1)"""
+    tau: float = 0.01
+    """soft target-network update rate, in (0, 1]"""
+    updates_per_step: int = 1
+    """gradient updates per batched env step once learning has started"""
+    replay_size: int = 100_000
+    """replay capacity in transitions (oldest evicted first)"""
+
+    # --- data collection ---
+    num_envs: int = 8
+    """combats stepped together by the serial trainer"""
+    total_steps: int = 100_000
+    """total env steps to train for (summed over the num_envs combats)"""
+    learning_starts: int = 1000
+    """env steps collected before the first gradient update"""
+
+    # --- exploration (Ornstein-Uhlenbeck noise) ---
+    ou_theta: float = 0.15
+    """OU mean-reversion rate theta"""
+    ou_sigma: float = 0.2
+    """OU noise scale sigma at the start of training"""
+    ou_sigma_final: float = 0.05
+    """OU noise scale sigma after ou_decay_steps (linear decay)"""
+    ou_decay_steps: int = 50_000
+    """env steps over which sigma decays linearly from ou_sigma to ou_sigma_final"""
+
+    # --- evaluation, checkpoints, bookkeeping ---
+    eval_every: int = 10_000
+    """env steps between evaluations against the built-in AI"""
+    eval_episodes: int = 100
+    """episodes per evaluation (paper: 100 independent games)"""
+    checkpoint_every: int = 10_000
+    """env steps between checkpoints"""
+    seed: int = 0
+    """random seed (envs, networks, noise, replay sampling)"""
+    device: str = "cpu"
+    """torch device: 'cpu', 'cuda', 'cuda:N', 'mps' or 'auto' (cuda when available, else cpu)"""
+    run_dir: str = "runs/default"
+    """directory for this run's config, checkpoints and logs"""
+
+
+def _field_docs() -> dict[str, str]:
+    """The docstring below each field of ``TrainConfig``, read from this module's source."""
+    try:
+        tree = ast.parse(inspect.getsource(TrainConfig))
+    except (OSError, TypeError):  # no source available (e.g. frozen); flags just lose their help
+        return {}
+    docs: dict[str, str] = {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    for stmt, nxt in zip(body, body[1:], strict=False):
+        if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            docs[stmt.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+FIELD_DOCS: dict[str, str] = _field_docs()
+FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TrainConfig)
+FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(TrainConfig))
+DEFAULTS = TrainConfig()
+
+
+# ----------------------------------------------------------------------------- type checking
+
+def _type_name(hint: Any) -> str:
+    if typing.get_origin(hint) is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(hint))
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}[hint]
+
+
+def _check_value(key: str, value: Any, source: str) -> Any:
+    """``value`` converted to the type of field ``key``; ConfigError naming the key if it does not fit."""
+    if key not in FIELD_TYPES:
+        close = difflib.get_close_matches(key, FIELD_NAMES, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError(f"{source}: unknown key {key!r}{hint}")
+    hint = FIELD_TYPES[key]
+    ok = False
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        if ok:
+            value = float(value)
+    elif hint is str:
+        ok = isinstance(value, str)
+    elif typing.get_origin(hint) is Literal:
+        choices = typing.get_args(hint)
+        if isinstance(value, str) and value not in choices:
+            raise ConfigError(f"{source}: key {key!r} must be {_type_name(hint)}, got {value!r}")
+        ok = isinstance(value, str)
+    if not ok:
+        raise ConfigError(
+            f"{source}: key {key!r} must be {_type_name(hint)}, got {type(value).__name__} {value!r}"
+        )
+    return value
+
+
+def _normalise_key(key: Any) -> Any:
+    return key.replace("-", "_") if isinstance(key, str) else key
+
+
+# ----------------------------------------------------------------------------- validation
+
+_DEVICE_RE = re.compile(r"^(cpu|auto|mps|cuda(:\d+)?)$")
+
+
+def _check_scenario(name: str) -> str | None:
+    """None if ``name`` is a known scenario (same rules as ``combat.scenarios.load``), else the reason."""
+    if name.endswith(".toml") or "/" in name or Path(name).suffix:
+        return None if Path(name).is_file() else f"scenario file {name!r} does not exist"
+    from combat import scenarios  # lazy: the config module stays importable without the simulator loaded
+
+    known = scenarios.builtin_names()
+    if name in known:
+        return None
+    return f"unknown scenario {name!r}; known scenarios: {', '.join(known)} (or give the path of a .toml file)"
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` itself if every field has the right type and a sensible value; ConfigError otherwise."""
+    for name in FIELD_NAMES:  # also catches TrainConfig(...) built by hand with wrong types
+        setattr(cfg, name, _check_value(name, getattr(cfg, name), "config"))
+    errors: list[str] = []
+
+    def need(cond: bool, message: str) -> None:
+        if not cond:
+            errors.append(message)
+
+    for name in ("max_steps", "frame_skip", "reward_k", "hidden", "batch_size", "updates_per_step",
+                 "replay_size", "num_envs", "total_steps", "ou_decay_steps", "eval_every",
+                 "eval_episodes", "checkpoint_every"):
+        need(getattr(cfg, name) >= 1, f"{name} must be a positive integer, got {getattr(cfg, name)}")
+    need(cfg.learning_starts >= 0, f"learning_starts must be >= 0, got {cfg.learning_starts}")
+    need(cfg.seed >= 0, f"seed must be >= 0, got {cfg.seed}")
+    for name in ("actor_lr", "critic_lr"):
+        value = getattr(cfg, name)
+        need(math.isfinite(value) and value > 0, f"{name} must be a positive number, got {value}")
+    need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
+    need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
+    need(math.isfinite(cfg.ou_theta) and cfg.ou_theta >= 0, f"ou_theta must be >= 0, got {cfg.ou_theta}")
+    for name in ("ou_sigma", "ou_sigma_final"):
+        value = getattr(cfg, name)
+        need(math.isfinite(value) and value >= 0, f"{name} must be >= 0, got {value}")
+    need(bool(_DEVICE_RE.match(cfg.device)),
+         f"device must be 'cpu', 'cuda', 'cuda:N', 'mps' or 'auto', got {cfg.device!r}")
+    need(cfg.run_dir.strip() != "", "run_dir must not be empty")
+    scenario_problem = _check_scenario(cfg.scenario)
+    if scenario_problem:
+        errors.append(scenario_problem)
+    if errors:
+        raise ConfigError("invalid config: " + "; ".join(errors))
+    return cfg
+
+
+# ----------------------------------------------------------------------------- sources
+
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """The config as a flat ``{field: value}`` dict of plain Python scalars."""
+    return dataclasses.asdict(cfg)
+
+
+def apply_overrides(cfg: TrainConfig, overrides: Mapping[str, Any], *, source: str = "overrides") -> TrainConfig:
+    """A new, validated config: ``cfg`` with ``overrides`` applied (keys may use '-' or '_').
+
+    ``cfg`` is not modified. Unknown keys and values of the wrong type raise ConfigError naming the
+    key; ``source`` (a file name, "flags", ...) prefixes the message.
+    """
+    if not isinstance(overrides, Mapping):
+        raise ConfigError(f"{source}: expected a mapping of keys to values, got {type(overrides).__name__}")
+    changes = {}
+    for key, value in overrides.items():
+        name = _normalise_key(key)
+        if not isinstance(name, str):
+            raise ConfigError(f"{source}: keys must be strings, got {key!r}")
+        changes[name] = _check_value(name, value, source)
+    return validate(dataclasses.replace(cfg, **changes))
+
+
+def from_dict(data: Mapping[str, Any]) -> TrainConfig:
+    """A validated config from a (possibly partial) dict, the rest from the defaults."""
+    return apply_overrides(TrainConfig(), data, source="dict")
+
+
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """The raw key/value table of a TOML file; ConfigError naming the file if unreadable or malformed."""
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {err}") from None
+    except OSError as err:
+        raise ConfigError(f"config file {str(path)!r} cannot be read: {err}") from None
+
+
+def load_toml(path: str | os.PathLike, base: TrainConfig | None = None) -> TrainConfig:
+    """A validated config from a flat TOML file over ``base`` (default: the dataclass defaults)."""
+    data = read_toml(path)
+    cfg = base if base is not None else TrainConfig()
+    try:
+        return apply_overrides(cfg, data, source=str(path))
+    except ConfigError as err:
+        message = str(err)
+        if not message.startswith(str(path)):
+            message = f"{path}: {message}"
+        raise ConfigError(message) from None
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)  # shortest round-tripping form; always has '.', 'e' or is inf/nan
+    if isinstance(value, str):
+        return json.dumps(value)  # JSON string escapes are a subset of TOML basic-string escapes
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as a TOML scalar")
+
+
+def dumps(cfg: TrainConfig) -> str:
+    """The config as TOML text: one ``key = value`` line per field, each under its doc as a comment."""
+    lines = ["# bicnet training config (bicnet.config.TrainConfig)", ""]
+    for name, value in to_dict(cfg).items():
+        doc = FIELD_DOCS.get(name)
+        if doc:
+            lines.append(f"# {doc}")
+        lines.append(f"{name} = {_toml_value(value)}")
+    return "\n".join(lines) + "\n"
+
+
+def save(cfg: TrainConfig, path: str | os.PathLike) -> Path:
+    """Write ``cfg`` as a TOML file that ``load_toml`` reads back equal (atomically; parents created)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = dumps(cfg)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+# ----------------------------------------------------------------------------- command line
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_cli_flags(parser: argparse.ArgumentParser, *, config_flag: bool = True) -> argparse.ArgumentParser:
+    """Add one ``--kebab-case`` flag per field (default None, so unset flags do not override) and ``--config``.
+
+    The flag's type comes from the field's annotation (a Literal gives ``choices``), booleans become
+    ``--flag/--no-flag``, and the help is the field's doc plus its default.
+    """
+    if config_flag:
+        parser.add_argument("--config", default=None, metavar="PATH",
+                            help="TOML file of config values (overridden by explicit flags)")
+    for f in dataclasses.fields(TrainConfig):
+        hint = FIELD_TYPES[f.name]
+        doc = FIELD_DOCS.get(f.name, "")
+        help_text = f"{doc} (default: {f.default!r})".strip().replace("%", "%%")
+        kwargs: dict[str, Any] = {"default": None, "dest": f.name, "help": help_text}
+        if hint is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(hint) is Literal:
+            kwargs["type"] = str
+            kwargs["choices"] = typing.get_args(hint)
+        else:
+            kwargs["type"] = hint
+            kwargs["metavar"] = {int: "INT", float: "FLOAT", str: "STR"}[hint]
+        parser.add_argument(_flag(f.name), **kwargs)
+    return parser
+
+
+def from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
+    """The validated config of parsed flags: ``base`` (or defaults) < ``--config`` file < explicit flags."""
+    cfg = base if base is not None else TrainConfig()
+    config_path = getattr(args, "config", None)
+    if config_path:
+        cfg = load_toml(config_path, base=cfg)
+    flags = {name: getattr(args, name) for name in FIELD_NAMES if getattr(args, name, None) is not None}
+    return apply_overrides(cfg, flags, source="command line") if flags else validate(dataclasses.replace(cfg))

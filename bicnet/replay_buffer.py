@@ -1,0 +1,213 @@
+"""Experience replay behind one small interface (Acme's adder/table split, in-process).
+
+A *transition batch* is a dict of numpy arrays sharing a leading axis ``T`` (T transitions, e.g.
+the B combats of one ``CombatEnv.step``), for N agents with D observation features and A action
+dimensions:
+
+    obs         (T, N, D) float32   observation acted on
+    action      (T, N, A) float32   action taken (after noise and clipping)
+    reward      (T, N)    float32   reward of the step
+    next_obs    (T, N, D) float32   observation the step ended in (``StepResult.next_obs``)
+    done        (T,)      bool      the episode *terminated* (elimination); False on truncation
+                                    by the step limit, so the critic still bootstraps there
+    alive       (T, N)    bool      agents alive in ``obs``
+    next_alive  (T, N)    bool      agents alive in ``next_obs``
+
+``Replay`` is the protocol a trainer talks to; ``UniformReplay`` is the in-process implementation,
+a preallocated numpy ring buffer with FIFO eviction and uniform sampling. A prioritised or remote
+replay can implement the same protocol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+Batch = dict[str, np.ndarray]
+
+FIELDS = ("obs", "action", "reward", "next_obs", "done", "alive", "next_alive")
+
+
+@runtime_checkable
+class Replay(Protocol):
+    """What a trainer needs from a replay: add transition batches, sample, feed back priorities."""
+
+    def insert(self, batch: Batch) -> None:
+        """Store a batch of T transitions (see the module doc for the fields)."""
+        ...
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[Batch, np.ndarray]:
+        """``batch_size`` transitions (the same fields, leading axis ``batch_size``) and their indices."""
+        ...
+
+    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
+        """New priorities for sampled transitions (by the indices ``sample`` returned)."""
+        ...
+
+    def __len__(self) -> int:
+        """Transitions currently stored."""
+        ...
+
+
+@dataclass(frozen=True)
+class ReplaySpec:
+    """Per-transition shapes: ``n_agents`` agents, ``obs_dim`` features, ``action_dim`` action dims."""
+
+    n_agents: int
+    obs_dim: int
+    action_dim: int
+
+    def __post_init__(self) -> None:
+        for name in ("n_agents", "obs_dim", "action_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ReplaySpec.{name} must be a positive integer, got {value!r}")
+
+    def fields(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """``{field: (shape of one transition, dtype)}`` in the order of ``FIELDS``."""
+        n, d, a = int(self.n_agents), int(self.obs_dim), int(self.action_dim)
+        f32, b = np.dtype(np.float32), np.dtype(np.bool_)
+        return {
+            "obs": ((n, d), f32),
+            "action": ((n, a), f32),
+            "reward": ((n,), f32),
+            "next_obs": ((n, d), f32),
+            "done": ((), b),
+            "alive": ((n,), b),
+            "next_alive": ((n,), b),
+        }
+
+
+def check_batch(batch: Any, spec: ReplaySpec) -> int:
+    """T, the number of transitions in ``batch``; ValueError naming the field if any does not fit ``spec``."""
+    if not isinstance(batch, dict):
+        raise ValueError(f"a transition batch must be a dict of numpy arrays, got {type(batch).__name__}")
+    fields = spec.fields()
+    missing = [k for k in fields if k not in batch]
+    extra = [k for k in batch if k not in fields]
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append(f"missing field(s) {', '.join(missing)}")
+        if extra:
+            parts.append(f"unknown field(s) {', '.join(map(str, extra))}")
+        raise ValueError(f"transition batch: {'; '.join(parts)}")
+    length: int | None = None
+    for name, (shape, dtype) in fields.items():
+        value = batch[name]
+        if not isinstance(value, np.ndarray):
+            raise ValueError(f"transition batch field {name!r} must be a numpy array, got {type(value).__name__}")
+        if value.dtype != dtype:
+            raise ValueError(f"transition batch field {name!r} must have dtype {dtype}, got {value.dtype}")
+        if value.ndim != 1 + len(shape) or value.shape[1:] != shape:
+            want = "(" + ", ".join(["T", *map(str, shape)]) + ("," if not shape else "") + ")"
+            raise ValueError(f"transition batch field {name!r} must have shape {want}, got {value.shape}")
+        if length is None:
+            length = value.shape[0]
+        elif value.shape[0] != length:
+            raise ValueError(
+                f"transition batch field {name!r} has {value.shape[0]} transitions, the others {length}"
+            )
+    return int(length or 0)
+
+
+class UniformReplay:
+    """A ring buffer of ``capacity`` transitions: FIFO eviction, uniform sampling with replacement.
+
+    ``insert`` checks every field against ``spec`` first and stores nothing if any is wrong.
+    ``sample`` returns copies and the slot indices they came from; ``update_priorities`` is a
+    no-op here (uniform sampling has no priorities) and only checks its arguments agree.
+    """
+
+    def __init__(self, capacity: int, spec: ReplaySpec):
+        if not isinstance(capacity, int | np.integer) or isinstance(capacity, bool) or capacity < 1:
+            raise ValueError(f"replay capacity must be a positive integer, got {capacity!r}")
+        if not isinstance(spec, ReplaySpec):
+            raise ValueError(f"spec must be a ReplaySpec, got {type(spec).__name__}")
+        self.capacity = int(capacity)
+        self.spec = spec
+        self._storage: Batch = {
+            name: np.zeros((self.capacity, *shape), dtype) for name, (shape, dtype) in spec.fields().items()
+        }
+        self._pos = 0  # slot the next transition goes to
+        self._size = 0  # slots filled
+        self.inserted = 0  # transitions inserted over the buffer's life (evicted ones included)
+
+    def __len__(self) -> int:
+        return self._size
+
+    @property
+    def full(self) -> bool:
+        return self._size == self.capacity
+
+    def insert(self, batch: Batch) -> None:
+        t = check_batch(batch, self.spec)
+        if t == 0:
+            return
+        self.inserted += t
+        skip = max(0, t - self.capacity)  # more than fits: only the newest `capacity` survive anyway
+        self._pos = (self._pos + skip) % self.capacity
+        t -= skip
+        slots = (self._pos + np.arange(t)) % self.capacity
+        for name, store in self._storage.items():
+            store[slots] = batch[name][skip:]
+        self._pos = (self._pos + t) % self.capacity
+        self._size = min(self.capacity, self._size + t)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[Batch, np.ndarray]:
+        if self._size == 0:
+            raise ValueError("cannot sample from an empty replay")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be positive, got {batch_size}")
+        indices = rng.integers(0, self._size, size=batch_size, dtype=np.int64)
+        return {name: store[indices] for name, store in self._storage.items()}, indices
+
+    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
+        """No-op: uniform sampling ignores priorities (the shapes must still agree)."""
+        if np.shape(indices) != np.shape(priorities):
+            raise ValueError(
+                f"indices and priorities must have the same shape, got {np.shape(indices)} and {np.shape(priorities)}"
+            )
+
+    def oldest_first(self) -> Batch:
+        """Copies of the stored transitions in insertion order, oldest first."""
+        start = self._pos if self.full else 0
+        order = (start + np.arange(self._size)) % self.capacity
+        return {name: store[order] for name, store in self._storage.items()}
+
+    # -- checkpointing
+
+    def state_dict(self) -> dict[str, Any]:
+        """Counters, spec and copies of the filled slots (numpy arrays), for ``load_state_dict``."""
+        return {
+            "capacity": self.capacity,
+            "spec": {"n_agents": int(self.spec.n_agents), "obs_dim": int(self.spec.obs_dim),
+                     "action_dim": int(self.spec.action_dim)},
+            "pos": self._pos,
+            "size": self._size,
+            "inserted": self.inserted,
+            "storage": {name: store[: self._size].copy() for name, store in self._storage.items()},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict()`` output exactly; ValueError if it is for another capacity or spec."""
+        spec = ReplaySpec(**state["spec"])
+        if spec != self.spec or int(state["capacity"]) != self.capacity:
+            raise ValueError(
+                f"replay state is for capacity {state['capacity']} and {spec}, "
+                f"this replay has capacity {self.capacity} and {self.spec}"
+            )
+        size, pos = int(state["size"]), int(state["pos"])
+        if not (0 <= size <= self.capacity and 0 <= pos < self.capacity and (size == self.capacity or pos == size)):
+            raise ValueError(f"replay state has inconsistent counters size={size}, pos={pos}")
+        storage = state["storage"]
+        check_batch({name: np.asarray(storage[name]) for name in storage}, self.spec)
+        for name, store in self._storage.items():
+            values = np.asarray(storage[name])
+            if values.shape[0] != size:
+                raise ValueError(f"replay state field {name!r} holds {values.shape[0]} transitions, expected {size}")
+            store[:size] = values
+            store[size:] = 0
+        self._size, self._pos, self.inserted = size, pos, int(state["inserted"])

@@ -1,0 +1,250 @@
+"""``bicnet train --serial``: the whole learning loop in one process (Algorithm 1 of the paper).
+
+A batch of ``num_envs`` combats is stepped with the actor's actions plus Ornstein-Uhlenbeck noise;
+every transition goes through the replay interface; the learner updates from minibatches once
+``learning_starts`` transitions are in; the greedy policy is evaluated against the built-in AI on
+a schedule; checkpoints hold everything needed to continue exactly where a run stopped.
+
+The distributed service runs the same ``Learner`` with a replay server in place of the in-process
+buffer and actor processes in place of the loop's acting half.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from bicnet import config as cfgmod
+from bicnet import networks
+from bicnet.algorithm import Learner
+from bicnet.checkpoint import load_checkpoint, save_checkpoint
+from bicnet.noise import OUNoise, linear_schedule
+from bicnet.replay_buffer import ReplaySpec, UniformReplay
+from combat.env import CombatEnv
+
+
+def build_env(cfg, batch: int, *, seed: int, stochastic_attack: bool) -> CombatEnv:
+    return CombatEnv(cfg.scenario, batch, seed=seed, frame_skip=cfg.frame_skip, max_steps=cfg.max_steps,
+                     reward=cfg.reward, reward_k=cfg.reward_k, stochastic_attack=stochastic_attack)
+
+
+def build_learner(cfg, env: CombatEnv) -> Learner:
+    space = env.action_space
+    kinds = env.scenario.ours.unit_names
+    type_ids = [sorted(set(kinds)).index(k) for k in kinds] if len(set(kinds)) > 1 else None
+    common = dict(n_agents=env.n_agents, hidden=cfg.hidden, rnn=cfg.rnn, type_ids=type_ids,
+                  action_dims=space.dims)
+    actor = networks.make_actor(cfg.model, env.obs_dim, space.low, space.high, **common)
+    critic = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common)
+    return Learner(actor, critic, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma, tau=cfg.tau,
+                   device=_device(cfg.device))
+
+
+def _device(name: str) -> str:
+    return ("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name
+
+
+def evaluate_policy(learner: Learner, cfg, episodes: int, seed: int = 1_000_000, scenario: str | None = None) -> float:
+    """Greedy win rate against the built-in AI over ``episodes`` combats (attack when p > 0.5)."""
+    env = build_env(cfg if scenario is None else _with(cfg, scenario=scenario), min(episodes, 100), seed=seed,
+                    stochastic_attack=False)
+    obs, alive = env.observe(), env.alive
+    won = np.full(episodes, -1, np.int8)
+    while (won < 0).any():
+        episode = env.episode.copy()
+        step = env.step(learner.act(obs, alive))
+        for slot in np.flatnonzero(step.done & (episode < episodes)):
+            won[episode[slot]] = step.won[slot]
+        obs, alive = step.obs, step.alive
+    return float(won.mean())
+
+
+def _with(cfg, **changes):
+    from dataclasses import replace
+
+    return replace(cfg, **changes)
+
+
+class SerialTrainer:
+    """Everything a serial run holds, with ``state_dict`` / ``load_state_dict`` for checkpoints."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        torch.manual_seed(cfg.seed)
+        self.env = build_env(cfg, cfg.num_envs, seed=cfg.seed, stochastic_attack=cfg.stochastic_attack)
+        self.learner = build_learner(cfg, self.env)
+        space = self.env.action_space
+        self.low, self.high = space.low, space.high
+        self.noise = OUNoise((cfg.num_envs, self.env.n_agents, space.size), theta=cfg.ou_theta, sigma=cfg.ou_sigma,
+                             seed=cfg.seed)
+        self.replay = UniformReplay(cfg.replay_size, ReplaySpec(self.env.n_agents, self.env.obs_dim, space.size))
+        self.rng = np.random.default_rng(cfg.seed)
+        self.env_steps = 0
+        self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
+        self.evaluations: list[dict] = []  # env_steps, win_rate
+        self.obs, self.alive = self.env.observe(), self.env.alive
+
+    # ------------------------------------------------------------------ one iteration
+    def step(self) -> dict | None:
+        cfg = self.cfg
+        self.noise.sigma = linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, self.env_steps)
+        span = (self.high - self.low)
+        action = np.clip(self.learner.act(self.obs, self.alive) + self.noise.sample() * span,
+                         self.low, self.high).astype(np.float32)
+        r = self.env.step(action)
+        self.replay.insert({
+            "obs": self.obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
+            "done": r.done & ~r.truncated, "alive": self.alive, "next_alive": r.next_alive,
+        })
+        self.noise.reset(r.done)
+        for slot in np.flatnonzero(r.done):
+            self.episodes.append({"won": bool(r.won[slot]), "return": float(r.episode_return[slot]),
+                                  "length": int(r.length[slot]), "env_steps": self.env_steps})
+        self.obs, self.alive = r.obs, r.alive
+        self.env_steps += cfg.num_envs
+        metrics = None
+        if len(self.replay) >= max(cfg.learning_starts, cfg.batch_size):
+            for _ in range(cfg.updates_per_step):
+                batch, _ = self.replay.sample(cfg.batch_size, self.rng)
+                metrics = asdict(self.learner.update(batch))
+        return metrics
+
+    def recent_win_rate(self, window: int = 50) -> float | None:
+        recent = self.episodes[-window:]
+        return float(np.mean([e["won"] for e in recent])) if recent else None
+
+    # ------------------------------------------------------------------ save / restore
+    def state_dict(self) -> dict:
+        return {
+            "learner": self.learner.state_dict(), "noise": self.noise.state_dict(),
+            "replay": self.replay.state_dict(), "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(), "env_steps": self.env_steps,
+            "episodes": self.episodes, "evaluations": self.evaluations,
+            "env": _env_state(self.env), "obs": self.obs, "alive": self.alive,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.learner.load_state_dict(state["learner"])
+        self.noise.load_state_dict(state["noise"])
+        self.replay.load_state_dict(state["replay"])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.env_steps = int(state["env_steps"])
+        self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
+        _load_env_state(self.env, state["env"])
+        self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
+
+
+_ENV_FIELDS = ("steps", "episode", "finished", "_returns")
+_COMBAT_FIELDS = ("seed", "frame", "pos", "hp", "shield", "alive", "cooldown", "order", "target", "point", "sieged",
+                  "busy", "pending", "carrier", "last_attacker", "since_hit", "fired_at", "step_shots", "scan_phase")
+
+
+def _env_state(env: CombatEnv) -> dict:
+    """Every array of the env and its combats, so that a resumed run steps the same combats."""
+    state = {f: getattr(env, f).copy() for f in _ENV_FIELDS}
+    state["_next_episode"] = env._next_episode
+    state["combat"] = {f: getattr(env.combat, f).copy() for f in _COMBAT_FIELDS}
+    return state
+
+
+def _load_env_state(env: CombatEnv, state: dict) -> None:
+    for f in _ENV_FIELDS:
+        getattr(env, f)[...] = state[f]
+    env._next_episode = int(state["_next_episode"])
+    for f in _COMBAT_FIELDS:
+        getattr(env.combat, f)[...] = state["combat"][f]
+
+
+# ---------------------------------------------------------------------- the command
+def train(cfg, *, steps: int | None = None, resume: str | None = None, progress: bool = True) -> SerialTrainer:
+    """Run (or continue) a serial training run to ``cfg.total_steps`` env steps; returns the trainer."""
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfgmod.save(cfg, run_dir / "config.toml")
+    trainer = SerialTrainer(cfg)
+    if resume:
+        trainer.load_state_dict(load_checkpoint(resume, expect_model=cfg.model)["state"])
+    total = steps if steps is not None else cfg.total_steps
+    next_eval = (trainer.env_steps // cfg.eval_every + 1) * cfg.eval_every
+    next_ckpt = (trainer.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    start, start_steps, start_updates = time.perf_counter(), trainer.env_steps, trainer.learner.updates
+    columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
+               TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
+    with Progress(*columns, disable=not progress) as bar:
+        task = bar.add_task(f"train {cfg.model} on {cfg.scenario}", total=total, completed=trainer.env_steps, info="")
+        while trainer.env_steps < total:
+            trainer.step()
+            if trainer.env_steps >= next_eval or trainer.env_steps >= total:
+                win = evaluate_policy(trainer.learner, cfg, cfg.eval_episodes)
+                trainer.evaluations.append({"env_steps": trainer.env_steps, "win_rate": win})
+                next_eval += cfg.eval_every
+                plot_curve(trainer, run_dir / "win_rate.png")
+            if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
+                save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
+                next_ckpt += cfg.checkpoint_every
+            elapsed = max(time.perf_counter() - start, 1e-9)
+            recent = trainer.recent_win_rate()
+            last_eval = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else None
+            bar.update(task, completed=trainer.env_steps, info=(
+                f"{(trainer.env_steps - start_steps) / elapsed:,.0f} steps/s  "
+                f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
+                f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
+                f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}"))
+    (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
+    return trainer
+
+
+def checkpoint_payload(trainer: SerialTrainer) -> dict:
+    return {"model": trainer.cfg.model, "config": cfgmod.to_dict(trainer.cfg), "state": trainer.state_dict()}
+
+
+def plot_curve(trainer: SerialTrainer, path: Path) -> None:
+    """The evaluation win rate (and the training episodes' running win rate) against env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    if trainer.episodes:
+        won = np.array([e["won"] for e in trainer.episodes], float)
+        at = np.array([e["env_steps"] for e in trainer.episodes])
+        k = min(50, len(won))
+        ax.plot(at[k - 1:], np.convolve(won, np.ones(k) / k, "valid"), alpha=0.5, label=f"training (last {k})")
+    if trainer.evaluations:
+        ax.plot([e["env_steps"] for e in trainer.evaluations], [e["win_rate"] for e in trainer.evaluations], "o-",
+                label=f"greedy, {trainer.cfg.eval_episodes} games")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("win rate vs built-in AI")
+    ax.set_title(f"{trainer.cfg.model} on {trainer.cfg.scenario}")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--serial", action="store_true", help="train in this one process (the only mode until the "
+                   "distributed service lands)")
+    p.add_argument("--steps", type=int, help="env steps to train to (default: total_steps)")
+    p.add_argument("--resume", help="continue from this checkpoint")
+    cfgmod.add_cli_flags(p)
+
+
+def run(args) -> int:
+    if not args.serial:
+        raise ValueError("only --serial training exists so far: run `bicnet train --serial ...`")
+    cfg = cfgmod.from_args(args)
+    trainer = train(cfg, steps=args.steps, resume=args.resume)
+    last = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else float("nan")
+    print(f"{cfg.model} on {cfg.scenario}: {trainer.env_steps} env steps, {trainer.learner.updates} updates, "
+          f"greedy win rate {last:.2f} over {cfg.eval_episodes} games -> {cfg.run_dir}")
+    return 0
