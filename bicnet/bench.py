@@ -1,4 +1,5 @@
-"""``bicnet bench sim``: the simulator's speed and memory, per scenario and batch size.
+"""``bicnet bench sim``: the simulator's speed and memory, per scenario and batch size;
+``bicnet bench learner``: the cost of a learner update and of a batched actor inference.
 
 A benchmark step is what training does: validate a batch of continuous actions, turn them into
 commands, run the enemy's built-in AI, advance ``frame_skip`` frames, compute rewards and the next
@@ -65,8 +66,52 @@ def bench_one(name: str, batch: int, seconds: float = 1.0) -> dict:
     }
 
 
+def bench_learner(model: str = "bicnet", scenario: str = "5m_vs_5m", batch: int = 32, infer_batch: int = 1024,
+                  repeats: int = 50) -> dict:
+    """Median cost of one learner update (batch ``batch``) and of one greedy actor inference for
+    ``infer_batch`` combats, beside the simulator's batched step at the same B."""
+    import torch
+
+    from bicnet.config import TrainConfig
+    from bicnet.train import build_learner
+
+    cfg = TrainConfig(scenario=scenario, model=model)
+    env = CombatEnv(scenario, infer_batch, seed=0, stochastic_attack=True)
+    learner = build_learner(cfg, env)
+    n, a = env.n_agents, env.action_dim
+    rs = np.random.default_rng(0)
+    obs = env.observe()
+    minibatch = {
+        "obs": obs[:batch], "next_obs": obs[batch:2 * batch], "alive": np.ones((batch, n), bool),
+        "next_alive": np.ones((batch, n), bool), "done": np.zeros(batch, bool),
+        "reward": rs.normal(size=(batch, n)).astype(np.float32),
+        "action": rs.uniform(env.action_space.low, env.action_space.high, (batch, n, a)).astype(np.float32),
+    }
+
+    def median_ms(fn) -> float:
+        fn()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return 1000.0 * float(np.median(times))
+
+    update = median_ms(lambda: learner.update(minibatch))
+    infer = median_ms(lambda: learner.act(obs, env.alive))
+    actions = np.clip(learner.act(obs, env.alive), env.action_space.low, env.action_space.high)
+    sim = median_ms(lambda: env.step(actions))
+    return {"model": model, "scenario": scenario, "torch_threads": torch.get_num_threads(), "update_batch": batch,
+            "update_ms": update, "inference_batch": infer_batch, "inference_ms": infer, "sim_step_ms": sim,
+            "inference_over_sim_step": infer / sim}
+
+
 def add_arguments(p) -> None:
     sub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    learner = sub.add_parser("learner", help="cost of a learner update and of a batched actor inference")
+    learner.add_argument("--model", default="bicnet")
+    learner.add_argument("--scenario", default="5m_vs_5m")
+    learner.add_argument("--json", action="store_true")
     sim = sub.add_parser("sim", help="simulator speed and memory per scenario and batch size")
     sim.add_argument("--scenario", action="append", help="only these scenarios (repeatable; default all)")
     sim.add_argument("--batch", type=int, action="append", help=f"only these batch sizes (default {BATCHES})")
@@ -75,6 +120,14 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    if args.what == "learner":
+        r = bench_learner(args.model, args.scenario)
+        print(json.dumps(r) if args.json else
+              f"{r['model']} on {r['scenario']} ({r['torch_threads']} torch threads): update (batch "
+              f"{r['update_batch']}) {r['update_ms']:.2f} ms; actor inference (B={r['inference_batch']}) "
+              f"{r['inference_ms']:.2f} ms vs simulator step {r['sim_step_ms']:.2f} ms "
+              f"({r['inference_over_sim_step']:.2f}x)")
+        return 0
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     names = args.scenario or scenarios.builtin_names()
