@@ -141,10 +141,17 @@ def _run_checkpoint(args) -> int:
 
     payload = load_checkpoint(args.checkpoint)
     cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), payload["config"])
+    if cfg.model != payload["model"]:
+        raise ValueError(f"checkpoint {args.checkpoint}: its config says model {cfg.model!r} but it holds "
+                         f"{payload['model']!r}")
+    trained_on = cfg.scenario
     cfg = replace(cfg, scenario=args.scenario or cfg.scenario)
     learner = build_learner(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
-    state = payload["state"]["learner"]
-    learner.actor.load_state_dict(state["actor"])
+    try:
+        learner.actor.load_state_dict(payload["state"]["learner"]["actor"])
+    except RuntimeError as err:  # e.g. fc, whose size is tied to the team it was trained on
+        raise ValueError(f"checkpoint {args.checkpoint} ({cfg.model}, trained on {trained_on}) cannot command "
+                         f"{cfg.scenario}: {str(err).splitlines()[0]}") from None
     win = evaluate_policy(learner, cfg, args.episodes, seed=args.seed)
     wins = round(win * args.episodes)
     low, high = wilson_interval(wins, args.episodes)

@@ -23,7 +23,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from bicnet import config as cfgmod
 from bicnet import networks
 from bicnet.algorithm import Learner
-from bicnet.checkpoint import load_checkpoint, save_checkpoint
+from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.noise import OUNoise, linear_schedule
 from bicnet.replay_buffer import ReplaySpec, UniformReplay
 from combat.env import CombatEnv
@@ -166,11 +166,12 @@ def _load_env_state(env: CombatEnv, state: dict) -> None:
 def train(cfg, *, steps: int | None = None, resume: str | None = None, progress: bool = True) -> SerialTrainer:
     """Run (or continue) a serial training run to ``cfg.total_steps`` env steps; returns the trainer."""
     run_dir = Path(cfg.run_dir)
+    payload = load_checkpoint(resume, expect_model=cfg.model) if resume else None  # refuse a bad file first
+    trainer = SerialTrainer(cfg)
+    if payload is not None:
+        _resume(trainer, payload, resume)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfgmod.save(cfg, run_dir / "config.toml")
-    trainer = SerialTrainer(cfg)
-    if resume:
-        trainer.load_state_dict(load_checkpoint(resume, expect_model=cfg.model)["state"])
     total = steps if steps is not None else cfg.total_steps
     next_eval = (trainer.env_steps // cfg.eval_every + 1) * cfg.eval_every
     next_ckpt = (trainer.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
@@ -199,6 +200,23 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
                 f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}"))
     (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
     return trainer
+
+
+_SHAPE_KEYS = ("scenario", "hidden", "rnn", "num_envs", "replay_size")  # what a checkpoint's state is tied to
+
+
+def _resume(trainer: SerialTrainer, payload: dict, path: str) -> None:
+    """Load a checkpoint's state into ``trainer``; CheckpointError (a ValueError) if it does not fit."""
+    try:
+        trainer.load_state_dict(payload["state"])
+    except (RuntimeError, ValueError, KeyError, TypeError) as err:
+        saved = payload.get("config") if isinstance(payload.get("config"), dict) else {}
+        differ = [f"{k} {saved[k]!r} (this run: {getattr(trainer.cfg, k)!r})" for k in _SHAPE_KEYS
+                  if k in saved and saved[k] != getattr(trainer.cfg, k)]
+        lines = str(err).strip().splitlines()
+        detail = ("it was saved with " + ", ".join(differ)) if differ else (lines[0] if lines else type(err).__name__)
+        message = f"checkpoint {str(path)!r} does not fit this run's networks and buffers: {detail}"
+        raise CheckpointError(message) from err
 
 
 def checkpoint_payload(trainer: SerialTrainer) -> dict:

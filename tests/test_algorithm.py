@@ -1,0 +1,335 @@
+"""The learner of Algorithm 1: soft updates, critic targets (Eq. 8), actor gradients (Eq. 7), dead agents.
+
+Everything runs on tiny real networks (no stubs) and hand-made minibatches in the replay's format.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from bicnet.algorithm import Learner, soft_update
+from bicnet.networks import make_actor, make_critic
+from combat.actions import ACTION_HIGH, ACTION_LOW
+
+M, N, D, H = 6, 3, 5, 8  # minibatch, agents, observation features, hidden units
+LOW, HIGH = ACTION_LOW, ACTION_HIGH
+A = len(LOW)
+GAMMA, TAU = 0.9, 0.1
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny networks: one intra-op thread is as fast, and far faster when the shared cores are busy."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_learner(model: str = "bicnet", seed: int = 0, **kw) -> Learner:
+    torch.manual_seed(seed)
+    actor = make_actor(model, D, LOW, HIGH, n_agents=N, hidden=H)
+    critic = make_critic(model, D, LOW, HIGH, n_agents=N, hidden=H)
+    return Learner(actor, critic, gamma=GAMMA, tau=TAU, **kw)
+
+
+def make_batch(seed: int = 1) -> dict[str, np.ndarray]:
+    """A minibatch in the replay's format with dead, dying and terminal cases.
+
+    row 0: everyone alive, not done; row 1: agent 2 dead in s and s'; row 2: agent 0 dies this step;
+    row 3: done (won: everyone alive in s'); row 4: done, agents 1 and 2 dead in s and s';
+    row 5: all alive, not done.
+    """
+    rng = np.random.default_rng(seed)
+    alive = np.ones((M, N), bool)
+    alive[1, 2] = False
+    alive[4, 1:] = False
+    next_alive = alive.copy()
+    next_alive[2, 0] = False
+    done = np.array([False, False, False, True, True, False])
+    return {
+        "obs": rng.standard_normal((M, N, D)).astype(np.float32),
+        "action": (LOW + (HIGH - LOW) * rng.random((M, N, A))).astype(np.float32),
+        "reward": rng.standard_normal((M, N)).astype(np.float32),
+        "next_obs": rng.standard_normal((M, N, D)).astype(np.float32),
+        "done": done,
+        "alive": alive,
+        "next_alive": next_alive,
+    }
+
+
+def as_tensors(batch):
+    return {k: torch.as_tensor(v) for k, v in batch.items()}
+
+
+def params(module: nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def all_params(learner: Learner) -> dict[str, list[torch.Tensor]]:
+    return {name: params(getattr(learner, name)) for name in ("actor", "critic", "actor_target", "critic_target")}
+
+
+def perturb(module: nn.Module, seed: int, scale: float = 0.3) -> None:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=g))
+
+
+# ---------------------------------------------------------------------------- soft updates
+def _tiny_pair():
+    """Two Linear(2, 1) + BatchNorm1d(1) modules with hand-set parameters and buffers."""
+    src, tgt = (nn.Sequential(nn.Linear(2, 1), nn.BatchNorm1d(1)) for _ in range(2))
+    with torch.no_grad():
+        src[0].weight.copy_(torch.tensor([[1.0, 2.0]]))
+        src[0].bias.fill_(3.0)
+        src[1].weight.fill_(-1.0)
+        src[1].bias.fill_(0.5)
+        src[1].running_mean.fill_(7.0)
+        tgt[0].weight.copy_(torch.tensor([[5.0, -2.0]]))
+        tgt[0].bias.fill_(0.0)
+        tgt[1].weight.fill_(3.0)
+        tgt[1].bias.fill_(-0.5)
+        tgt[1].running_mean.fill_(1.0)
+    return src, tgt
+
+
+def test_soft_update_by_hand():
+    src, tgt = _tiny_pair()
+    before = params(src)
+    soft_update(tgt, src, 0.25)  # 0.25 * src + 0.75 * tgt, exact in binary
+    assert torch.equal(tgt[0].weight, torch.tensor([[0.25 * 1 + 0.75 * 5, 0.25 * 2 + 0.75 * -2]]))  # [[4, -1]]
+    assert torch.equal(tgt[0].weight, torch.tensor([[4.0, -1.0]]))
+    assert torch.equal(tgt[0].bias, torch.tensor([0.75]))
+    assert torch.equal(tgt[1].weight, torch.tensor([2.0]))  # 0.25 * -1 + 0.75 * 3
+    assert torch.equal(tgt[1].bias, torch.tensor([-0.25]))  # 0.25 * 0.5 + 0.75 * -0.5
+    assert torch.equal(tgt[1].running_mean, torch.tensor([7.0]))  # buffers are copied
+    for p, q in zip(src.parameters(), before, strict=True):  # the source is untouched
+        assert torch.equal(p, q)
+
+
+def test_soft_update_tau_one_copies_and_tau_zero_keeps():
+    src, tgt = _tiny_pair()
+    soft_update(tgt, src, 1.0)
+    for t, s in zip(tgt.parameters(), src.parameters(), strict=True):
+        assert torch.equal(t, s)
+
+    src, tgt = _tiny_pair()
+    kept = params(tgt)
+    soft_update(tgt, src, 0.0)
+    for t, k in zip(tgt.parameters(), kept, strict=True):
+        assert torch.equal(t, k)
+
+
+def test_update_soft_updates_targets_towards_the_new_networks():
+    learner = make_learner()
+    perturb(learner.actor_target, 5)  # targets != online networks, so the mixture is visible
+    perturb(learner.critic_target, 6)
+    old = {"actor": params(learner.actor_target), "critic": params(learner.critic_target)}
+    learner.update(make_batch())
+    assert learner.updates == 1
+    for name in ("actor", "critic"):
+        online = params(getattr(learner, name))
+        target = params(getattr(learner, f"{name}_target"))
+        for t, o, s in zip(target, old[name], online, strict=True):
+            torch.testing.assert_close(t, TAU * s + (1 - TAU) * o, rtol=1e-6, atol=1e-7)
+
+
+# ---------------------------------------------------------------------------- critic targets (Eq. 8)
+def test_critic_target_by_hand_with_a_constant_target_critic():
+    """Target critic set to Q'_i = c for every living agent: y_i = r_i + gamma (1 - done) alive'_i c."""
+    learner = make_learner()
+    c = 2.5
+    with torch.no_grad():
+        for p in learner.critic_target.parameters():
+            p.zero_()
+        learner.critic_target.head.copies[0].bias.fill_(c)
+        learner.critic.head.copies[0].bias.fill_(-100.0)  # the online critic must not be used
+    batch = make_batch()
+    y = learner.critic_targets(as_tensors(batch)).numpy()
+    for m in range(M):
+        for i in range(N):
+            future = 0.0 if batch["done"][m] or not batch["next_alive"][m, i] else c
+            assert y[m, i] == pytest.approx(batch["reward"][m, i] + GAMMA * future, abs=1e-6)
+    # the cases the batch was built for: no bootstrap past a terminal step or for an agent dead in s'
+    np.testing.assert_allclose(y[3], batch["reward"][3], atol=1e-6)
+    assert y[2, 0] == pytest.approx(batch["reward"][2, 0])
+    assert y[0, 0] == pytest.approx(batch["reward"][0, 0] + GAMMA * c)
+
+
+def test_critic_target_uses_the_target_networks():
+    learner = make_learner()
+    perturb(learner.actor, 7)  # online networks drift away from the targets
+    perturb(learner.critic, 8)
+    batch = make_batch()
+    b = as_tensors(batch)
+    y = learner.critic_targets(b)
+
+    with torch.no_grad():
+        a_next = learner.actor_target(b["next_obs"], b["next_alive"])
+        q_next = learner.critic_target(b["next_obs"], a_next, b["next_alive"])
+        q_online = learner.critic(b["next_obs"], learner.actor(b["next_obs"], b["next_alive"]), b["next_alive"])
+    expected = torch.empty(M, N)
+    wrong = torch.empty(M, N)
+    for m in range(M):
+        for i in range(N):
+            keep = (not batch["done"][m]) and bool(batch["next_alive"][m, i])
+            expected[m, i] = batch["reward"][m, i] + GAMMA * keep * q_next[m, i]
+            wrong[m, i] = batch["reward"][m, i] + GAMMA * keep * q_online[m, i]
+    torch.testing.assert_close(y, expected, rtol=1e-6, atol=1e-6)
+    assert not torch.allclose(y, wrong, atol=1e-3)  # and would fail if the online networks were used
+
+
+def test_critic_loss_is_the_masked_td_error_over_living_agents():
+    learner = make_learner()
+    perturb(learner.critic_target, 9)
+    batch = make_batch()
+    b = as_tensors(batch)
+    with torch.no_grad():
+        y = learner.critic_targets(b)
+        q = learner.critic(b["obs"], b["action"], b["alive"])
+    errors = [(q[m, i] - y[m, i]).item() ** 2 for m in range(M) for i in range(N) if batch["alive"][m, i]]
+    metrics = learner.update(batch)
+    assert metrics.critic_loss == pytest.approx(np.mean(errors), rel=1e-5)
+    assert metrics.mean_q == pytest.approx(np.mean([q[m, i].item() for m in range(M) for i in range(N)
+                                                    if batch["alive"][m, i]]), rel=1e-5, abs=1e-6)
+
+
+# ---------------------------------------------------------------------------- actor gradient (Eq. 7)
+def actor_step_inputs(learner: Learner, batch):
+    """Run ``learner.update`` and capture, at the actor's optimiser step, the actor's gradients and
+    copies of the actor and (already updated) critic the gradient was computed with."""
+    seen = {}
+    step = learner.actor_opt.step
+
+    def spy(*args, **kwargs):
+        seen["grads"] = [None if p.grad is None else p.grad.clone() for p in learner.actor.parameters()]
+        seen["actor"] = copy.deepcopy(learner.actor)
+        seen["critic"] = copy.deepcopy(learner.critic)
+        return step(*args, **kwargs)
+
+    learner.actor_opt.step = spy
+    metrics = learner.update(batch)
+    learner.actor_opt.step = step
+    return metrics, seen
+
+
+def eq7_gradient(actor, critic, batch, *, cross_terms: bool = True):
+    """-(1/M) sum_m sum_i sum_j grad_theta a_j . grad_{a_j} Q_i over living agents i, term by term
+    (``cross_terms=False``: only the j = i terms)."""
+    b = as_tensors(batch)
+    alive = b["alive"].float()
+    actions = actor(b["obs"], b["alive"])
+    a = actions.detach().requires_grad_(True)
+    q = critic(b["obs"], a, b["alive"])
+    dq_da = torch.zeros_like(a)  # (M, N, A): entry [m, j] = sum_i alive_i dQ_i/da_j
+    for i in range(N):
+        (g,) = torch.autograd.grad((q[:, i] * alive[:, i]).sum(), a, retain_graph=True)
+        if not cross_terms:
+            g = g * torch.eye(N)[i][None, :, None]
+        dq_da += g
+    objective = -(q * alive).sum(1).mean()
+    grads = torch.autograd.grad(actions, list(actor.parameters()), grad_outputs=-dq_da / len(alive),
+                                allow_unused=True)
+    return objective.item(), [torch.zeros_like(p) if g is None else g for g, p in zip(grads, actor.parameters(),
+                                                                                        strict=True)]
+
+
+@pytest.mark.parametrize("model", ["bicnet", "ind"])
+def test_cross_agent_action_gradients_through_the_learner(model):
+    """dQ_i(s, a_theta(s))/da_j != 0 for every i != j with BiCNet's critic; exactly 0 for ind's."""
+    learner = make_learner(model)
+    b = as_tensors(make_batch())
+    alive = torch.ones(M, N, dtype=torch.bool)
+    a = learner.actor(b["obs"], alive)
+    q = learner.critic(b["obs"], a, alive)
+    for i in range(N):
+        (g,) = torch.autograd.grad(q[:, i].sum(), a, retain_graph=True)
+        per_agent = g.abs().sum((0, 2))  # (N,): how much a_j moves Q_i
+        assert per_agent[i] > 0
+        for j in range(N):
+            if j != i:
+                if model == "bicnet":
+                    assert per_agent[j] > 0, (i, j)
+                else:
+                    assert per_agent[j] == 0, (i, j)
+
+
+@pytest.mark.parametrize("model", ["bicnet", "ind"])
+def test_actor_step_follows_eq7_with_every_q_i(model):
+    learner = make_learner(model)
+    perturb(learner.critic, 3)
+    batch = make_batch()
+    metrics, seen = actor_step_inputs(learner, batch)
+    objective, full = eq7_gradient(seen["actor"], seen["critic"], batch)
+    _, own_only = eq7_gradient(seen["actor"], seen["critic"], batch, cross_terms=False)
+    assert metrics.actor_loss == pytest.approx(objective, rel=1e-5)
+    assert any(g.abs().sum() > 0 for g in seen["grads"])
+    for got, want in zip(seen["grads"], full, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+    differs = any(not torch.allclose(f, o, rtol=1e-4, atol=1e-6) for f, o in zip(full, own_only, strict=True))
+    if model == "bicnet":
+        assert differs  # the Q_i of other agents contribute to agent j's update
+    else:
+        assert not differs  # independent critics: nothing crosses between agents
+
+
+# ---------------------------------------------------------------------------- dead agents
+def scramble_dead(batch, seed: int = 99):
+    """The batch with everything of the dead agents (and the next observation of the dying one) replaced."""
+    rng = np.random.default_rng(seed)
+    out = {k: v.copy() for k, v in batch.items()}
+    dead = ~batch["alive"]
+    gone = ~batch["next_alive"]
+    out["obs"][dead] = 10 * rng.standard_normal(out["obs"][dead].shape)
+    out["action"][dead] = LOW + (HIGH - LOW) * rng.random(out["action"][dead].shape)
+    out["reward"][dead] = 100 * rng.standard_normal(out["reward"][dead].shape)
+    out["next_obs"][gone] = 10 * rng.standard_normal(out["next_obs"][gone].shape)
+    return out
+
+
+@pytest.mark.parametrize("model", ["bicnet", "commnet", "ind", "fc"])
+def test_dead_agents_do_not_move_any_loss_or_update(model):
+    batch = make_batch()
+    assert (~batch["alive"]).sum() == 3 and (batch["alive"] & ~batch["next_alive"]).sum() == 1
+    other = scramble_dead(batch)
+    assert not np.array_equal(other["obs"], batch["obs"]) and not np.array_equal(other["reward"], batch["reward"])
+    first, second = make_learner(model), make_learner(model)
+    for _ in range(2):  # two updates: the second also runs through Adam's moments and the moved targets
+        m1, m2 = first.update(batch), second.update(other)
+        assert m1 == m2
+    for name, ps in all_params(first).items():
+        for p, q in zip(ps, all_params(second)[name], strict=True):
+            assert torch.equal(p, q), name
+
+
+def test_a_living_agents_data_does_move_the_update():
+    """The control for the test above: the same comparison notices a change to a living agent."""
+    batch = make_batch()
+    other = {k: v.copy() for k, v in batch.items()}
+    other["reward"][0, 1] += 1.0
+    first, second = make_learner(), make_learner()
+    m1, m2 = first.update(batch), second.update(other)
+    assert m1.critic_loss != m2.critic_loss
+    assert any(not torch.equal(p, q) for p, q in zip(params(first.critic), params(second.critic), strict=True))
+
+
+# ---------------------------------------------------------------------------- save / restore
+def test_learner_state_round_trip_continues_identically():
+    batch = make_batch()
+    first = make_learner()
+    first.update(batch)
+    second = make_learner(seed=123)  # other initial weights, fresh optimisers
+    second.load_state_dict(copy.deepcopy(first.state_dict()))
+    assert second.updates == 1
+    for _ in range(2):
+        assert first.update(batch) == second.update(batch)
+    for name, ps in all_params(first).items():
+        for p, q in zip(ps, all_params(second)[name], strict=True):
+            assert torch.equal(p, q), name

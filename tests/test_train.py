@@ -1,0 +1,255 @@
+"""The serial trainer: exact resume from checkpoints, the ``bicnet train`` / ``bicnet eval`` commands and
+their refusals of bad checkpoints. Tiny runs only (3 Marines, 2 combats, a few dozen env steps)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from bicnet import cli
+from bicnet import config as cfgmod
+from bicnet.checkpoint import load_checkpoint, save_checkpoint
+from bicnet.train import SerialTrainer, checkpoint_payload, train
+
+TINY = dict(scenario="3m_vs_1sz", num_envs=2, batch_size=8, learning_starts=16, hidden=16, max_steps=20,
+            replay_size=1000, eval_every=10**6, checkpoint_every=10**6, eval_episodes=2, total_steps=64)
+TINY_FLAGS = ["--scenario", "3m_vs_1sz", "--num-envs", "2", "--batch-size", "8", "--learning-starts", "16",
+              "--hidden", "16", "--max-steps", "30", "--eval-every", "1000000", "--checkpoint-every", "1000000",
+              "--eval-episodes", "4", "--replay-size", "1000"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny networks: one intra-op thread is as fast, and far faster when the shared cores are busy."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiny_cfg(run_dir, **changes) -> cfgmod.TrainConfig:
+    return cfgmod.from_dict({**TINY, "run_dir": str(run_dir), **changes})
+
+
+def assert_same(a, b, where="state"):
+    """Deep, exact equality of (nested) state: tensors, arrays, dicts, lists and plain values."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape, where
+        assert torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        b = np.asarray(b)
+        assert a.dtype == b.dtype and a.shape == b.shape, where
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and list(a) == list(b), (where, list(a), list(b))
+        for k in a:
+            assert_same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list | tuple):
+        assert isinstance(b, list | tuple) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, (where, a, b)
+
+
+def assert_same_env(x, y):
+    """Every array of two envs and of their combats, not only those the checkpoint knows of."""
+    for owner, u, v in (("env", x, y), ("combat", x.combat, y.combat)):
+        arrays = [k for k, value in vars(u).items() if isinstance(value, np.ndarray)]
+        assert len(arrays) >= (4 if owner == "env" else 19)
+        for k in arrays:
+            np.testing.assert_array_equal(getattr(u, k), getattr(v, k), err_msg=f"{owner}.{k}")
+
+
+def run_cli(capsys, *argv):
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# ---------------------------------------------------------------------------- resume == uninterrupted
+def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path):
+    whole = train(tiny_cfg(tmp_path / "whole"), steps=64, progress=False)
+
+    cfg = tiny_cfg(tmp_path / "split")
+    train(cfg, steps=32, progress=False)
+    torch.manual_seed(12345)  # whatever the global RNGs hold before the resume must not matter
+    np.random.seed(54321)
+    resumed = train(cfg, steps=64, resume=str(tmp_path / "split" / "checkpoint.pt"), progress=False)
+
+    assert whole.env_steps == resumed.env_steps == 64
+    assert whole.learner.updates == resumed.learner.updates == 25  # from 16 stored transitions on, 2 a step
+    assert len(whole.episodes) > 0  # combats ended and were reset inside the run (max_steps 20)
+    a, b = whole.state_dict(), resumed.state_dict()
+    # the split run also evaluated at its stop (32 steps); the final evaluation is the same
+    assert [e["env_steps"] for e in b.pop("evaluations")] == [32, 64]
+    assert [e["env_steps"] for e in a.pop("evaluations")] == [64]
+    assert whole.evaluations[-1] == resumed.evaluations[-1]
+    assert_same(a, b)  # actor, critic, targets, Adam, replay, noise, RNGs, env and combats, episodes
+    assert_same_env(whole.env, resumed.env)
+    # and the checkpoint the resumed run wrote at its end holds that state
+    saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model="bicnet")["state"]
+    saved.pop("evaluations")
+    assert_same(a, saved, "checkpoint")
+
+
+def test_resume_mid_fight_before_learning_starts_steps_in_lockstep(tmp_path):
+    """Split inside one long episode, after the first shots and before the first update."""
+    cfg = tiny_cfg(tmp_path, max_steps=200)
+    first = SerialTrainer(cfg)
+    for _ in range(6):  # 12 env steps: the units are fighting, nothing learnt yet
+        assert first.step() is None
+    assert (first.env.combat.since_hit < 100).any() and first.replay.oldest_first()["reward"].any()
+    save_checkpoint(tmp_path / "mid.pt", checkpoint_payload(first))
+    torch.manual_seed(7)
+    np.random.seed(7)
+    second = SerialTrainer(cfg)
+    second.load_state_dict(load_checkpoint(tmp_path / "mid.pt", expect_model="bicnet")["state"])
+    for _ in range(14):
+        m1, m2 = first.step(), second.step()
+        assert m1 == m2
+    assert first.learner.updates > 0 and not first.episodes  # still the same episodes
+    assert_same(first.state_dict(), second.state_dict())
+    assert_same_env(first.env, second.env)
+
+
+def test_a_resumed_run_that_starts_differently_is_noticed(tmp_path):
+    """Control for the tests above: the comparison is sensitive to a single extra env step."""
+    cfg = tiny_cfg(tmp_path)
+    first, second = SerialTrainer(cfg), SerialTrainer(cfg)
+    for _ in range(10):
+        first.step()
+        second.step()
+    second.step()
+    second.env_steps = first.env_steps
+    with pytest.raises(AssertionError):
+        assert_same(first.state_dict(), second.state_dict())
+
+
+# ---------------------------------------------------------------------------- refusals of bad checkpoints
+@pytest.fixture(scope="module")
+def bad_checkpoints(tmp_path_factory):
+    """A garbage file, a truncated real checkpoint, a plain torch state_dict and an 'ind' checkpoint."""
+    root = tmp_path_factory.mktemp("bad")
+    trainer = SerialTrainer(tiny_cfg(root / "ind", model="ind"))
+    save_checkpoint(root / "ind.pt", checkpoint_payload(trainer))
+    (root / "garbage.pt").write_bytes(b"this is not a checkpoint\x00\x01" * 10)
+    data = (root / "ind.pt").read_bytes()
+    (root / "truncated.pt").write_bytes(data[: len(data) // 2])
+    torch.save(torch.nn.Linear(3, 2).state_dict(), root / "plain.pt")
+    return root
+
+
+@pytest.mark.parametrize("name, message", [
+    ("garbage.pt", r"cannot be (loaded|read)"),
+    ("truncated.pt", r"cannot be (loaded|read)"),
+    ("plain.pt", r"not a bicnet checkpoint"),
+    ("ind.pt", r"is of model 'ind', expected 'bicnet'"),
+])
+def test_train_resume_refuses_bad_checkpoints(capsys, tmp_path, bad_checkpoints, name, message):
+    path = bad_checkpoints / name
+    code, out, err = run_cli(capsys, "train", "--serial", *TINY_FLAGS, "--model", "bicnet", "--steps", "64",
+                             "--run-dir", tmp_path / "run", "--resume", path)
+    assert code == 2
+    assert err.startswith("bicnet train: error: checkpoint ")
+    assert str(path) in err and re.search(message, err), err
+    assert "Traceback" not in err
+    assert not (tmp_path / "run").exists()  # a refused resume writes nothing
+
+
+@pytest.mark.parametrize("name, message", [
+    ("garbage.pt", r"cannot be (loaded|read)"),
+    ("truncated.pt", r"cannot be (loaded|read)"),
+    ("plain.pt", r"not a bicnet checkpoint"),
+])
+def test_eval_refuses_bad_checkpoints(capsys, bad_checkpoints, name, message):
+    path = bad_checkpoints / name
+    code, out, err = run_cli(capsys, "eval", "--checkpoint", path, "--episodes", "2")
+    assert code == 2
+    assert err.startswith("bicnet eval: error: checkpoint ")
+    assert str(path) in err and re.search(message, err), err
+
+
+def test_train_resume_refuses_a_checkpoint_of_other_networks(capsys, tmp_path, bad_checkpoints):
+    """Same model, other hidden size: a clear message naming the difference, not a size-mismatch traceback."""
+    trainer = SerialTrainer(tiny_cfg(tmp_path / "h16", hidden=16))
+    save_checkpoint(tmp_path / "h16.pt", checkpoint_payload(trainer))
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.toml").write_text("# the run's own config\n")
+    code, out, err = run_cli(capsys, "train", "--serial", *TINY_FLAGS, "--hidden", "32", "--steps", "64",
+                             "--run-dir", tmp_path / "run", "--resume", tmp_path / "h16.pt")
+    assert code == 2
+    assert "does not fit" in err and "hidden 16 (this run: 32)" in err, err
+    assert (tmp_path / "run" / "config.toml").read_text() == "# the run's own config\n"  # left alone
+
+
+# ---------------------------------------------------------------------------- the commands end to end
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory):
+    """``bicnet train --serial`` of BiCNet on 3m_vs_1sz for 64 env steps: (run dir, exit code, stdout)."""
+    run_dir = tmp_path_factory.mktemp("cli") / "run"
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cli.main(["train", "--serial", *TINY_FLAGS, "--model", "bicnet", "--steps", "64",
+                         "--run-dir", str(run_dir)])
+    return run_dir, code, out.getvalue()
+
+
+def test_train_command_writes_the_run(cli_run):
+    run_dir, code, out = cli_run
+    assert code == 0
+    summary = re.search(r"bicnet on 3m_vs_1sz: 64 env steps, 25 updates, greedy win rate (\d\.\d\d) over 4 games "
+                        r"-> (\S+)", out)
+    assert summary, out
+    assert summary.group(2) == str(run_dir)
+    for name in ("checkpoint.pt", "config.toml", "win_rate.png", "evaluations.json"):
+        assert (run_dir / name).is_file(), name
+    assert (run_dir / "win_rate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    evaluations = json.loads((run_dir / "evaluations.json").read_text())
+    assert [e["env_steps"] for e in evaluations] == [64]
+    assert evaluations[0]["win_rate"] == pytest.approx(float(summary.group(1)), abs=0.005)
+    assert 0.0 <= evaluations[0]["win_rate"] <= 1.0
+    cfg = cfgmod.load_toml(run_dir / "config.toml")
+    assert (cfg.model, cfg.scenario, cfg.hidden, cfg.num_envs, cfg.run_dir) == ("bicnet", "3m_vs_1sz", 16, 2,
+                                                                                  str(run_dir))
+    payload = load_checkpoint(run_dir / "checkpoint.pt", expect_model="bicnet")
+    assert payload["config"] == cfgmod.to_dict(cfg)
+    assert payload["state"]["env_steps"] == 64 and payload["state"]["learner"]["updates"] == 25
+
+
+def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
+    run_dir, code, _ = cli_run
+    assert code == 0
+    code, out, err = run_cli(capsys, "eval", "--checkpoint", run_dir / "checkpoint.pt", "--scenario", "5m_vs_5m",
+                             "--episodes", "2", "--json")
+    assert code == 0, err
+    result = json.loads(out)
+    assert (result["scenario"], result["model"], result["episodes"]) == ("5m_vs_5m", "bicnet", 2)
+    assert result["wins"] in (0, 1, 2) and result["win_rate"] == result["wins"] / 2
+
+
+@pytest.fixture(scope="module")
+def fc_checkpoint(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fc")
+    trainer = SerialTrainer(tiny_cfg(root, model="fc", max_steps=30))
+    return save_checkpoint(root / "fc.pt", checkpoint_payload(trainer))
+
+
+def test_eval_runs_an_fc_checkpoint_on_its_own_team(capsys, fc_checkpoint):
+    code, out, err = run_cli(capsys, "eval", "--checkpoint", fc_checkpoint, "--episodes", "2", "--json")
+    assert code == 0, err
+    assert json.loads(out)["scenario"] == "3m_vs_1sz"
+
+
+def test_eval_refuses_an_fc_checkpoint_on_another_team_size(capsys, fc_checkpoint):
+    code, out, err = run_cli(capsys, "eval", "--checkpoint", fc_checkpoint, "--scenario", "5m_vs_5m",
+                             "--episodes", "2")
+    assert code == 2
+    assert err.startswith("bicnet eval: error: ")
+    assert "fc" in err and "3m_vs_1sz" in err and "5m_vs_5m" in err, err
