@@ -187,6 +187,7 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
                 trainer.evaluations.append({"env_steps": trainer.env_steps, "win_rate": win})
                 next_eval += cfg.eval_every
                 plot_curve(trainer, run_dir / "win_rate.png")
+                (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
             if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
                 save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
                 next_ckpt += cfg.checkpoint_every
@@ -198,7 +199,6 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
                 f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
                 f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
                 f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}"))
-    (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
     return trainer
 
 
