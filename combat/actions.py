@@ -62,27 +62,33 @@ def action_space(combat: Combat, team: int = 0) -> ActionSpace:
     return ActionSpace(dims)
 
 
-def validate(actions, batch: int, space: ActionSpace) -> np.ndarray:
-    """The actions as float32 (B, N, A), or an ActionError that names what is wrong."""
+def check_actions(actions, shape: tuple[int, ...], low, high, names, dtype=np.float32, tol: float = 1e-5):
+    """``actions`` as an array of ``shape`` clipped into [low, high], or an ActionError that names the
+    problem: not numeric, the wrong shape, a NaN or inf, or an entry outside its range (``names[k]``
+    names the last axis' entry k, ``low``/``high`` broadcast over that axis)."""
     try:
-        arr = np.asarray(actions, dtype=np.float32)
+        arr = np.asarray(actions, dtype=dtype)
     except (TypeError, ValueError) as err:
         raise ActionError(f"actions must be a numeric array: {err}") from None
-    expected = (batch, len(space.dims), space.size)
-    if arr.shape != expected:
-        raise ActionError(f"actions must have shape (batch, agents, action) = {expected}, got {arr.shape}")
+    if arr.shape != shape:
+        raise ActionError(f"actions must have shape (batch, agents, action) = {shape}, got {arr.shape}")
     bad = ~np.isfinite(arr)
     if bad.any():
         where = tuple(int(i) for i in np.argwhere(bad)[0])
         raise ActionError(f"actions{list(where)} is {arr[where]}: actions must be finite (no NaN or inf)")
-    tol = 1e-5
-    out = (arr < space.low - tol) | (arr > space.high + tol)
+    low, high = np.broadcast_to(low, shape[-1:]), np.broadcast_to(high, shape[-1:])
+    out = (arr < low - tol) | (arr > high + tol)
     if out.any():
         where = tuple(int(i) for i in np.argwhere(out)[0])
-        k = where[2]
-        raise ActionError(f"actions{list(where)} = {arr[where]:.6g} is outside [{space.low[k]:g}, "
-                          f"{space.high[k]:g}] ({ACTION_NAMES[k]})")
-    return np.clip(arr, space.low, space.high)
+        k = where[-1]
+        raise ActionError(f"actions{list(where)} = {arr[where]:.6g} is outside [{low[k]:g}, {high[k]:g}] "
+                          f"({names[k]})")
+    return np.clip(arr, low, high)
+
+
+def validate(actions, batch: int, space: ActionSpace) -> np.ndarray:
+    """The actions as float32 (B, N, A), or an ActionError that names what is wrong."""
+    return check_actions(actions, (batch, len(space.dims), space.size), space.low, space.high, ACTION_NAMES)
 
 
 def to_commands(combat: Combat, actions: np.ndarray, *, team: int = 0, aim_radius: float = 320.0,

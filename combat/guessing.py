@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from combat import rng
-from combat.actions import ActionError
+from combat.actions import check_actions
 from combat.env import StepResult
 
 REWARDS = ("abs", "squared")
@@ -175,20 +175,5 @@ class GuessingEnv:
 
     def _validate(self, actions) -> np.ndarray:
         """The actions as float64 (B, N, 1), or an ActionError that names what is wrong."""
-        try:
-            arr = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError) as err:
-            raise ActionError(f"actions must be a numeric array: {err}") from None
-        expected = (self.batch_size, self.n_agents, 1)
-        if arr.shape != expected:
-            raise ActionError(f"actions must have shape (batch, agents, 1) = {expected}, got {arr.shape}")
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            where = tuple(int(i) for i in np.argwhere(bad)[0])
-            raise ActionError(f"actions{list(where)} is {arr[where]}: actions must be finite (no NaN or inf)")
-        out = (arr < self.action_low - _TOLERANCE) | (arr > self.action_high + _TOLERANCE)
-        if out.any():
-            where = tuple(int(i) for i in np.argwhere(out)[0])
-            raise ActionError(f"actions{list(where)} = {arr[where]:.6g} is outside the range of the sum "
-                              f"[{self.action_low:g}, {self.action_high:g}]")
-        return np.clip(arr, self.action_low, self.action_high)
+        return check_actions(actions, (self.batch_size, self.n_agents, 1), self.action_low, self.action_high,
+                             ("the range of the sum",), dtype=np.float64, tol=_TOLERANCE)

@@ -16,19 +16,14 @@ from bicnet.algorithm import Learner, soft_update
 from bicnet.networks import make_actor, make_critic
 from combat.actions import ACTION_HIGH, ACTION_LOW
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 M, N, D, H = 6, 3, 5, 8  # minibatch, agents, observation features, hidden units
 LOW, HIGH = ACTION_LOW, ACTION_HIGH
 A = len(LOW)
 GAMMA, TAU = 0.9, 0.1
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Tiny networks: one intra-op thread is as fast, and far faster when the shared cores are busy."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def make_learner(model: str = "bicnet", seed: int = 0, **kw) -> Learner:

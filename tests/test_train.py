@@ -17,6 +17,8 @@ from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.train import SerialTrainer, checkpoint_payload, train
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 TINY = dict(scenario="3m_vs_1sz", num_envs=2, batch_size=8, learning_starts=16, hidden=16, max_steps=20,
             replay_size=1000, eval_every=10**6, checkpoint_every=10**6, eval_episodes=2, total_steps=64)
 TINY_FLAGS = ["--scenario", "3m_vs_1sz", "--num-envs", "2", "--batch-size", "8", "--learning-starts", "16",
@@ -24,13 +26,6 @@ TINY_FLAGS = ["--scenario", "3m_vs_1sz", "--num-envs", "2", "--batch-size", "8",
               "--eval-episodes", "4", "--replay-size", "1000"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Tiny networks: one intra-op thread is as fast, and far faster when the shared cores are busy."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def tiny_cfg(run_dir, **changes) -> cfgmod.TrainConfig:
