@@ -2,22 +2,64 @@
 
 Every agent sees one number; every agent's target is the sum of all of them; the reward is
 ``-|action - target|``. Each round is a one-step episode, so the critic regresses ``Q_i`` on the
-reward itself (``done`` is always true) and the actor ascends ``Σ_i Q_i``: the same ``Learner``
-that trains on combats. Rounds are fresh draws, so no replay is needed: each update learns from
-a new batch of rounds played with Gaussian exploration noise.
-
-SL-MLP, the paper's supervised baseline, is a per-agent MLP with 10 hidden units trained by
-regression on the target; it sees only its own number, so its best guess is that number (plus the
-others' mean, zero), and its error is that of ignoring the others.
+reward itself (``done`` is always true, ``gamma = 0``) and the actor ascends ``Σ_i Q_i``: the same
+``Learner`` that trains on combats. Rounds are fresh draws, so no replay is needed: each update
+learns from a new batch of rounds played with Gaussian exploration noise.
 
 The numbers are a Gaussian truncated to [-10, 10]. The paper does not give its width; we use
 ``SIGMA = 1.8``, the width at which SL-MLP's error (the mean absolute sum of the others' numbers,
-``0.8 · σ · sqrt(N - 1)``) reproduces the paper's 2.82 / 4.31 / 6.71 for 5 / 10 / 20 agents.
+``sqrt(2/π) · σ · sqrt(N - 1)``, 2.87 / 4.31 / 6.26) comes close to the paper's 2.82 / 4.31 / 6.71
+for 5 / 10 / 20 agents. At that width the truncation is at 5.6 σ and changes nothing measurable.
+
+Normalisation (what made training work). Inside the training loop everything is in units of the
+target's spread ``s = SIGMA · sqrt(N)`` (4.0 / 5.7 / 8.0 for 5 / 10 / 20 agents): the networks see
+each number divided by ``SIGMA`` (unit variance), output a guess in units of ``s`` within
+``[-ACTION_RANGE, ACTION_RANGE] = [-4, 4]`` (99.99 % of the sums; the env's own range, ``±10 N``,
+is ±12 to ±25 target stds, which put the whole useful range on a sliver of the sigmoid squash),
+and the critic regresses on ``-|a - target| / s``. The same hyper-parameters therefore serve every
+team size. ``GuessPolicy`` puts the scales back: it maps raw numbers to raw guesses.
+
+Defaults (``Settings``), chosen by sweeps on 5 and 10 agents (docs/guessing.md has the figures):
+
+- ``reward``: ``-|a - t| / s``, the paper's metric. A squared reward (tried, raw and with the
+  state-only baseline ``t²`` added) made the critic's extrapolation push the actor to the edges
+  of its range and diverge.
+- ``critic_lr = 3e-3``, 30 times ``actor_lr = 1e-4`` (two time scales: the actor follows a critic
+  that has caught up), both decayed linearly to ``final_lr = 0.1`` of their value over the run.
+  Equal rates of 1e-3 or 2e-3 (the old defaults) drift back up after reaching ~0.7 on 5 agents;
+  ``actor_lr = 3e-4`` is as good on 5 agents but diverges on 10.
+- exploration noise: Gaussian, std ``0.7 s`` at the start decaying geometrically to ``0.3 s``;
+  wide noise is what lets the critic see how Q_i depends on a_i (a constant 0.3 s: 0.63;
+  0.5 s: 0.45; 0.7 -> 0.3 s: 0.41 on 5 agents with 2,500 updates).
+- ``hidden = 32``, ``batch = 128``: hidden 16 is cheaper but learns worse (0.54-1.07); hidden
+  48/64 learn a little more per update but cost more per update than they gain in a one-minute
+  budget; batch 64 or 256 did worse per second.
+- best-of-run: every ``validate_every = 100`` updates the greedy actor plays 1,000 fixed
+  validation rounds (their own seed; training, validation and test rounds never share a draw)
+  and the weights with the best validation reward are the ones returned, so a late collapse
+  of the actor-critic (seen on 10 agents) does not decide the result.
+- updates: 2,500 for 5 agents (40-55 s on this 2-core machine), 3,000 for 10 and 20 agents;
+  torch runs on one thread (``threads = 1``): the networks are small and two threads were 4-20
+  times *slower* on the shared 2-core machine.
+
+Models. ``sl_mlp``, the paper's supervised baseline, is a per-agent MLP with 10 hidden units
+trained by L1 regression on the target; it sees only its own number, so its best guess is that
+number (the others' median, zero), and its error is that of ignoring the others. ``ind`` is the
+same information trained by the actor-critic: the same bound. ``commnet`` and ``bicnet`` are the
+communicating actor-critics. ``gmezo`` is the greedy MDP (agent i sees agents 0..i, through the
+previous agent's action) with episodic zero-order exploration as ``networks.GMEZOCritic``
+documents: every round is an episode; at its start the critic's last layer gets a new random
+perturbation ``zo_scale · u``, the actor climbs the perturbed Q while the critic's own regression
+uses the clean Q (``_GMEZOSwitch``), the round is played by the updated actor with *no* action
+noise, and the zero-order step ``w += zo_lr · (return - baseline) · u`` follows. Its forward-only
+communication bounds its error at the mean over agents of ``sqrt(2/π) σ sqrt(N - 1 - i)``.
 """
 
 from __future__ import annotations
 
+import copy
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 
@@ -26,14 +68,21 @@ import torch
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
+from torch import nn
 
 from bicnet import networks
 from bicnet.algorithm import Learner
 from combat.guessing import GuessingEnv
 
 SIGMA = 1.8
+ACTION_RANGE = 4.0  # the networks' guesses, in units of the target's std
 TABLE_AGENTS = (5, 10, 20)
 TABLE_MODELS = ("sl_mlp", "ind", "commnet", "gmezo", "bicnet")
+RL_MODELS = ("ind", "commnet", "gmezo", "bicnet")
+TEST_STEPS = 10_000
+TEST_SEED = 12345  # test rounds: keys 12345 .. 22344
+VALIDATION_SEED = 10**7  # validation rounds: keys 10^7 .. 10^7 + validation_rounds
+TRAIN_SEED_STRIDE = 10**8  # training seed s plays keys (s + 1) 10^8 onwards: the three sets never meet
 PAPER_TABLE2 = {  # mean |action - target| ± std over 10,000 test steps
     5: {"sl_mlp": (2.82, 2.38), "ind": (13.92, 12.0), "commnet": (0.57, 0.41), "gmezo": (5.92, 7.623),
         "bicnet": (0.52, 0.51)},
@@ -42,6 +91,29 @@ PAPER_TABLE2 = {  # mean |action - target| ± std over 10,000 test steps
     20: {"sl_mlp": (6.71, 5.31), "ind": (19.67, 14.61), "commnet": (3.88, 3.03), "gmezo": (13.65, 11.74),
          "bicnet": (3.12, 2.93)},
 }
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Training hyper-parameters (the module docstring says why these values)."""
+
+    batch: int = 128  # rounds per update
+    hidden: int = 32
+    actor_lr: float = 1e-4
+    critic_lr: float = 3e-3
+    final_lr: float = 0.1  # both learning rates decay linearly to this fraction of their start
+    noise_start: float = 0.7  # exploration std, in units of the target's std; geometric decay ...
+    noise_end: float = 0.3  # ... to this at the last update
+    zo_scale: float = 0.1  # GMEZO: norm of the perturbation of the critic's last layer
+    zo_lr: float = 0.01  # GMEZO: zero-order step size
+    gmezo_action_noise: bool = False  # GMEZO: also add the others' action noise (default: as documented, none)
+    sl_lr: float = 0.01  # SL-MLP: Adam learning rate of the regression
+    validate_every: int = 100  # updates between greedy validation plays (0: keep the last actor)
+    validation_rounds: int = 1000  # fixed rounds (their own seed); the best actor on them is returned
+    threads: int = 1  # torch threads while training
+
+
+DEFAULTS = Settings()
 
 
 @dataclass
@@ -53,87 +125,217 @@ class GuessResult:
     test_steps: int
     updates: int
     seconds: float
+    zero_guess_error: float  # guessing 0, on the same test rounds
+    own_number_error: float  # guessing one's own number (the best without communication)
 
 
 def default_updates(n_agents: int) -> int:
-    """Training budget: enough for 5 agents within a minute on a 2-core machine, more for more agents."""
-    return 3000 if n_agents <= 5 else 4000 if n_agents <= 10 else 6000
+    """Training budget: 2,000 updates for 5 agents (about 45 s here), 3,000 for more."""
+    return 2000 if n_agents <= 5 else 3000
+
+
+def target_std(n_agents: int) -> float:
+    """The std of the sum of ``n_agents`` numbers (the truncation at 5.6 σ is negligible)."""
+    return SIGMA * math.sqrt(n_agents)
+
+
+def analytic_errors(n_agents: int) -> dict[str, float]:
+    """Expected |guess - sum| of guessing 0, one's own number (SL-MLP's and IND's optimum) and of
+    the greedy MDP's best (agent i knows agents 0..i), for Gaussian numbers of std ``SIGMA``."""
+    c = math.sqrt(2 / math.pi) * SIGMA
+    return {"zero_guess": c * math.sqrt(n_agents), "own_number": c * math.sqrt(n_agents - 1),
+            "gmezo_bound": sum(c * math.sqrt(n_agents - 1 - i) for i in range(n_agents)) / n_agents}
 
 
 def _env(n_agents: int, batch: int, seed: int) -> GuessingEnv:
     return GuessingEnv(n_agents, batch, seed=seed, sigma=SIGMA)
 
 
-def _normalised(obs: np.ndarray) -> np.ndarray:
-    return obs / 10.0  # numbers lie in [-10, 10]
+class GuessPolicy(nn.Module):
+    """A trained actor in the game's own units: raw numbers (B, N, 1) -> raw guesses (B, N, 1)."""
+
+    def __init__(self, actor: nn.Module, n_agents: int):
+        super().__init__()
+        self.actor = actor
+        self.scale = target_std(n_agents)
+
+    def forward(self, obs: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs / SIGMA, alive) * self.scale
 
 
-def train(model: str, n_agents: int, *, updates: int | None = None, batch: int = 128, seed: int = 0,
-          hidden: int = 64, lr: float = 0.002, noise: float = 0.1, on_update=None):
-    """Train ``model`` on the guessing game; returns the actor (greedy on normalised numbers)."""
+class _Validator:
+    """Greedy play on fixed validation rounds (disjoint from training and test rounds): remembers
+    the actor weights with the best mean reward so far, so a late collapse costs nothing."""
+
+    def __init__(self, actor: nn.Module, n_agents: int, rounds: int):
+        self.actor, self.scale = actor, target_std(n_agents)
+        self.env = _env(n_agents, rounds, VALIDATION_SEED)
+        self.alive = torch.ones(rounds, n_agents, dtype=torch.bool)
+        self.best, self.state = -math.inf, None
+
+    def check(self) -> float:
+        obs = self.env.reset()  # the same rounds every time
+        with torch.no_grad():
+            guess = self.actor(torch.as_tensor(obs / SIGMA), self.alive).numpy()
+        reward = float(self.env.step(guess * self.scale).reward.mean())
+        if reward > self.best:
+            self.best, self.state = reward, copy.deepcopy(self.actor.state_dict())
+        return reward
+
+    def restore_best(self) -> None:
+        self.check()
+        self.actor.load_state_dict(self.state)
+
+
+class _GMEZOSwitch:
+    """Apply GMEZO's critic perturbation only where ``networks.GMEZOCritic`` says it belongs.
+
+    ``Learner.update`` calls the critic twice: for the regression on the stored actions and for
+    the actor's objective on the actor's own (differentiable) actions. This forward pre-hook turns
+    the perturbation on for the second call only (the actions carry the actor's gradient) and off
+    for the first; the perturbation itself (``perturb``/``clear_perturbation``) stays the critic's.
+    """
+
+    def __init__(self, critic: networks.GMEZOCritic):
+        self.layers = list(critic.head.copies)
+        self.active = False
+        critic.register_forward_pre_hook(self._hook)
+
+    def _hook(self, module, args):
+        on = self.active and args[1].requires_grad
+        for layer in self.layers:
+            layer.perturbed = on
+
+
+def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
+    for group in opt.param_groups:
+        group["lr"] = lr
+
+
+def train(model: str, n_agents: int, *, updates: int | None = None, seed: int = 0,
+          settings: Settings = DEFAULTS, on_update=None) -> GuessPolicy:
+    """Train ``model`` on the guessing game; returns the greedy policy in raw units."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(settings.threads)
+    try:
+        return _train(model, n_agents, updates or default_updates(n_agents), seed, settings, on_update)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPolicy:
     torch.manual_seed(seed)
-    updates = updates or default_updates(n_agents)
-    env = _env(n_agents, batch, seed)
-    low, high = env.action_space.low, env.action_space.high
-    actor = networks.make_actor(model, 1, low, high, n_agents=n_agents, hidden=hidden)
-    alive = np.ones((batch, n_agents), bool)
-    rs = np.random.default_rng(seed)
+    env = _env(n_agents, st.batch, (seed + 1) * TRAIN_SEED_STRIDE)
+    scale = target_std(n_agents)
+    low, high = np.array([-ACTION_RANGE], np.float32), np.array([ACTION_RANGE], np.float32)
+    actor = networks.make_actor(model, 1, low, high, n_agents=n_agents, hidden=st.hidden)
+    alive = np.ones((st.batch, n_agents), bool)
+    validator = _Validator(actor, n_agents, st.validation_rounds) if st.validate_every > 0 else None
+
+    def finish(k: int) -> None:
+        if validator is not None and (k + 1) % st.validate_every == 0:
+            validator.check()
+        if on_update:
+            on_update(k)
+
     obs = env.reset()
     if model == "sl_mlp":
-        opt = torch.optim.Adam(actor.parameters(), lr=lr)
+        opt = torch.optim.Adam(actor.parameters(), lr=st.sl_lr)
         for k in range(updates):
-            target = torch.as_tensor(env.targets, dtype=torch.float32)
-            guess = actor(torch.as_tensor(_normalised(obs)), torch.as_tensor(alive))[..., 0]
+            _set_lr(opt, st.sl_lr * (1 - (1 - st.final_lr) * k / updates))
+            target = torch.as_tensor(env.targets / scale, dtype=torch.float32)
+            guess = actor(torch.as_tensor(obs / SIGMA), torch.as_tensor(alive))[..., 0]
             loss = (guess - target).abs().mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
-            obs = env.step(guess.detach().numpy()[..., None]).obs
-            if on_update:
-                on_update(k)
-        return actor
-    critic = networks.make_critic(model, 1, low, high, n_agents=n_agents, hidden=hidden)
-    learner = Learner(actor, critic, actor_lr=lr, critic_lr=lr, gamma=0.0, tau=0.05)
-    span = float(high[0] - low[0])
+            obs = env.step(guess.detach().numpy()[..., None] * scale).obs
+            finish(k)
+        if validator is not None:
+            validator.restore_best()
+        return GuessPolicy(actor, n_agents)
+    if model not in RL_MODELS:
+        raise ValueError(f"unknown guessing-game model {model!r}; known: {', '.join(TABLE_MODELS)}")
+    critic = networks.make_critic(model, 1, low, high, n_agents=n_agents, hidden=st.hidden)
+    learner = Learner(actor, critic, actor_lr=st.actor_lr, critic_lr=st.critic_lr, gamma=0.0, tau=0.05)
+    gmezo = _GMEZOSwitch(learner.critic) if model == "gmezo" else None
+    rs = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+    baseline = None  # GMEZO: running mean of the rounds' returns
+    batch = None
     for k in range(updates):
-        greedy = learner.act(_normalised(obs), alive)
-        action = np.clip(greedy + rs.normal(0, noise * span / 2, greedy.shape), low, high).astype(np.float32)
-        step = env.step(action)
-        learner.update({
-            "obs": _normalised(step.next_obs), "action": action, "reward": step.reward,
-            "next_obs": _normalised(step.next_obs), "done": step.done, "alive": alive, "next_alive": alive,
-        })
+        frac = k / updates
+        _set_lr(learner.actor_opt, st.actor_lr * (1 - (1 - st.final_lr) * frac))
+        _set_lr(learner.critic_opt, st.critic_lr * (1 - (1 - st.final_lr) * frac))
+        std = st.noise_start * (st.noise_end / st.noise_start) ** frac
+        if gmezo is not None:
+            # A new episode: new perturbation; the actor climbs the perturbed Q on the last rounds.
+            directions = learner.critic.perturb(st.zo_scale, generator)
+            gmezo.active = True
+            if batch is not None:
+                learner.update(batch)
+            gmezo.active = False
+            if not st.gmezo_action_noise:
+                std = 0.0  # parameter-space exploration instead of action noise
+        greedy = learner.act(obs / SIGMA, alive)
+        action = np.clip(greedy + rs.normal(0, std, greedy.shape), low, high).astype(np.float32)
+        step = env.step(action * scale)
+        batch = {
+            "obs": step.next_obs / SIGMA, "action": action, "reward": step.reward / scale,
+            "next_obs": step.next_obs / SIGMA, "done": step.done, "alive": alive, "next_alive": alive,
+        }
+        if gmezo is not None:
+            ret = float(step.reward.mean() / scale)
+            baseline = ret if baseline is None else 0.9 * baseline + 0.1 * ret
+            with torch.no_grad():
+                for w, u in zip(learner.critic.last_layer_weights(), directions, strict=True):
+                    w.add_(u, alpha=st.zo_lr * (ret - baseline))
+            learner.critic.clear_perturbation()
+        else:
+            learner.update(batch)
         obs = step.obs
-        if on_update:
-            on_update(k)
-    return actor
+        finish(k)
+    if validator is not None:
+        validator.restore_best()
+    return GuessPolicy(actor, n_agents)
 
 
-def evaluate(actor, n_agents: int, test_steps: int = 10_000, seed: int = 12345) -> tuple[float, float]:
+def evaluate(policy: nn.Module, n_agents: int, test_steps: int = TEST_STEPS,
+             seed: int = TEST_SEED) -> tuple[float, float]:
     """Mean and std of |action - target| over ``test_steps`` rounds, every agent counted."""
     env = _env(n_agents, test_steps, seed)
     obs = env.reset()
     with torch.no_grad():
-        guess = actor(torch.as_tensor(_normalised(obs)), torch.ones(obs.shape[:2], dtype=torch.bool))[..., 0]
+        guess = policy(torch.as_tensor(obs), torch.ones(obs.shape[:2], dtype=torch.bool))[..., 0]
     err = np.abs(guess.numpy() - env.targets)
     return float(err.mean()), float(err.std())
 
 
+def reference_errors(n_agents: int, test_steps: int = TEST_STEPS, seed: int = TEST_SEED) -> tuple[float, float]:
+    """|guess - sum| of guessing 0 and of guessing one's own number, on the test rounds."""
+    env = _env(n_agents, test_steps, seed)
+    obs = env.reset()[..., 0]
+    return float(np.abs(env.targets).mean()), float(np.abs(obs - env.targets).mean())
+
+
 def run_one(model: str, n_agents: int, *, updates: int | None = None, seed: int = 0, progress: bool = True,
-            label: str | None = None) -> GuessResult:
+            label: str | None = None, settings: Settings = DEFAULTS) -> GuessResult:
     updates = updates or default_updates(n_agents)
     start = time.perf_counter()
     with Progress(disable=not progress, transient=True) as bar:
         task = bar.add_task(label or f"{model}, {n_agents} agents", total=updates)
-        actor = train(model, n_agents, updates=updates, seed=seed, on_update=lambda k: bar.advance(task))
-    mean, std = evaluate(actor, n_agents)
-    return GuessResult(model, n_agents, mean, std, 10_000, updates, time.perf_counter() - start)
+        policy = train(model, n_agents, updates=updates, seed=seed, settings=settings,
+                       on_update=lambda k: bar.advance(task))
+    mean, std = evaluate(policy, n_agents)
+    seconds = time.perf_counter() - start
+    zero, own = reference_errors(n_agents)
+    return GuessResult(model, n_agents, mean, std, TEST_STEPS, updates, seconds, zero, own)
 
 
 def add_arguments(p) -> None:
     p.add_argument("--agents", type=int, default=5, help="number of agents (default 5)")
     p.add_argument("--model", default="bicnet", choices=TABLE_MODELS, help="network (default bicnet)")
-    p.add_argument("--updates", type=int, help="training updates (default: a budget by team size)")
+    p.add_argument("--updates", type=int, help="training updates (default: 2000 for 5 agents, 3000 for more)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--table", action="store_true", help="reproduce all of Table 2 (3 team sizes x 5 models)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
@@ -142,6 +344,8 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     if args.agents < 2:
         raise ValueError(f"--agents must be at least 2, got {args.agents}")
+    if args.updates is not None and args.updates < 1:
+        raise ValueError(f"--updates must be at least 1, got {args.updates}")
     if not args.table:
         r = run_one(args.model, args.agents, updates=args.updates, seed=args.seed, progress=not args.json)
         paper = PAPER_TABLE2.get(args.agents, {}).get(args.model)
@@ -150,10 +354,12 @@ def run(args) -> int:
         else:
             ref = f" (paper: {paper[0]} ± {paper[1]})" if paper else ""
             print(f"guessing game, {r.agents} agents, {r.model}: |action - target| = {r.mean_abs_error:.2f} "
-                  f"± {r.std_abs_error:.2f} over {r.test_steps} test steps{ref}; trained {r.updates} updates "
+                  f"± {r.std_abs_error:.2f} over {r.test_steps} test steps{ref}; guessing 0: "
+                  f"{r.zero_guess_error:.2f}, own number: {r.own_number_error:.2f}; trained {r.updates} updates "
                   f"in {r.seconds:.0f} s")
         return 0
-    results = [run_one(m, n, seed=args.seed, progress=not args.json) for n in TABLE_AGENTS for m in TABLE_MODELS]
+    results = [run_one(m, n, updates=args.updates, seed=args.seed, progress=not args.json)
+               for n in TABLE_AGENTS for m in TABLE_MODELS]
     if args.json:
         print(json.dumps([asdict(r) | {"paper": PAPER_TABLE2[r.agents][r.model]} for r in results], indent=1))
         return 0
@@ -161,11 +367,12 @@ def run(args) -> int:
     table.add_column("agents")
     for m in TABLE_MODELS:
         table.add_column(m, justify="right")
+    table.add_column("guess 0 / own number", justify="right")
     for n in TABLE_AGENTS:
         row = [r for r in results if r.agents == n]
         table.add_row(str(n), *[f"{r.mean_abs_error:.2f}±{r.std_abs_error:.2f} / {PAPER_TABLE2[n][r.model][0]}"
-                                for r in row])
-    console = Console(width=max(Console().width, 120))
+                                for r in row], f"{row[0].zero_guess_error:.2f} / {row[0].own_number_error:.2f}")
+    console = Console(width=max(Console().width, 140))
     console.print(table)
     console.print(f"total time {sum(r.seconds for r in results):.0f} s")
     return 0
