@@ -26,8 +26,9 @@ Defaults (``Settings``), chosen by sweeps on 5 and 10 agents (docs/guessing.md h
   of its range and diverge.
 - ``critic_lr = 3e-3``, 30 times ``actor_lr = 1e-4`` (two time scales: the actor follows a critic
   that has caught up), both decayed linearly to ``final_lr = 0.1`` of their value over the run.
-  Equal rates of 1e-3 or 2e-3 (the old defaults) drift back up after reaching ~0.7 on 5 agents;
-  ``actor_lr = 3e-4`` is as good on 5 agents but diverges on 10.
+  Equal rates (1e-3; the old default was 2e-3) did not learn in 1,500 updates, an actor at 1e-3
+  under a 3e-3 critic reached ~0.7 on 5 agents and drifted back up; ``actor_lr = 3e-4`` is as
+  good as 1e-4 on 5 agents but diverges on 10.
 - exploration noise: Gaussian, std ``0.7 s`` at the start decaying geometrically to ``0.3 s``;
   wide noise is what lets the critic see how Q_i depends on a_i (a constant 0.3 s: 0.63;
   0.5 s: 0.45; 0.7 -> 0.3 s: 0.41 on 5 agents with 2,500 updates).
@@ -38,9 +39,11 @@ Defaults (``Settings``), chosen by sweeps on 5 and 10 agents (docs/guessing.md h
   validation rounds (their own seed; training, validation and test rounds never share a draw)
   and the weights with the best validation reward are the ones returned, so a late collapse
   of the actor-critic (seen on 10 agents) does not decide the result.
-- updates: 2,500 for 5 agents (40-55 s on this 2-core machine), 3,000 for 10 and 20 agents;
-  torch runs on one thread (``threads = 1``): the networks are small and two threads were 4-20
-  times *slower* on the shared 2-core machine.
+- updates: 2,000 for 5 agents (0.39-0.46 over seeds 0-3, about 45 s on this 2-core machine;
+  2,500 gave 0.36-0.39 in about 55 s, too close to the one-minute budget), 5,000 for 10 and
+  20 agents (3,000: 1.04 and 4.17; 5,000: 0.63-0.73 and 3.06; 8,000 on 20 agents: 3.35). Torch
+  runs on one thread (``threads = 1``): the networks are small and two threads were 4-20 times
+  *slower* on the shared 2-core machine.
 
 Models. ``sl_mlp``, the paper's supervised baseline, is a per-agent MLP with 10 hidden units
 trained by L1 regression on the target; it sees only its own number, so its best guess is that
@@ -52,7 +55,18 @@ documents: every round is an episode; at its start the critic's last layer gets 
 perturbation ``zo_scale · u``, the actor climbs the perturbed Q while the critic's own regression
 uses the clean Q (``_GMEZOSwitch``), the round is played by the updated actor with *no* action
 noise, and the zero-order step ``w += zo_lr · (return - baseline) · u`` follows. Its forward-only
-communication bounds its error at the mean over agents of ``sqrt(2/π) σ sqrt(N - 1 - i)``.
+communication bounds its error at the mean over agents of ``sqrt(2/π) σ sqrt(N - 1 - i)``;
+with no action noise its critic sees too little of how Q depends on the actions and it ends near
+guessing 0 (``gmezo_action_noise=True``, the other models' noise, brings it to that bound).
+
+A limit of the library's BiCNet critic, which this module cannot change: ``BiCNetCritic`` ends in
+one linear layer on the concatenated forward and backward GRU states, so ``Q_i`` is a sum
+``f(forward_i) + g(backward_i)``. For an agent in the middle neither half sees all the numbers,
+and ``-|a_i - t|`` is no such sum: only agents 0 and N-1 get a critic that can be exact, the
+others learn through their neighbours' actions, more slowly and less stably as N grows. CommNet's
+critic mixes all agents through two tanh layers and fits Q, so here CommNet beats BiCNet; with an
+MLP head on the BiCNet critic (the paper's "Bi-RNN ... followed by a MLP layer") BiCNet reaches
+0.14 on 5 and 0.09 on 10 agents in 3,000 updates (docs/guessing.md).
 """
 
 from __future__ import annotations
@@ -130,8 +144,8 @@ class GuessResult:
 
 
 def default_updates(n_agents: int) -> int:
-    """Training budget: 2,000 updates for 5 agents (about 45 s here), 3,000 for more."""
-    return 2000 if n_agents <= 5 else 3000
+    """Training budget: 2,000 updates for 5 agents (about 45 s here), 5,000 for more."""
+    return 2000 if n_agents <= 5 else 5000
 
 
 def target_std(n_agents: int) -> float:
@@ -335,7 +349,7 @@ def run_one(model: str, n_agents: int, *, updates: int | None = None, seed: int 
 def add_arguments(p) -> None:
     p.add_argument("--agents", type=int, default=5, help="number of agents (default 5)")
     p.add_argument("--model", default="bicnet", choices=TABLE_MODELS, help="network (default bicnet)")
-    p.add_argument("--updates", type=int, help="training updates (default: 2000 for 5 agents, 3000 for more)")
+    p.add_argument("--updates", type=int, help="training updates (default: 2000 for 5 agents, 5000 for more)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--table", action="store_true", help="reproduce all of Table 2 (3 team sizes x 5 models)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
