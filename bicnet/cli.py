@@ -14,7 +14,7 @@ import sys
 SUBCOMMANDS = {
     "up": ("bicnet.up", "run the main job (today: a scripted demo combat that prints its result and writes a GIF)"),
     "eval": ("bicnet.evaluate", "win rate of a script or a checkpoint against the built-in AI; Table 1's rule grid"),
-    "replay": ("bicnet.record", "record one episode of a scenario as an animated GIF"),
+    "record": ("bicnet.record", "record one episode of a scenario as an animated GIF"),
     "bench": ("bicnet.bench", "benchmarks (bench sim: the simulator's speed and memory)"),
     "train": ("bicnet.train", "train BiCNet or a baseline (--serial: in this one process)"),
     "guess": ("bicnet.guess", "the paper's guessing game (Table 2): train and test a model"),

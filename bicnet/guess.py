@@ -211,7 +211,7 @@ class _GMEZOSwitch:
     """
 
     def __init__(self, critic: networks.GMEZOCritic):
-        self.layers = list(critic.head.copies)
+        self.layers = critic.noisy_layers()
         self.active = False
         critic.register_forward_pre_hook(self._hook)
 

@@ -313,7 +313,13 @@ class BiCNetActor(Actor):
 
 
 class BiCNetCritic(Critic):
-    """encoder of (obs_i, a_i) (per type) -> bidirectional RNN across agents -> linear (per type) -> Q_i."""
+    """encoder of (obs_i, a_i) (per type) -> bidirectional RNN across agents -> MLP head (per type) -> Q_i.
+
+    The head is an MLP, not one linear layer: with a linear head Q_i would be a *sum* of a function
+    of agents 0..i (the forward state) and one of agents i..N-1 (the backward state), which cannot
+    express a Q that couples both halves, such as the guessing game's -|a_i - Σ_j x_j| for a middle
+    agent (docs/guessing.md). The paper's guessing-game net is likewise "Bi-RNN ... followed by a MLP".
+    """
 
     model = "bicnet"
 
@@ -322,7 +328,7 @@ class BiCNetCritic(Critic):
         h = self.hidden
         self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_dim, h, h], last_activation=True))
         self.comm = _recurrent(self.rnn, h, h, bidirectional=True)
-        self.head = PerType(self.n_types, lambda: nn.Linear(2 * h, 1))
+        self.head = PerType(self.n_types, lambda: mlp([2 * h, h, 1], last_activation=False))
 
     def q_values(self, x, alive, type_idx):
         z, _ = self.comm(_masked(self.encoder(x, type_idx), alive))
@@ -513,7 +519,8 @@ class GMEZOCritic(Critic):
         h = self.hidden
         self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_dim, h, h], last_activation=True))
         self.comm = _recurrent(self.rnn, h, h, bidirectional=False)
-        self.head = PerType(self.n_types, lambda: NoisyLinear(h, 1))
+        # an MLP head like BiCNet's critic; only its last layer carries the zero-order noise
+        self.head = PerType(self.n_types, lambda: nn.Sequential(nn.Linear(h, h), nn.ReLU(), NoisyLinear(h, 1)))
 
     def q_values(self, x, alive, type_idx):
         z, _ = self.comm(_masked(self.encoder(x, type_idx), alive))
@@ -521,13 +528,17 @@ class GMEZOCritic(Critic):
 
     def last_layer_weights(self) -> list[nn.Parameter]:
         """The weights that ``perturb`` perturbs: the last layer of each type's head."""
-        return [layer.weight for layer in self.head.copies]
+        return [layer.weight for layer in self.noisy_layers()]
+
+    def noisy_layers(self) -> list[NoisyLinear]:
+        """The noisy last layer of each type's head."""
+        return [copy[-1] for copy in self.head.copies]
 
     @torch.no_grad()
     def perturb(self, scale: float, generator: torch.Generator | None = None) -> list[torch.Tensor]:
         """Draw a new noise direction u (uniform on the unit sphere of the last-layer weights) and
         perturb those weights by ``scale * u`` until the next call; returns u, per last layer."""
-        layers = list(self.head.copies)
+        layers = self.noisy_layers()
         device = generator.device if generator is not None else layers[0].weight.device
         draws = [torch.randn(tuple(layer.weight.shape), generator=generator, device=device) for layer in layers]
         norm = torch.sqrt(sum((d**2).sum() for d in draws))
@@ -540,7 +551,7 @@ class GMEZOCritic(Critic):
     @torch.no_grad()
     def clear_perturbation(self) -> None:
         """Remove the noise: the critic computes exactly what it did before ``perturb``."""
-        for layer in self.head.copies:
+        for layer in self.noisy_layers():
             layer.noise.zero_()
             layer.perturbed = False
 

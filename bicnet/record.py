@@ -1,6 +1,6 @@
-"""``bicnet replay``: play one episode of a scenario with a scripted policy and record it as a GIF.
+"""``bicnet record``: play one episode of a scenario with a scripted policy and record it as a GIF.
 
-``play_and_record`` is the one function that plays and records an episode; ``bicnet replay`` and
+``play_and_record`` is the one function that plays and records an episode; ``bicnet record`` and
 ``bicnet up`` both call it.
 
 The last frame of the GIF is the combat's terminal state (the frame the last side fell, or the
@@ -94,7 +94,7 @@ def _progress(enabled: bool) -> Progress:
 
 
 def add_episode_arguments(parser: argparse.ArgumentParser, *, policy: str, out: str) -> None:
-    """The flags that pick and record an episode, shared by ``bicnet replay`` and ``bicnet up``."""
+    """The flags that pick and record an episode, shared by ``bicnet record`` and ``bicnet up``."""
     parser.add_argument("--scenario", default="5m_vs_5m",
                         help="scenario name or .toml path (default: %(default)s)")
     parser.add_argument("--policy", default=policy,

@@ -2,7 +2,7 @@
 
 Three Marines kite a Zealot (``3m_vs_1zl`` with the ``hit_and_run`` script) against the built-in
 AI: the combat the paper shows BiCNet learning, played here by the hand-written script. The
-episode is played and recorded by ``bicnet.record.play_and_record``, as ``bicnet replay`` does.
+episode is played and recorded by ``bicnet.record.play_and_record``, as ``bicnet record`` does.
 """
 
 from __future__ import annotations

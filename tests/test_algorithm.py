@@ -144,8 +144,8 @@ def test_critic_target_by_hand_with_a_constant_target_critic():
     with torch.no_grad():
         for p in learner.critic_target.parameters():
             p.zero_()
-        learner.critic_target.head.copies[0].bias.fill_(c)
-        learner.critic.head.copies[0].bias.fill_(-100.0)  # the online critic must not be used
+        learner.critic_target.head.copies[0][-1].bias.fill_(c)
+        learner.critic.head.copies[0][-1].bias.fill_(-100.0)  # the online critic must not be used
     batch = make_batch()
     y = learner.critic_targets(as_tensors(batch)).numpy()
     for m in range(M):

@@ -414,7 +414,7 @@ def test_gmezo_perturbation_scale_and_zero_order_step():
     weights = [w.detach().clone() for w in critic.last_layer_weights()]
     u = critic.perturb(0.25)
     assert len(u) == 2
-    for layer, w, d in zip(critic.head.copies, weights, u, strict=True):
+    for layer, w, d in zip(critic.noisy_layers(), weights, u, strict=True):
         torch.testing.assert_close(layer.noise, 0.25 * d)
         assert torch.equal(layer.weight, w)  # the parameters themselves are untouched
     obs, actions, alive = _inputs(n=4)

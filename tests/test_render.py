@@ -1,4 +1,4 @@
-"""Pictures of combats (combat.render) and the commands that record them (bicnet replay, bicnet up)."""
+"""Pictures of combats (combat.render) and the commands that record them (bicnet record, bicnet up)."""
 
 from __future__ import annotations
 
@@ -149,7 +149,7 @@ def test_an_empty_recorder_says_so(tmp_path):
 # ------------------------------------------------------------------------------------------ commands
 def test_replay_writes_the_gif_and_prints_the_result(tmp_path, capsys):
     out = tmp_path / "sub" / "replay.gif"
-    assert cli.main(["replay", "--out", str(out), "--png", "--seed", "2"]) == 0
+    assert cli.main(["record", "--out", str(out), "--png", "--seed", "2"]) == 0
     line = RESULT_LINE.search(capsys.readouterr().out)
     assert line is not None
     scenario, policy, seed, outcome, steps, ours, n_ours, enemies, n_enemies, path = line.groups()
@@ -182,24 +182,24 @@ def test_the_last_frame_is_the_terminal_state(tmp_path):
 
 def test_replay_max_steps_ends_the_episode(tmp_path, capsys):
     out = tmp_path / "r.gif"
-    assert cli.main(["replay", "--policy", "hold", "--max-steps", "5", "--out", str(out)]) == 0
+    assert cli.main(["record", "--policy", "hold", "--max-steps", "5", "--out", str(out)]) == 0
     assert "ran out of steps in 5 steps" in capsys.readouterr().out
     with Image.open(out) as im:
         assert im.n_frames == 6
 
 
 def test_bad_scenario_is_exit_code_2_with_the_known_ones(tmp_path, capsys):
-    assert cli.main(["replay", "--scenario", "nope", "--out", str(tmp_path / "r.gif")]) == 2
+    assert cli.main(["record", "--scenario", "nope", "--out", str(tmp_path / "r.gif")]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("bicnet replay: error: unknown scenario 'nope'")
+    assert err.startswith("bicnet record: error: unknown scenario 'nope'")
     assert "known scenarios:" in err and "5m_vs_5m" in err and "2ds_2t_vs_1u" in err
     assert not (tmp_path / "r.gif").exists()
 
 
 def test_bad_policy_is_exit_code_2_with_the_known_ones(tmp_path, capsys):
-    assert cli.main(["replay", "--policy", "nope", "--out", str(tmp_path / "r.gif")]) == 2
+    assert cli.main(["record", "--policy", "nope", "--out", str(tmp_path / "r.gif")]) == 2
     err = capsys.readouterr().err
-    assert "bicnet replay: error: unknown policy 'nope'; known policies: builtin, weakest" in err
+    assert "bicnet record: error: unknown policy 'nope'; known policies: builtin, weakest" in err
 
 
 def test_up_plays_the_kiting_demo_and_writes_its_gif(tmp_path, capsys):
