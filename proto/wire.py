@@ -1,0 +1,149 @@
+"""The framing every message shares: a msgpack header frame, then one raw frame per numpy array.
+
+Header (msgpack array): ``[MAGIC, version, kind, fields, arrays]`` where ``fields`` is a map of the
+message's scalar fields and ``arrays`` a list of ``[name, dtype, shape]``, one per following frame.
+The magic and the version come first so that a peer of any other layout is still told both
+versions. Arrays travel as raw little-endian bytes (C order); decoding wraps the received buffer
+with ``np.frombuffer`` (no copy), after checking that its length is exactly what dtype and shape
+say. Nothing is ever pickled and object dtypes cannot be expressed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import msgpack
+import numpy as np
+
+PROTOCOL_VERSION = 1
+MAGIC = "bicnet"
+
+# dtypes a message may carry, by their wire name (explicitly little-endian)
+DTYPES = {
+    name: np.dtype(name) for name in ("<f4", "<f8", "<i8", "<i4", "<u8", "<u4", "|u1", "|i1", "|b1", "<i2", "<u2")
+}
+MAX_NDIM = 8
+MAX_ARRAYS = 4096
+MAX_HEADER_BYTES = 4 << 20
+
+
+class ProtocolError(ValueError):
+    """A message that cannot be accepted: the text names what is wrong (type, version, size, shape, dtype)."""
+
+
+def wire_dtype(dtype: np.dtype) -> str:
+    """The wire name of ``dtype`` (little-endian); ProtocolError for a dtype the protocol does not carry."""
+    little = np.dtype(dtype).newbyteorder("<") if np.dtype(dtype).byteorder == ">" else np.dtype(dtype)
+    name = little.str
+    if name not in DTYPES:
+        raise ProtocolError(f"dtype {np.dtype(dtype)} cannot go on the wire (allowed: {', '.join(DTYPES)})")
+    return name
+
+
+def array_frame(name: str, value: Any) -> tuple[list, np.ndarray]:
+    """``([name, dtype, shape], contiguous little-endian array)`` for one numpy array."""
+    if not isinstance(value, np.ndarray):
+        raise ProtocolError(f"array {name!r} must be a numpy array, got {type(value).__name__}")
+    dtype = wire_dtype(value.dtype)
+    array = np.ascontiguousarray(value, dtype=DTYPES[dtype])  # a no-op for the usual C-order native arrays
+    return [name, dtype, list(array.shape)], array
+
+
+def pack(kind: str, fields: dict, arrays: dict[str, np.ndarray]) -> list:
+    """Frames ``[header, *buffers]`` ready for ``socket.send_multipart(frames, copy=False)``."""
+    specs, buffers = [], []
+    for name, value in arrays.items():
+        spec, array = array_frame(name, value)
+        specs.append(spec)
+        buffers.append(memoryview(array).cast("B") if array.size else b"")
+    try:
+        header = msgpack.packb([MAGIC, PROTOCOL_VERSION, kind, fields, specs], use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ProtocolError(f"{kind}: a field cannot be encoded with msgpack: {err}") from None
+    return [header, *buffers]
+
+
+def _unpack_header(frame) -> list:
+    if len(frame) > MAX_HEADER_BYTES:
+        raise ProtocolError(f"message header of {len(frame)} bytes exceeds the limit of {MAX_HEADER_BYTES}")
+    try:
+        header = msgpack.unpackb(frame, raw=False, strict_map_key=True, use_list=True)
+    except Exception as err:  # msgpack raises several unrelated types for garbage; all mean the same here
+        raise ProtocolError(f"not a bicnet message: the header is not valid msgpack ({type(err).__name__})") from None
+    if not isinstance(header, list) or len(header) < 2 or header[0] != MAGIC:
+        raise ProtocolError("not a bicnet message: the header does not start with the bicnet magic")
+    if header[1] != PROTOCOL_VERSION:
+        raise ProtocolError(
+            f"protocol version mismatch: the peer speaks version {header[1]!r}, this side speaks {PROTOCOL_VERSION}"
+        )
+    if len(header) != 5 or not isinstance(header[2], str) or not isinstance(header[3], dict) \
+            or not isinstance(header[4], list):
+        raise ProtocolError("malformed bicnet header: expected [magic, version, kind, fields, arrays]")
+    return header
+
+
+def _shape(name: str, shape: Any) -> tuple[int, ...]:
+    if not isinstance(shape, list) or len(shape) > MAX_NDIM:
+        raise ProtocolError(f"array {name!r}: shape must be a list of at most {MAX_NDIM} sizes, got {shape!r}")
+    for n in shape:
+        if type(n) is not int or n < 0 or n > 2**40:  # type(), not isinstance: bool is an int
+            raise ProtocolError(f"array {name!r}: bad size {n!r} in shape {shape!r}")
+    return tuple(shape)
+
+
+def _array(spec: Any, frame) -> tuple[str, np.ndarray]:
+    if not isinstance(spec, list) or len(spec) != 3 or not isinstance(spec[0], str):
+        raise ProtocolError(f"malformed array description {spec!r}: expected [name, dtype, shape]")
+    name, dtype, shape = spec[0], spec[1], _shape(spec[0], spec[2])
+    if dtype not in DTYPES:
+        raise ProtocolError(f"array {name!r}: dtype {dtype!r} is not allowed (allowed: {', '.join(DTYPES)})")
+    dt = DTYPES[dtype]
+    buf = memoryview(frame)
+    expected = math.prod(shape) * dt.itemsize  # exact Python ints: no overflow for any shape _shape allows
+    if buf.nbytes != expected:
+        raise ProtocolError(
+            f"array {name!r}: {buf.nbytes} bytes received, shape {shape} of {dt} needs {expected} (truncated?)"
+        )
+    return name, np.frombuffer(buf, dtype=dt).reshape(shape)
+
+
+def unpack(frames: Sequence, max_bytes: int | None = None) -> tuple[str, dict, dict[str, np.ndarray]]:
+    """``(kind, fields, arrays)`` from ``pack``'s frames (bytes, memoryviews or zmq Frames); ProtocolError if bad."""
+    if not isinstance(frames, list | tuple) or not frames:
+        raise ProtocolError("empty message: expected at least a header frame")
+    if max_bytes is not None:
+        total = sum(memoryview(f).nbytes for f in frames)
+        if total > max_bytes:
+            raise ProtocolError(f"message of {total} bytes exceeds the limit of {max_bytes} bytes")
+    _, _, kind, fields, specs = _unpack_header(memoryview(frames[0]))
+    if len(specs) > MAX_ARRAYS or len(specs) != len(frames) - 1:
+        raise ProtocolError(
+            f"{kind}: the header describes {len(specs)} array(s) but {len(frames) - 1} data frame(s) came"
+        )
+    arrays: dict[str, np.ndarray] = {}
+    for spec, frame in zip(specs, frames[1:], strict=True):
+        name, array = _array(spec, frame)
+        if name in arrays:
+            raise ProtocolError(f"{kind}: array {name!r} appears twice")
+        arrays[name] = array
+    return kind, fields, arrays
+
+
+def join(frames: Sequence) -> bytes:
+    """One buffer holding all ``frames`` (for Redis values and files), read back by ``split``."""
+    return msgpack.packb([bytes(f) if not isinstance(f, bytes) else f for f in frames], use_bin_type=True)
+
+
+def split(data: bytes | bytearray | memoryview, max_bytes: int | None = None) -> list:
+    """The frames ``join`` packed into ``data``; ProtocolError if it is not such a buffer."""
+    if max_bytes is not None and len(data) > max_bytes:
+        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+    try:
+        frames = msgpack.unpackb(data, raw=False, use_list=True, max_bin_len=len(data))
+    except Exception as err:  # see _unpack_header
+        raise ProtocolError(f"not a bicnet message buffer: not valid msgpack ({type(err).__name__})") from None
+    if not isinstance(frames, list) or not all(isinstance(f, bytes) for f in frames):
+        raise ProtocolError("not a bicnet message buffer: expected a msgpack list of binary frames")
+    return frames
