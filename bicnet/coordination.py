@@ -1,0 +1,354 @@
+"""The Redis coordination plane: weights, the actor registry, run metadata, episode results, evaluations.
+
+Every process of a training run (learner, actors, evaluator, ``bicnet up``'s live view) talks to one
+Redis. Values that are messages are ``proto`` messages (msgpack header + raw little-endian arrays,
+joined into one buffer with ``proto.wire.join``); nothing is pickled. Keys, under a namespace prefix
+(``bicnet:`` unless told otherwise, so that one Redis can hold several runs side by side):
+
+    {ns}run               string   RunMetadata: run id, scenario, model, the full TrainConfig, MLflow
+                                   run id. Written by the learner at start; actors and the evaluator
+                                   read it instead of being given the config by hand.
+    {ns}weights           string   Weights of the latest version (actor network only)
+    {ns}weights:info      hash     version, env_steps, updates, time of those weights; written in the
+                                   same MULTI/EXEC as {ns}weights, so both always agree
+    {ns}weights:new       channel  pub/sub: the new version number, published after each new weights;
+                                   actors check it between env steps (and fall back to reading
+                                   {ns}weights:info after any reconnect, so a missed message is harmless)
+    {ns}actor:{id}        string   Heartbeat of actor {id}, with a TTL: an actor that stops beating
+                                   drops out of the registry by itself
+    {ns}episodes          stream   one entry per finished training episode, field "m": EpisodeResult
+                                   (capped at about ``STREAM_MAXLEN`` entries)
+    {ns}evals             stream   one entry per evaluation, plain fields: version, env_steps,
+                                   win_rate, episodes, gif (path of the recorded episode or "")
+    {ns}learner:status    hash     the learner's live numbers: state, env_steps, updates, updates_s,
+                                   env_steps_s, replay_size, train_win_rate, eval_win_rate,
+                                   weights_version, actors_alive, nonfinite_refused, time
+
+Redis going away is expected (a restart, a network blip): ``Backoff`` spaces the retries of a caller
+that keeps working meanwhile and logs the outage once and the recovery once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+import redis
+
+import proto
+
+DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
+NAMESPACE = "bicnet:"
+STREAM_MAXLEN = 100_000
+REDIS_ERRORS = (redis.ConnectionError, redis.TimeoutError, ConnectionRefusedError, OSError)
+
+log = logging.getLogger("bicnet.coordination")
+
+
+# ---------------------------------------------------------------------- message <-> Redis value
+def to_bytes(message: proto.Message) -> bytes:
+    """One Redis value holding a proto message."""
+    return proto.encode_bytes(message)
+
+
+def from_bytes(cls: type, data: bytes | None) -> Any:
+    """The ``cls`` message stored in ``data`` (None stays None); proto.ProtocolError if it is not one."""
+    if data is None:
+        return None
+    return proto.decode(data, expect=cls)
+
+
+class Coordinator:
+    """One process's view of the coordination plane (see the module docstring for the keys)."""
+
+    def __init__(self, url: str = DEFAULT_REDIS_URL, *, namespace: str = NAMESPACE, timeout: float = 5.0):
+        self.url, self.ns = url, namespace
+        # Short socket timeouts: a dead Redis must fail a call quickly, never hang an actor's loop.
+        self.redis = redis.Redis.from_url(url, socket_timeout=timeout, socket_connect_timeout=timeout,
+                                          health_check_interval=30)
+
+    def key(self, *parts: Any) -> str:
+        return self.ns + ":".join(str(p) for p in parts)
+
+    def ping(self) -> bool:
+        return bool(self.redis.ping())
+
+    def close(self) -> None:
+        self.redis.close()
+
+    # ------------------------------------------------------------------ run metadata
+    def publish_run(self, meta: proto.RunMetadata) -> None:
+        self.redis.set(self.key("run"), to_bytes(meta))
+
+    def run_metadata(self) -> proto.RunMetadata | None:
+        return from_bytes(proto.RunMetadata, self.redis.get(self.key("run")))
+
+    def wait_run_metadata(self, stop: threading.Event, *, poll: float = 0.5, who: str = "") -> proto.RunMetadata | None:
+        """The run metadata once a learner has written it (None if ``stop`` is set first); Redis
+        being down meanwhile is waited out, not an error."""
+        backoff = Backoff(f"{who}redis {self.url}")
+        announced = False
+        while not stop.is_set():
+            if backoff.ready():
+                try:
+                    meta = self.run_metadata()
+                    backoff.succeeded()
+                    if meta is not None:
+                        return meta
+                    if not announced:
+                        log.info("%swaiting for a learner to publish the run metadata at %s", who, self.key("run"))
+                        announced = True
+                except REDIS_ERRORS as err:
+                    backoff.failed(err)
+            stop.wait(poll)
+        return None
+
+    # ------------------------------------------------------------------ weights
+    def publish_weights(self, weights: proto.Weights, *, env_steps: int, updates: int) -> None:
+        """Store ``weights`` as the latest version and notify subscribers (one atomic transaction)."""
+        info = {"version": weights.version, "env_steps": int(env_steps), "updates": int(updates), "time": time.time()}
+        with self.redis.pipeline(transaction=True) as pipe:
+            pipe.set(self.key("weights"), to_bytes(weights))
+            pipe.hset(self.key("weights", "info"), mapping=info)
+            pipe.publish(self.key("weights", "new"), str(weights.version))
+            pipe.execute()
+
+    def weights_info(self) -> dict[str, float] | None:
+        """version, env_steps, updates, time of the latest weights, or None if none was published."""
+        raw = self.redis.hgetall(self.key("weights", "info"))
+        if not raw:
+            return None
+        info = {k.decode(): float(v) for k, v in raw.items()}
+        for name in ("version", "env_steps", "updates"):
+            info[name] = int(info[name])
+        return info
+
+    def weights_version(self) -> int | None:
+        raw = self.redis.hget(self.key("weights", "info"), "version")
+        return None if raw is None else int(raw)
+
+    def fetch_weights(self) -> proto.Weights | None:
+        return from_bytes(proto.Weights, self.redis.get(self.key("weights")))
+
+    def watch_weights(self) -> WeightsWatcher:
+        return WeightsWatcher(self)
+
+    # ------------------------------------------------------------------ actor registry
+    def heartbeat(self, beat: proto.Heartbeat, ttl: float) -> None:
+        self.redis.set(self.key("actor", beat.actor_id), to_bytes(beat), px=max(1, int(ttl * 1000)))
+
+    def actors(self) -> dict[int, proto.Heartbeat]:
+        """The actors whose heartbeat has not expired, by id."""
+        keys = sorted(self.redis.scan_iter(match=self.key("actor", "*"), count=1000))
+        if not keys:
+            return {}
+        beats = [from_bytes(proto.Heartbeat, v) for v in self.redis.mget(keys) if v is not None]
+        return {b.actor_id: b for b in beats}
+
+    # ------------------------------------------------------------------ episode results
+    def report_episodes(self, results: Iterable[proto.EpisodeResult]) -> None:
+        with self.redis.pipeline(transaction=False) as pipe:
+            for result in results:
+                pipe.xadd(self.key("episodes"), {"m": to_bytes(result)}, maxlen=STREAM_MAXLEN, approximate=True)
+            pipe.execute()
+
+    def read_episodes(self, after: str = "0-0", count: int = 10_000) -> tuple[list[proto.EpisodeResult], str]:
+        """Episode results after stream id ``after`` (oldest first) and the id to read after next."""
+        entries = self.redis.xread({self.key("episodes"): after}, count=count)
+        results = []
+        for _, items in entries:
+            for entry_id, fields in items:
+                after = entry_id.decode()
+                results.append(from_bytes(proto.EpisodeResult, fields[b"m"]))
+        return results, after
+
+    # ------------------------------------------------------------------ evaluations
+    def report_eval(self, *, version: int, env_steps: int, win_rate: float, episodes: int, gif: str = "") -> None:
+        fields = {"version": version, "env_steps": env_steps, "win_rate": win_rate, "episodes": episodes, "gif": gif}
+        self.redis.xadd(self.key("evals"), fields, maxlen=STREAM_MAXLEN, approximate=True)
+
+    def read_evals(self, after: str = "0-0") -> tuple[list[dict], str]:
+        """Evaluation results after stream id ``after`` (oldest first) and the id to read after next."""
+        results = []
+        for _, items in self.redis.xread({self.key("evals"): after}, count=10_000):
+            for entry_id, fields in items:
+                after = entry_id.decode()
+                f = {k.decode(): v.decode() for k, v in fields.items()}
+                results.append({"version": int(f["version"]), "env_steps": int(f["env_steps"]),
+                                "win_rate": float(f["win_rate"]), "episodes": int(f["episodes"]), "gif": f["gif"]})
+        return results, after
+
+    # ------------------------------------------------------------------ learner status (live view)
+    def set_status(self, status: dict[str, Any]) -> None:
+        self.redis.hset(self.key("learner", "status"), mapping={k: _scalar(v) for k, v in status.items()})
+
+    def status(self) -> dict[str, str]:
+        return {k.decode(): v.decode() for k, v in self.redis.hgetall(self.key("learner", "status")).items()}
+
+    def learner_state(self) -> str | None:
+        """'running' or 'finished' once a learner has reported, else None."""
+        raw = self.redis.hget(self.key("learner", "status"), "state")
+        return None if raw is None else raw.decode()
+
+
+def _scalar(value: Any) -> str | int | float:
+    if value is None:
+        return ""
+    if isinstance(value, bool | np.bool_):
+        return int(value)
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+# ---------------------------------------------------------------------- weights <-> networks
+def weights_message(module, *, version: int, model: str) -> proto.Weights:
+    """The float32 numpy copy of ``module``'s state dict as a Weights message."""
+    import torch
+
+    tensors = {name: t.detach().to("cpu", torch.float32).numpy().copy() for name, t in module.state_dict().items()}
+    return proto.Weights(version=int(version), model=model, tensors=tensors)
+
+
+def nonfinite_tensors(weights: proto.Weights) -> list[str]:
+    """Names of the tensors holding a NaN or an infinity (weights that must not be published)."""
+    return [name for name, t in weights.tensors.items() if not np.isfinite(t).all()]
+
+
+def load_weights(module, weights: proto.Weights, *, model: str) -> None:
+    """Copy ``weights`` into ``module``; ValueError naming the problem if they are another model's."""
+    import torch
+
+    if weights.model != model:
+        raise ValueError(f"weights version {weights.version} are of model {weights.model!r}, "
+                         f"this process runs {model!r}")
+    state = {name: torch.from_numpy(np.array(t)) for name, t in weights.tensors.items()}
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"weights version {weights.version} do not fit this {model} network: "
+                         f"{str(err).splitlines()[0]}") from None
+
+
+class WeightsWatcher:
+    """Tells a loop, without blocking it, that a new weights version is out.
+
+    ``poll()`` drains the pub/sub channel and returns the newest version announced since the last
+    call (None if none). After a Redis outage the subscription is renewed and the stored version
+    read directly, since notifications sent meanwhile are lost.
+    """
+
+    def __init__(self, coord: Coordinator):
+        self.coord = coord
+        self.channel = coord.key("weights", "new")
+        self._pubsub = None
+        self.backoff = Backoff(f"weights subscription on {coord.url}")
+
+    def poll(self) -> int | None:
+        if not self.backoff.ready():
+            return None
+        try:
+            fresh = self._pubsub is None
+            if fresh:
+                self._pubsub = self.coord.redis.pubsub(ignore_subscribe_messages=True)
+                self._pubsub.subscribe(self.channel)
+            newest = self.coord.weights_version() if fresh else None  # what we may have missed
+            while (message := self._pubsub.get_message(timeout=0)) is not None:
+                if message.get("type") == "message":
+                    version = int(message["data"])
+                    newest = version if newest is None else max(newest, version)
+            self.backoff.succeeded()
+            return newest
+        except REDIS_ERRORS as err:
+            self.backoff.failed(err)
+            self.close()
+            return None
+
+    def close(self) -> None:
+        if self._pubsub is not None:
+            try:
+                self._pubsub.close()
+            except REDIS_ERRORS:
+                pass
+            self._pubsub = None
+
+
+class Backoff:
+    """Exponential back-off between retries of something that fails (Redis, the replay server).
+
+    ``ready()`` says whether to try now; ``failed(err)`` logs the first failure of an outage (one
+    line, not one per retry) and doubles the wait up to ``max_delay``; ``succeeded()`` logs the
+    recovery once and resets the wait.
+    """
+
+    def __init__(self, what: str, *, initial: float = 0.2, max_delay: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic, logger: logging.Logger = log):
+        self.what, self.initial, self.max_delay, self.clock, self.log = what, initial, max_delay, clock, logger
+        self.delay = 0.0
+        self.next_try = 0.0
+        self.failures = 0  # in the current outage
+        self.outages = 0  # over this object's life
+
+    @property
+    def down(self) -> bool:
+        return self.failures > 0
+
+    def ready(self) -> bool:
+        return self.clock() >= self.next_try
+
+    def failed(self, err: BaseException) -> None:
+        if self.failures == 0:
+            self.outages += 1
+            self.log.warning("%s unreachable (%s: %s); retrying with back-off", self.what, type(err).__name__, err)
+        self.failures += 1
+        self.delay = min(self.max_delay, self.delay * 2 if self.delay else self.initial)
+        self.next_try = self.clock() + self.delay
+
+    def succeeded(self) -> None:
+        if self.failures:
+            self.log.warning("%s reachable again after %d failed tries", self.what, self.failures)
+        self.failures, self.delay, self.next_try = 0, 0.0, 0.0
+
+
+# ---------------------------------------------------------------------- what every service shares
+def env_default(name: str, fallback: Any) -> Any:
+    """The default of a flag: environment variable ``name`` if set, else ``fallback`` (a flag wins over both)."""
+    return os.environ.get(name, fallback)
+
+
+def add_redis_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--redis-url", default=env_default("BICNET_REDIS_URL", DEFAULT_REDIS_URL),
+                        help="Redis of the coordination plane (env BICNET_REDIS_URL; default: %(default)s)")
+    parser.add_argument("--namespace", default=env_default("BICNET_NAMESPACE", NAMESPACE),
+                        help="prefix of this run's Redis keys (env BICNET_NAMESPACE; default: %(default)s)")
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGTERM or SIGINT, so that a service's loop ends cleanly (final checkpoint, ...)."""
+    stop = threading.Event()
+
+    def handler(signum, _frame):
+        log.info("received %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def setup_logging(name: str) -> None:
+    """One line per record on stderr, prefixed with the service's name (child logs are read by people)."""
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s",
+                        datefmt="%H:%M:%S", force=True)
+
+
+def ready(line: str) -> None:
+    """The one line a supervisor waits for: printed, flushed, at once."""
+    print(line, flush=True)
