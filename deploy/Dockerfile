@@ -1,8 +1,27 @@
-# The bicnet image: one image for every service (demo today; replay, learner, actors with the next issues).
+# syntax=docker/dockerfile:1
+# The bicnet image: one image for every service (replay, learner, actors, evaluator, and the MLflow
+# server, since mlflow is one of bicnet's dependencies). `docker run IMAGE` prints `bicnet --help`;
+# docker-compose.yml and deploy/k8s/ pick the subcommand.
+#
+#   docker build -f deploy/Dockerfile -t bicnet .                      # CPU torch (the default)
+#   docker build -f deploy/Dockerfile -t bicnet:cuda \
+#       --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu128 .  # a GPU learner
 FROM python:3.11-slim
+
+# Torch comes first, from the index TORCH_INDEX names, so that `pip install .` below finds it
+# installed and never pulls the much larger CUDA wheels from the default index. The range is
+# pyproject.toml's (tests/test_deploy.py checks that the two agree).
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+ARG TORCH_SPEC="torch>=2.4,<2.13.1"
+
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
 WORKDIR /app
-# The CPU build of torch keeps the image small; a GPU learner image overrides this index.
-RUN pip install --no-cache-dir "torch>=2.4,<2.13.1" --index-url https://download.pytorch.org/whl/cpu
+RUN pip install "$TORCH_SPEC" --index-url "$TORCH_INDEX"
+
+# Every package of pyproject.toml's [tool.setuptools.packages.find] include list (the test checks it).
 COPY pyproject.toml README.md ./
 COPY combat combat
 COPY bicnet bicnet
@@ -10,6 +29,15 @@ COPY actors actors
 COPY replay replay
 COPY learner learner
 COPY proto proto
-RUN pip install --no-cache-dir .
+RUN pip install .
+
+# An unprivileged user. The data directories exist in the image, owned by that user, so that the
+# named volumes docker creates over them start with the same owner (Kubernetes: fsGroup 1000).
+RUN useradd --create-home --uid 1000 bicnet \
+    && mkdir -p /runs /snapshots /mlflow \
+    && chown bicnet:bicnet /runs /snapshots /mlflow
+USER bicnet
+WORKDIR /home/bicnet
+
 ENTRYPOINT ["bicnet"]
-CMD ["up"]
+CMD ["--help"]
