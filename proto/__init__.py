@@ -60,10 +60,11 @@ from proto.messages import (
     encode,
     encode_bytes,
 )
-from proto.wire import PROTOCOL_VERSION, ProtocolError
+from proto.wire import PROTOCOL_VERSION, MessageTooLarge, ProtocolError, VersionMismatch
 
 __all__ = [
     "MESSAGES", "PROTOCOL_VERSION", "TRANSITION_FIELDS", "Ack", "EpisodeResult", "Error", "Heartbeat", "Message",
     "PriorityUpdate", "ProtocolError", "RunMetadata", "SampleBatch", "SampleRequest", "Stats", "StatsRequest",
-    "TransitionBatch", "Weights", "check_transitions", "decode", "encode", "encode_bytes",
+    "TransitionBatch", "VersionMismatch", "MessageTooLarge", "Weights", "check_transitions", "decode", "encode",
+    "encode_bytes",
 ]

@@ -33,6 +33,14 @@ class ProtocolError(ValueError):
     """A message that cannot be accepted: the text names what is wrong (type, version, size, shape, dtype)."""
 
 
+class VersionMismatch(ProtocolError):
+    """The peer speaks another protocol version (the text names both)."""
+
+
+class MessageTooLarge(ProtocolError):
+    """The message is larger than the receiver's limit."""
+
+
 def wire_dtype(dtype: np.dtype) -> str:
     """The wire name of ``dtype`` (little-endian); ProtocolError for a dtype the protocol does not carry."""
     little = np.dtype(dtype).newbyteorder("<") if np.dtype(dtype).byteorder == ">" else np.dtype(dtype)
@@ -75,7 +83,7 @@ def _unpack_header(frame) -> list:
     if not isinstance(header, list) or len(header) < 2 or header[0] != MAGIC:
         raise ProtocolError("not a bicnet message: the header does not start with the bicnet magic")
     if header[1] != PROTOCOL_VERSION:
-        raise ProtocolError(
+        raise VersionMismatch(
             f"protocol version mismatch: the peer speaks version {header[1]!r}, this side speaks {PROTOCOL_VERSION}"
         )
     if len(header) != 5 or not isinstance(header[2], str) or not isinstance(header[3], dict) \
@@ -116,7 +124,7 @@ def unpack(frames: Sequence, max_bytes: int | None = None) -> tuple[str, dict, d
     if max_bytes is not None:
         total = sum(memoryview(f).nbytes for f in frames)
         if total > max_bytes:
-            raise ProtocolError(f"message of {total} bytes exceeds the limit of {max_bytes} bytes")
+            raise MessageTooLarge(f"message of {total} bytes exceeds the limit of {max_bytes} bytes")
     _, _, kind, fields, specs = _unpack_header(memoryview(frames[0]))
     if len(specs) > MAX_ARRAYS or len(specs) != len(frames) - 1:
         raise ProtocolError(
@@ -139,7 +147,7 @@ def join(frames: Sequence) -> bytes:
 def split(data: bytes | bytearray | memoryview, max_bytes: int | None = None) -> list:
     """The frames ``join`` packed into ``data``; ProtocolError if it is not such a buffer."""
     if max_bytes is not None and len(data) > max_bytes:
-        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+        raise MessageTooLarge(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
     try:
         frames = msgpack.unpackb(data, raw=False, use_list=True, max_bin_len=len(data))
     except Exception as err:  # see _unpack_header
