@@ -78,6 +78,7 @@ services:
 
   replay:
     <<: *bicnet
+    # 100 000 transitions of 5m_vs_5m take about 0.9 GB (9.2 KB each), in memory and on disk.
     command: ["replay", "--capacity", "${REPLAY_CAPACITY:-100000}", "--snapshot-every", "300"]
     environment:
       <<: *endpoints

@@ -43,7 +43,7 @@ READS = {
     "replay": {"BICNET_SCENARIO", "BICNET_REPLAY_INGEST_BIND", "BICNET_REPLAY_SAMPLE_BIND", "BICNET_REPLAY_SNAPSHOT"},
     "learner": {"BICNET_REDIS_URL", "BICNET_REPLAY_SAMPLE", "MLFLOW_TRACKING_URI", "BICNET_RUN_DIR"},
     "actors": {"BICNET_REDIS_URL", "BICNET_REPLAY_INGEST", "NUM_ACTORS"},
-    "evaluator": {"BICNET_REDIS_URL"},
+    "evaluator": {"BICNET_REDIS_URL", "MLFLOW_TRACKING_URI"},
 }
 # Variables that a library reads by itself, so bicnet's source need not name them.
 LIBRARY_ENV = {"MLFLOW_TRACKING_URI": "mlflow", "OMP_NUM_THREADS": "torch"}
@@ -339,18 +339,28 @@ def _all_env() -> list[tuple[str, str, dict[str, str]]]:
     return found
 
 
+def _source(*packages: str) -> str:
+    return "\n".join(p.read_text() for folder in packages for p in (ROOT / folder).rglob("*.py"))
+
+
+def _named(name: str, source: str) -> bool:
+    return f'"{name}"' in source or f"'{name}'" in source
+
+
 def test_every_variable_set_is_one_that_something_reads():
-    known = set().union(*READS.values()) | set(LIBRARY_ENV)
+    source = _source("bicnet", "actors", "learner", "replay", "proto")
+    # the contract's names for a subcommand not written yet cannot be in the source yet
+    unwritten = set().union(*(names for s, names in READS.items() if s not in cli.SUBCOMMANDS))
     for where, service, env in _all_env():
-        unknown = set(env) - known
-        assert not unknown, f"{where} {service} sets {sorted(unknown)}, which no bicnet service reads"
+        unknown = {n for n in env if n not in LIBRARY_ENV and n not in unwritten and not _named(n, source)}
+        assert not unknown, f"{where} {service} sets {sorted(unknown)}, which no bicnet code reads (a typo?)"
 
 
 def test_each_service_gets_every_variable_it_reads():
     services = set()
     for where, service, env in _all_env():
         missing = READS[service] - set(env)
-        assert not missing, f"{where} {service} lacks {sorted(missing)}: it would fall back to 127.0.0.1 defaults"
+        assert not missing, f"{where} {service} lacks {sorted(missing)}: it would use the defaults (127.0.0.1)"
         services.add((where, service))
     assert services == {(w, s) for w in ("compose", "k8s") for s in READS}
 
@@ -360,9 +370,9 @@ def test_the_cli_reads_the_variables_the_files_set(subcommand):
     if subcommand not in cli.SUBCOMMANDS:
         pytest.skip(f"`bicnet {subcommand}` is not written yet: no {subcommand!r} in bicnet.cli.SUBCOMMANDS")
     package = cli.SUBCOMMANDS[subcommand][0].split(".")[0]
-    source = "\n".join(p.read_text() for folder in {package, "bicnet"} for p in (ROOT / folder).rglob("*.py"))
+    source = _source(*{package, "bicnet"})
     for name in sorted(READS[subcommand] - set(LIBRARY_ENV)):
-        assert f'"{name}"' in source or f"'{name}'" in source, \
+        assert _named(name, source), \
             f"`bicnet {subcommand}` ({package}/, bicnet/) never names {name}: a container setting it is ignored"
 
 

@@ -40,7 +40,9 @@ spec:
       containers:
         - name: replay
           image: bicnet
-          args: ["replay", "--capacity", "1000000", "--snapshot-every", "300"]
+          # A 5m_vs_5m transition is about 9.2 KB (two 5 x 227 float32 observations): 500 000 of
+          # them take 4.6 GB in memory and on disk, twice that while a snapshot replaces the last.
+          args: ["replay", "--capacity", "500000", "--snapshot-every", "300"]
           envFrom:
             - configMapRef:
                 name: bicnet-env
