@@ -476,6 +476,9 @@ def test_the_rendered_kustomizations_are_valid(folder):
     if folder == K8S_GPU:
         assert gpus == 1 and learner["args"][-2:] == GPU_FLAGS and learner["image"] == "bicnet:cuda"
         assert learner["resources"]["requests"], "the patch dropped the base's CPU and memory requests"
+        images = {n: only_container(w)["image"] for n, w in workloads(rendered).items() if n != "learner"}
+        base = {n: only_container(w)["image"] for n, w in workloads(kustomize(K8S_BASE)).items() if n != "learner"}
+        assert images == base, "the overlay changed the image of services other than the learner"
     else:
         assert gpus is None, "a GPU limit in the base leaves the learner Pending on a cluster without GPUs"
         assert all(only_container(w)["image"] != "bicnet" for w in workloads(rendered).values()), "untagged image"

@@ -1,0 +1,193 @@
+"""One actor: a batch of combats stepped with the current policy plus its own OU noise.
+
+``Actor.step()`` is one batched env step: pick up a newer weights version if one was announced,
+act, send the transitions to the replay (any object with ``.add(batch)``: a ``replay.client.ReplayAdder``
+or, serially in one process, an in-process buffer's adder), report finished episodes and, when
+due, a heartbeat. The same class runs inside ``bicnet actors``' child processes and, in tests and
+debugging, directly in one process.
+
+Exploration is spread across actors as Ape-X spreads its epsilons: actor i of N scales the run's
+scheduled OU sigma by ``spread ** (i / (N - 1))``, so actor 0 explores with the full sigma and the
+last with ``spread`` times it (``noise_scale``). Each actor's combats and noise have their own seed,
+``cfg.seed + 10_000 * (actor_id + 1)``.
+
+Redis may go away at any time: episode results wait in a bounded queue and heartbeats are skipped
+until it is back (one log line each way); the replay adder reconnects on its own.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+import proto
+from bicnet.coordination import REDIS_ERRORS, Backoff, Coordinator, load_weights
+from bicnet.noise import OUNoise, linear_schedule
+from bicnet.replay_buffer import Batch
+from bicnet.train import build_env, build_learner
+
+log = logging.getLogger("bicnet.actor")
+
+SEED_STRIDE = 10_000
+MAX_PENDING_EPISODES = 10_000
+
+
+def actor_seed(base_seed: int, actor_id: int) -> int:
+    return int(base_seed) + SEED_STRIDE * (int(actor_id) + 1)
+
+
+def noise_scale(actor_id: int, num_actors: int, spread: float) -> float:
+    """The factor on the run's OU sigma for actor ``actor_id`` of ``num_actors`` (1 down to ``spread``)."""
+    if not 0 <= actor_id < num_actors:
+        raise ValueError(f"actor id {actor_id} is outside 0..{num_actors - 1}")
+    if not 0 < spread <= 1:
+        raise ValueError(f"noise spread must be in (0, 1], got {spread}")
+    return 1.0 if num_actors == 1 else float(spread ** (actor_id / (num_actors - 1)))
+
+
+def explore(env, act: Callable, noise: OUNoise, obs: np.ndarray, alive: np.ndarray):
+    """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges.
+
+    Returns the ``StepResult`` and the transition batch of the step (the replay buffer's 7 fields).
+    Finished combats get their noise reset. The serial trainer's acting half does the same.
+    """
+    low, high = env.action_space.low, env.action_space.high
+    action = np.clip(act(obs, alive) + noise.sample() * (high - low), low, high).astype(np.float32)
+    r = env.step(action)
+    batch = {"obs": obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
+             "done": r.done & ~r.truncated, "alive": alive, "next_alive": r.next_alive}
+    noise.reset(r.done)
+    return r, batch
+
+
+class Actor:
+    """See the module docstring. ``coord`` may be None (no weights updates, no reports: a bare actor);
+    ``stop`` (a threading.Event) ends a wait for the replay server."""
+
+    def __init__(self, cfg, actor_id: int, adder, coord: Coordinator | None = None, *, num_actors: int = 1,
+                 noise_spread: float = 0.2, heartbeat_every: float = 1.0, heartbeat_ttl: float = 5.0,
+                 stop=None, clock: Callable[[], float] = time.monotonic):
+        import torch
+
+        self.cfg = replace(cfg, device="cpu")  # actors act on CPU; the learner may train on a GPU
+        self.actor_id, self.num_actors, self.adder, self.coord, self.clock = actor_id, num_actors, adder, coord, clock
+        self.noise_factor = noise_scale(actor_id, num_actors, noise_spread)
+        self.heartbeat_every, self.heartbeat_ttl = heartbeat_every, heartbeat_ttl
+        self.seed = actor_seed(cfg.seed, actor_id)
+        torch.manual_seed(self.seed)
+        self.env = build_env(self.cfg, self.cfg.num_envs, seed=self.seed, stochastic_attack=self.cfg.stochastic_attack)
+        self.policy = build_learner(self.cfg, self.env)  # only its actor network is used
+        shape = (self.cfg.num_envs, self.env.n_agents, self.env.action_space.size)
+        self.noise = OUNoise(shape, theta=self.cfg.ou_theta, sigma=self.cfg.ou_sigma, seed=self.seed)
+        self.obs, self.alive = self.env.observe(), self.env.alive
+        self.weights_version = -1  # -1: the network's random initialisation, never published
+        self.env_steps = 0
+        self.episodes = 0
+        self.stopped = False  # the learner said the run is finished
+        self.pending: deque[proto.EpisodeResult] = deque(maxlen=MAX_PENDING_EPISODES)
+        self.watcher = coord.watch_weights() if coord is not None else None
+        self.redis_backoff = Backoff(f"actor {actor_id}: redis", logger=log)
+        self.replay_backoff = Backoff(f"actor {actor_id}: replay server", logger=log)
+        self.stop = stop
+        self.next_beat = 0.0
+
+    # ------------------------------------------------------------------ weights
+    def load(self, weights: proto.Weights) -> None:
+        load_weights(self.policy.actor, weights, model=self.cfg.model)
+        self.weights_version = weights.version
+
+    def refresh_weights(self) -> bool:
+        """Load the published weights if they differ from ours; True if they were loaded."""
+        if self.coord is None:
+            return False
+        announced = self.watcher.poll()
+        if announced is None or announced == self.weights_version:
+            return False
+        try:
+            weights = self.coord.fetch_weights()
+        except REDIS_ERRORS as err:
+            self.redis_backoff.failed(err)
+            return False
+        if weights is None or weights.version == self.weights_version:
+            return False
+        self.load(weights)
+        return True
+
+    def wait_for_weights(self, stop, poll: float = 0.2) -> bool:
+        """Block until a first weights version is loaded (True) or ``stop`` is set (False)."""
+        while not stop.is_set():
+            if self.refresh_weights() or self.weights_version >= 0:
+                return True
+            stop.wait(poll)
+        return False
+
+    # ------------------------------------------------------------------ acting
+    def sigma(self) -> float:
+        """The scheduled OU sigma, on this actor's estimate of the run's env steps, times its spread factor."""
+        cfg = self.cfg
+        run_steps = self.env_steps * self.num_actors
+        return self.noise_factor * linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, run_steps)
+
+    def step(self) -> Batch:
+        """One batched env step (see the module docstring); returns the transition batch sent."""
+        self.refresh_weights()
+        self.noise.sigma = self.sigma()
+        r, batch = explore(self.env, self.policy.act, self.noise, self.obs, self.alive)
+        self.send(batch)
+        self.obs, self.alive = r.obs, r.alive
+        self.env_steps += self.cfg.num_envs
+        for slot in np.flatnonzero(r.done):
+            self.episodes += 1
+            self.pending.append(proto.EpisodeResult(
+                actor_id=self.actor_id, won=bool(r.won[slot]), return_=float(r.episode_return[slot]),
+                length=int(r.length[slot]), weights_version=max(self.weights_version, 0), env_steps=self.env_steps))
+        self.report()
+        return batch
+
+    def send(self, batch: Batch) -> bool:
+        """Add ``batch`` to the replay, retrying while the server is away (nothing is dropped) unless
+        ``self.stop`` is set meanwhile; True once it was taken."""
+        while True:
+            try:
+                self.adder.add(batch)
+                self.replay_backoff.succeeded()
+                return True
+            except TimeoutError as err:  # the adder waited its timeout: server down, or holding back
+                self.replay_backoff.failed(err)
+                self.report()  # heartbeats go on: a waiting actor is alive
+                if self.stop is not None and self.stop.is_set():
+                    return False
+
+    # ------------------------------------------------------------------ reporting
+    def report(self) -> None:
+        """Send queued episode results and, when due, a heartbeat; a Redis outage only delays them."""
+        if self.coord is None or not self.redis_backoff.ready():
+            return
+        try:
+            if self.pending:
+                self.coord.report_episodes(list(self.pending))
+                self.pending.clear()
+            if self.clock() >= self.next_beat:
+                self.coord.heartbeat(self.heartbeat(), self.heartbeat_ttl)
+                self.stopped = self.coord.learner_state() == "finished"
+                self.next_beat = self.clock() + self.heartbeat_every
+            self.redis_backoff.succeeded()
+        except REDIS_ERRORS as err:
+            self.redis_backoff.failed(err)
+
+    def heartbeat(self) -> proto.Heartbeat:
+        return proto.Heartbeat(actor_id=self.actor_id, pid=os.getpid(), env_steps=self.env_steps,
+                               weights_version=self.weights_version, time=time.time())
+
+    def close(self) -> None:
+        if self.watcher is not None:
+            self.watcher.close()
+        close = getattr(self.adder, "close", None)
+        if close is not None:
+            close()

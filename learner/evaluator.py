@@ -1,0 +1,166 @@
+"""``bicnet evaluator``: the greedy policy of each new weights version against the built-in AI.
+
+A process of its own, so that training never waits for evaluation. It reads the run metadata from
+Redis, then whenever a weights version at least ``--every`` versions past the last one it evaluated
+is announced (it always takes the latest, skipping versions published while it was busy), it
+plays ``eval_episodes`` greedy games (100 by default, the paper's count) with
+``bicnet.train.evaluate_policy``, records one more greedy episode as a GIF, and writes the result
+to the Redis ``evals`` stream, from which the learner logs ``eval_win_rate`` to MLflow. The GIF goes
+to MLflow as an artifact of the run (``eval/``) directly from here, when a tracking URI is known.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import proto
+from bicnet import config as cfgmod
+from bicnet import coordination as co
+
+log = logging.getLogger("bicnet.evaluator")
+
+EVAL_SEED = 1_000_000  # evaluation combats never coincide with an actor's (actor seeds are far below)
+
+
+def record_greedy_episode(policy, cfg, path: str | Path, *, seed: int = EVAL_SEED, scale: float = 0.6) -> Path:
+    """Play one greedy episode of ``cfg.scenario`` with ``policy.act`` and write it as a GIF."""
+    from combat.env import CombatEnv
+    from combat.render import Recorder
+
+    env = CombatEnv(cfg.scenario, 1, seed=seed, frame_skip=cfg.frame_skip, max_steps=cfg.max_steps,
+                    auto_reset=False)
+    recorder = Recorder(scale=scale, max_frames=150)
+    recorder.capture(env.combat, 0)
+    obs, alive = env.observe(), env.alive
+    while True:
+        r = env.step(policy.act(obs, alive))
+        recorder.capture(env.combat, 0)
+        if r.done[0]:
+            break
+        obs, alive = r.obs, r.alive
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return recorder.save_gif(path)
+
+
+class Evaluator:
+    """Evaluates weights versions of one run; ``run(stop)`` is the service, ``evaluate`` one evaluation."""
+
+    def __init__(self, cfg, coord: co.Coordinator, out_dir: str | Path, *, every: int = 1,
+                 episodes: int | None = None, tracker=None, gif: bool = True):
+        from bicnet.train import build_env, build_learner
+
+        self.cfg = replace(cfg, device="cpu")
+        self.coord, self.out_dir, self.every, self.tracker, self.gif = coord, Path(out_dir), every, tracker, gif
+        self.episodes = episodes or cfg.eval_episodes
+        self.policy = build_learner(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
+        self.mlflow: tuple[str | None, str | None] = (None, None)  # (URI or None: the learner's, run id)
+        self.last_version: int | None = None
+        self.results: list[dict] = []
+
+    def _tracker(self):
+        """The learner's MLflow run, opened at the first GIF (the learner's status names its store)."""
+        uri, run_id = self.mlflow
+        if self.tracker is None and run_id:
+            from learner.tracking import Tracker
+
+            uri = uri or self.coord.status().get("mlflow_uri")
+            if uri:
+                self.tracker = Tracker(uri)
+                self.tracker.run_id = run_id
+        return self.tracker
+
+    def due(self, version: int | None) -> bool:
+        return version is not None and (self.last_version is None or version >= self.last_version + self.every)
+
+    def evaluate(self, weights: proto.Weights, env_steps: int) -> dict:
+        """Play the games, record the GIF, write the result to Redis (and the GIF to MLflow)."""
+        from bicnet.train import evaluate_policy
+
+        co.load_weights(self.policy.actor, weights, model=self.cfg.model)
+        win = evaluate_policy(self.policy, self.cfg, self.episodes)
+        gif = ""
+        if self.gif:
+            path = record_greedy_episode(self.policy, self.cfg, self.out_dir / f"eval_v{weights.version:05d}.gif")
+            gif = str(path)
+            tracker = self._tracker()
+            if tracker is not None:
+                tracker.log_artifact(path, "eval")
+        result = {"version": weights.version, "env_steps": env_steps, "win_rate": win, "episodes": self.episodes,
+                  "gif": gif}
+        self.coord.report_eval(**result)
+        self.results.append(result)
+        self.last_version = weights.version
+        log.info("weights version %d (%d env steps): win rate %.2f over %d greedy games", weights.version,
+                 env_steps, win, self.episodes)
+        return result
+
+    def poll(self, watcher: co.WeightsWatcher) -> dict | None:
+        """Evaluate the latest weights if a due version was announced; the result, or None."""
+        if not self.due(watcher.poll()):
+            return None
+        info, weights = self.coord.weights_info(), self.coord.fetch_weights()
+        if weights is None or not self.due(weights.version):
+            return None
+        # info and weights are read apart: env_steps belongs to the version info names, close enough if newer
+        return self.evaluate(weights, info["env_steps"] if info else 0)
+
+    def run(self, stop: threading.Event, poll: float = 0.2) -> None:
+        watcher = self.coord.watch_weights()
+        backoff = co.Backoff("evaluator: redis", logger=log)
+        while not stop.is_set():
+            if backoff.ready():
+                try:
+                    self.poll(watcher)
+                    if self.coord.learner_state() == "finished" and not self.due(self.coord.weights_version()):
+                        log.info("the learner finished the run and its last weights are evaluated")
+                        break
+                    backoff.succeeded()
+                except co.REDIS_ERRORS as err:
+                    backoff.failed(err)
+            stop.wait(poll)
+        watcher.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    co.add_redis_flag(p)
+    p.add_argument("--every", type=int, default=int(co.env_default("BICNET_EVAL_EVERY", 1)),
+                   help="evaluate every this many weights versions, the latest one each time "
+                        "(env BICNET_EVAL_EVERY; default: %(default)s)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="greedy games per evaluation (default: the run's eval_episodes, 100)")
+    p.add_argument("--mlflow-uri", default=co.env_default("MLFLOW_TRACKING_URI", None),
+                   help="MLflow tracking URI for the GIFs (env MLFLOW_TRACKING_URI; default: the learner's, "
+                        "from its status in Redis)")
+    p.add_argument("--out-dir", default=co.env_default("BICNET_EVAL_DIR", None),
+                   help="where the GIFs go (env BICNET_EVAL_DIR; default: RUN_DIR/eval)")
+    p.add_argument("--no-gif", action="store_true", help="do not record an evaluation episode")
+
+
+def run(args) -> int:
+    if args.every < 1:
+        raise ValueError(f"--every must be at least 1, got {args.every}")
+    if args.episodes is not None and args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    co.setup_logging("evaluator")
+    import torch
+
+    torch.set_num_threads(1)
+    stop = co.stop_on_signals()
+    coord = co.Coordinator(args.redis_url, namespace=args.namespace)
+    meta = coord.wait_run_metadata(stop, who="evaluator: ")
+    if meta is None:
+        return 0
+    cfg = cfgmod.from_dict(meta.config)
+    evaluator = Evaluator(cfg, coord, args.out_dir or Path(cfg.run_dir) / "eval", every=args.every,
+                          episodes=args.episodes, gif=not args.no_gif)
+    evaluator.mlflow = (args.mlflow_uri, meta.mlflow_run_id)
+    co.ready(f"evaluator ready: run {meta.run_id} ({cfg.model} on {cfg.scenario}), {evaluator.episodes} games "
+             f"every {args.every} weights version(s), redis {args.redis_url}")
+    evaluator.run(stop)
+    coord.close()
+    return 0

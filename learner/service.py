@@ -1,0 +1,439 @@
+"""``bicnet learner``: trains from the replay server, publishes weights, tracks the run in MLflow.
+
+At start the learner resumes from ``{run_dir}/checkpoint.pt`` if there is one (same run id, same
+MLflow run, step counters, networks, optimisers and stream positions), else opens a new MLflow
+run with the whole config as params. It then writes the run metadata to Redis (actors and the
+evaluator read it) and publishes its weights, and loops:
+
+- once the replay holds ``learning_starts`` transitions: sample a minibatch, ``Learner.update``;
+  at most ``updates_per_insert`` updates per transition in the replay (by default the serial
+  trainer's ratio, ``updates_per_step / num_envs``), so that slow actors are not over-fitted to;
+- every ``publish_every`` updates: publish the actor's weights as the next version, unless a
+  tensor is not finite (then it is logged, counted as ``nonfinite_refused``, and not published);
+- every ``status_every`` seconds: read the episode stream (env steps are the summed lengths of the
+  actors' finished episodes) and the evaluation stream, write the status hash;
+- every ``log_every`` seconds: MLflow metrics at step = env steps;
+- every ``checkpoint_every`` env steps, at ``total_steps`` and on SIGTERM/SIGINT: an atomic
+  checkpoint (also logged as an MLflow artifact, with the win-rate curve PNG).
+
+When env steps reach ``total_steps`` the status says ``finished`` (actors then stop), the final
+model is logged, and the MLflow run is closed. Redis outages are ridden out: training goes on, and
+the metadata and weights are written again once Redis is back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import proto
+from bicnet import config as cfgmod
+from bicnet import coordination as co
+
+log = logging.getLogger("bicnet.learner")
+
+DEFAULT_SAMPLE = "tcp://127.0.0.1:5556"
+SHAPE_KEYS = ("scenario", "model", "hidden", "rnn")  # what a checkpoint's networks are tied to
+TRAIN_WINDOW = 100  # episodes in the running training win rate
+SAMPLE_TIMEOUT = 5.0  # seconds a sample or stats request may wait before the learner logs and goes on
+
+
+@dataclass
+class Settings:
+    """The learner service's own settings (the algorithm's are TrainConfig's)."""
+
+    publish_every: int = 20
+    """updates between weight publications"""
+    updates_per_insert: float | None = None
+    """most updates per transition inserted (None: updates_per_step / num_envs; 0: no limit)"""
+    status_every: float = 1.0
+    """seconds between reads of the episode stream and writes of the status hash"""
+    log_every: float = 5.0
+    """seconds between MLflow metric logs"""
+
+
+class LearnerService:
+    """The learner's state and loop; ``run(stop)`` is the service, ``step()`` one iteration of it."""
+
+    def __init__(self, cfg, coord: co.Coordinator, replay, tracker, settings: Settings | None = None):
+        import torch
+
+        from bicnet.train import build_env, build_learner
+
+        self.cfg, self.coord, self.replay, self.tracker = cfg, coord, replay, tracker
+        self.settings = settings or Settings()
+        torch.manual_seed(cfg.seed)
+        self.learner = build_learner(cfg, build_env(cfg, 1, seed=cfg.seed, stochastic_attack=False))
+        self.rng = np.random.default_rng(cfg.seed)
+        self.run_dir = Path(cfg.run_dir)
+        self.checkpoint_path = self.run_dir / "checkpoint.pt"
+        self.run_id = uuid.uuid4().hex[:12]
+        self.mlflow_run_id: str | None = None
+        self.env_steps = 0
+        self.version = -1  # latest published weights version
+        self.nonfinite_refused = 0
+        self.episodes: list[dict] = []  # won, return, length, env_steps, actor_id, weights_version
+        self.evaluations: list[dict] = []  # env_steps, win_rate, version
+        self.cursors = {"episodes": "0-0", "evals": "0-0"}  # Redis stream positions read so far
+        self._latest: proto.Weights | None = None  # the last weights this process published
+        self._announced = False  # metadata and weights are in Redis
+        self._counters: dict[str, float] = {}
+        self._counters_at = -1.0
+        self.redis_backoff = co.Backoff("learner: redis", logger=log)
+        self.replay_backoff = co.Backoff("learner: replay server", logger=log)
+        self._window = _Window()
+        self._next_status = self._next_log = 0.0
+        self._next_ckpt = cfg.checkpoint_every
+        self.learning = False
+
+    # ------------------------------------------------------------------ start
+    def start(self) -> None:
+        if self.checkpoint_path.exists():
+            self._resume()
+        else:
+            self.mlflow_run_id = self.tracker.start(params=_params(self.cfg, self.settings),
+                                                    name=f"{self.cfg.model}-{self.cfg.scenario}-{self.run_id}")
+        self._next_ckpt = (self.env_steps // self.cfg.checkpoint_every + 1) * self.cfg.checkpoint_every
+        cfgmod.save(self.cfg, self.run_dir / "config.toml")
+        self._talk_to_redis()
+
+    def metadata(self) -> proto.RunMetadata:
+        return proto.RunMetadata(run_id=self.run_id, scenario=self.cfg.scenario, model=self.cfg.model,
+                                 config=cfgmod.to_dict(self.cfg), mlflow_run_id=self.mlflow_run_id)
+
+    def _announce(self) -> None:
+        """Write the run metadata and publish the weights (again, after a Redis outage: Redis may have
+        come back empty). Versions go on from the highest one stored, which after a restart may be
+        past this checkpoint's."""
+        self.coord.publish_run(self.metadata())
+        if self._latest is None:
+            published = self.coord.weights_version()
+            self.version = max(self.version, published if published is not None else -1)
+            self.publish()
+        else:
+            self.coord.publish_weights(self._latest, env_steps=self.env_steps, updates=self.learner.updates)
+        self._announced = True
+
+    # ------------------------------------------------------------------ weights
+    def publish(self) -> bool:
+        """Publish the actor's weights as the next version; False (and counted) if any is not finite."""
+        weights = co.weights_message(self.learner.actor, version=self.version + 1, model=self.cfg.model)
+        bad = co.nonfinite_tensors(weights)
+        if bad:
+            self.nonfinite_refused += 1
+            log.error("not publishing weights after update %d: non-finite values in %s (%d refused so far)",
+                      self.learner.updates, ", ".join(bad[:5]), self.nonfinite_refused)
+            return False
+        self.coord.publish_weights(weights, env_steps=self.env_steps, updates=self.learner.updates)
+        self.version = weights.version
+        self._latest = weights
+        return True
+
+    # ------------------------------------------------------------------ the loop
+    def step(self) -> bool:
+        """One iteration: an update if the replay allows one, and whatever is due; False once finished."""
+        updated = self._train()
+        now = time.monotonic()
+        if now >= self._next_status:
+            self._next_status = now + self.settings.status_every
+            self._talk_to_redis()
+        if now >= self._next_log:
+            self._next_log = now + self.settings.log_every
+            self.log_metrics()
+        if self.env_steps >= self._next_ckpt and not self.finished:  # the final one is stop()'s
+            self._next_ckpt = (self.env_steps // self.cfg.checkpoint_every + 1) * self.cfg.checkpoint_every
+            self.checkpoint()
+        if not updated:
+            time.sleep(0.01)  # nothing to learn from yet: do not spin
+        return not self.finished
+
+    @property
+    def finished(self) -> bool:
+        return self.env_steps >= self.cfg.total_steps
+
+    def _train(self) -> bool:
+        if not self.replay_backoff.ready():
+            return False
+        try:
+            updated = self._update()
+            self.replay_backoff.succeeded()
+            return updated
+        except TimeoutError as err:  # the replay server is away or holds minibatches back: wait it out
+            self.replay_backoff.failed(err)
+            return False
+
+    def _update(self) -> bool:
+        cfg = self.cfg
+        if not self.learning:
+            size = self._replay_counter("size")
+            self.learning = size is not None and size >= max(cfg.learning_starts, cfg.batch_size)
+            if not self.learning:
+                return False
+        if not self._may_update():
+            return False
+        batch, _ = self.replay.sample(cfg.batch_size, self.rng)
+        self._window.add(dataclasses.asdict(self.learner.update(batch)))
+        if self.learner.updates % self.settings.publish_every == 0 and self.redis_backoff.ready():
+            try:
+                self.publish()
+            except co.REDIS_ERRORS as err:
+                self.redis_backoff.failed(err)
+        return True
+
+    def _may_update(self) -> bool:
+        ratio = self.settings.updates_per_insert
+        ratio = self.cfg.updates_per_step / self.cfg.num_envs if ratio is None else ratio
+        if ratio <= 0:
+            return True
+        inserted = self._replay_counter("inserted")
+        return inserted is None or self.learner.updates < ratio * inserted
+
+    def _replay_counter(self, name: str) -> float | None:
+        """A counter of the replay (size, inserted) from its stats, asked at most every 0.2 s."""
+        stats = getattr(self.replay, "stats", None)
+        if not callable(stats):  # an in-process buffer
+            return {"size": len(self.replay), "inserted": getattr(self.replay, "inserted", None)}.get(name)
+        now = time.monotonic()
+        if now - self._counters_at > 0.2:
+            self._counters_at = now
+            try:
+                self._counters = stats()
+            except TimeoutError as err:  # keep the last numbers; training handles the outage
+                log.debug("replay stats: %s", err)
+        return self._counters.get(name)
+
+    def _talk_to_redis(self) -> None:
+        if not self.redis_backoff.ready():
+            return
+        try:
+            if self.redis_backoff.down or not self._announced:
+                self._announce()
+            self._read_streams()
+            self.coord.set_status(self.status())
+            self.redis_backoff.succeeded()
+        except co.REDIS_ERRORS as err:
+            self.redis_backoff.failed(err)
+
+    def _read_streams(self) -> None:
+        results, self.cursors["episodes"] = self.coord.read_episodes(self.cursors["episodes"])
+        for r in results:
+            self.env_steps += r.length
+            self.episodes.append({"won": r.won, "return": r.return_, "length": r.length, "env_steps": self.env_steps,
+                                  "actor_id": r.actor_id, "weights_version": r.weights_version})
+        evals, self.cursors["evals"] = self.coord.read_evals(self.cursors["evals"])
+        for e in evals:
+            self.evaluations.append({"env_steps": e["env_steps"], "win_rate": e["win_rate"], "version": e["version"]})
+            self.tracker.log_metrics({"eval_win_rate": e["win_rate"]}, step=e["env_steps"])
+            log.info("evaluation of weights version %d (%d env steps): win rate %.2f over %d games", e["version"],
+                     e["env_steps"], e["win_rate"], e["episodes"])
+
+    # ------------------------------------------------------------------ numbers
+    def train_win_rate(self) -> float | None:
+        recent = self.episodes[-TRAIN_WINDOW:]
+        return float(np.mean([e["won"] for e in recent])) if recent else None
+
+    def status(self) -> dict:
+        actors = self.coord.actors()
+        lags = [self.version - b.weights_version for b in actors.values()]
+        rates = self._window.rates(self.env_steps, self.learner.updates)
+        return {
+            "state": "finished" if self.finished else "running", "run_id": self.run_id,
+            "mlflow_run_id": self.mlflow_run_id or "", "mlflow_uri": self.tracker.uri,
+            "env_steps": self.env_steps, "updates": self.learner.updates,
+            "updates_s": rates["updates_s"], "env_steps_s": rates["env_steps_s"], "replay_size": self.replay_size(),
+            "train_win_rate": self.train_win_rate(),
+            "eval_win_rate": self.evaluations[-1]["win_rate"] if self.evaluations else None,
+            "weights_version": self.version, "actors_alive": len(actors),
+            "weights_lag": float(np.mean(lags)) if lags else None,
+            "nonfinite_refused": self.nonfinite_refused, "time": time.time(),
+        }
+
+    def replay_size(self) -> int | None:
+        size = self._replay_counter("size")
+        return int(size) if size is not None else None
+
+    def log_metrics(self) -> None:
+        """Losses, Q, rates, win rate, replay size and actors' weight lag at step = env steps."""
+        recent = self.episodes[-TRAIN_WINDOW:]
+        metrics = self._window.flush(self.env_steps, self.learner.updates, getattr(self.replay, "wait_time", None))
+        metrics.update({
+            "train_win_rate": self.train_win_rate(),
+            "episode_return": float(np.mean([e["return"] for e in recent])) if recent else None,
+            "episode_length": float(np.mean([e["length"] for e in recent])) if recent else None,
+            "replay_size": self.replay_size(), "updates": self.learner.updates, "weights_version": self.version,
+            "nonfinite_refused": self.nonfinite_refused,
+        })
+        try:
+            actors = self.coord.actors()
+            metrics["actors_alive"] = len(actors)
+            if actors:
+                metrics["weights_lag"] = float(np.mean([self.version - b.weights_version for b in actors.values()]))
+        except co.REDIS_ERRORS:
+            pass  # the outage is logged by the status path
+        self.tracker.log_metrics(metrics, step=self.env_steps)
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        import torch
+
+        return {"learner": self.learner.state_dict(), "rng": self.rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(), "env_steps": self.env_steps, "version": self.version,
+                "nonfinite_refused": self.nonfinite_refused, "episodes": self.episodes,
+                "evaluations": self.evaluations, "cursors": dict(self.cursors), "run_id": self.run_id,
+                "mlflow_run_id": self.mlflow_run_id}
+
+    def load_state_dict(self, state: dict) -> None:
+        import torch
+
+        self.learner.load_state_dict(state["learner"])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.env_steps, self.version = int(state["env_steps"]), int(state["version"])
+        self.nonfinite_refused = int(state["nonfinite_refused"])
+        self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
+        self.cursors = dict(state["cursors"])
+        self.run_id, self.mlflow_run_id = state["run_id"], state["mlflow_run_id"]
+
+    def checkpoint(self) -> Path:
+        """Write the checkpoint atomically, and the curve PNG; both also go to MLflow."""
+        from bicnet.checkpoint import save_checkpoint
+        from bicnet.train import plot_curve
+
+        save_checkpoint(self.checkpoint_path, {"model": self.cfg.model, "config": cfgmod.to_dict(self.cfg),
+                                               "state": self.state_dict()})
+        self.tracker.log_artifact(self.checkpoint_path, "checkpoints")
+        if self.episodes or self.evaluations:  # an empty plot says nothing
+            plot_curve(self, self.run_dir / "win_rate.png")
+            self.tracker.log_artifact(self.run_dir / "win_rate.png")
+        log.info("checkpoint at %d env steps, %d updates -> %s", self.env_steps, self.learner.updates,
+                 self.checkpoint_path)
+        return self.checkpoint_path
+
+    def _resume(self) -> None:
+        from bicnet.checkpoint import CheckpointError, load_checkpoint
+
+        payload = load_checkpoint(self.checkpoint_path, expect_model=self.cfg.model)
+        saved = payload.get("config") or {}
+        differ = [f"{k} {saved[k]!r} (this run: {getattr(self.cfg, k)!r})" for k in SHAPE_KEYS
+                  if k in saved and saved[k] != getattr(self.cfg, k)]
+        if differ:
+            raise CheckpointError(f"checkpoint {str(self.checkpoint_path)!r} belongs to another run: it was saved "
+                                  f"with {', '.join(differ)}; use another --run-dir")
+        self.load_state_dict(payload["state"])
+        self.mlflow_run_id = self.tracker.start(params={}, name="", run_id=self.mlflow_run_id)
+        log.info("resumed run %s from %s: %d env steps, %d updates, weights version %d, MLflow run %s", self.run_id,
+                 self.checkpoint_path, self.env_steps, self.learner.updates, self.version, self.mlflow_run_id)
+
+    # ------------------------------------------------------------------ the service
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set() and self.step():
+            pass
+        self.stop()
+
+    def stop(self) -> None:
+        """Final checkpoint, status and numbers; the final model and curve to MLflow when finished."""
+        self._talk_to_redis()
+        self.log_metrics()
+        path = self.checkpoint()
+        if self.finished:
+            self.tracker.log_artifact(path, "model")
+        self.tracker.finish("FINISHED" if self.finished else "KILLED")
+        log.info("%s at %d env steps, %d updates, weights version %d",
+                 "finished" if self.finished else "stopped", self.env_steps, self.learner.updates, self.version)
+
+
+class _Window:
+    """Sums of update metrics and the counters at the last flush: means and rates per interval."""
+
+    def __init__(self):
+        self.sums: dict[str, float] = {}
+        self.n = 0
+        self.t = time.monotonic()
+        self.env_steps = self.updates = 0
+        self.wait = None
+
+    def add(self, metrics: dict) -> None:
+        for k, v in metrics.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self.n += 1
+
+    def rates(self, env_steps: int, updates: int) -> dict:
+        dt = max(time.monotonic() - self.t, 1e-9)
+        return {"env_steps_s": (env_steps - self.env_steps) / dt, "updates_s": (updates - self.updates) / dt}
+
+    def flush(self, env_steps: int, updates: int, wait_time: float | None) -> dict:
+        dt = max(time.monotonic() - self.t, 1e-9)
+        out = self.rates(env_steps, updates)
+        out.update({k: v / self.n for k, v in self.sums.items()} if self.n else {})
+        if wait_time is not None:
+            out["replay_wait_share"] = (wait_time - self.wait) / dt if self.wait is not None else None
+            self.wait = wait_time
+        self.sums, self.n, self.t, self.env_steps, self.updates = {}, 0, time.monotonic(), env_steps, updates
+        return out
+
+
+def _params(cfg, settings: Settings) -> dict:
+    return {**cfgmod.to_dict(cfg), **{f"service.{k}": v for k, v in dataclasses.asdict(settings).items()}}
+
+
+# ---------------------------------------------------------------------- the command
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    cfgmod.add_cli_flags(p)
+    co.add_redis_flag(p)
+    p.add_argument("--replay-sample", default=co.env_default("BICNET_REPLAY_SAMPLE", DEFAULT_SAMPLE),
+                   help="the replay server's sample endpoint (env BICNET_REPLAY_SAMPLE; default: %(default)s)")
+    p.add_argument("--mlflow-uri", default=co.env_default("MLFLOW_TRACKING_URI", None),
+                   help="MLflow tracking URI (env MLFLOW_TRACKING_URI; default: a SQLite store in the run dir)")
+    p.add_argument("--experiment", default=co.env_default("BICNET_EXPERIMENT", "bicnet"),
+                   help="MLflow experiment name (env BICNET_EXPERIMENT; default: %(default)s)")
+    p.add_argument("--publish-every", type=int, default=Settings.publish_every,
+                   help="updates between weight publications (default: %(default)s)")
+    p.add_argument("--updates-per-insert", type=float, default=None,
+                   help="most updates per transition inserted (default: updates_per_step / num_envs; 0: no limit)")
+    p.add_argument("--prefetch", type=int, default=4, help="minibatches the replay client prefetches (default: 4)")
+    p.add_argument("--log-every", type=float, default=Settings.log_every,
+                   help="seconds between MLflow metric logs (default: %(default)s)")
+
+
+def config_from_args(args):
+    """TrainConfig from flags; ``--run-dir`` falls back to BICNET_RUN_DIR before the config default."""
+    if args.run_dir is None and os.environ.get("BICNET_RUN_DIR"):
+        args.run_dir = os.environ["BICNET_RUN_DIR"]
+    return cfgmod.from_args(args)
+
+
+def run(args) -> int:
+    if args.publish_every < 1:
+        raise ValueError(f"--publish-every must be at least 1, got {args.publish_every}")
+    cfg = config_from_args(args)
+    co.setup_logging("learner")
+    stop = co.stop_on_signals()
+    from learner.tracking import Tracker, default_uri
+    from replay.client import RemoteReplay
+
+    Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
+    tracker = Tracker(args.mlflow_uri or default_uri(cfg.run_dir), args.experiment)
+    settings = Settings(publish_every=args.publish_every, updates_per_insert=args.updates_per_insert,
+                        log_every=args.log_every)
+    coord = co.Coordinator(args.redis_url, namespace=args.namespace)
+    replay = RemoteReplay(args.replay_sample, prefetch=args.prefetch, timeout=SAMPLE_TIMEOUT)
+    service = LearnerService(cfg, coord, replay, tracker, settings)
+    try:
+        service.start()
+        co.ready(f"learner ready: run {service.run_id} ({cfg.model} on {cfg.scenario}), MLflow run "
+                 f"{service.mlflow_run_id} at {tracker.uri}, {service.env_steps} env steps, weights version "
+                 f"{service.version}, redis {args.redis_url}, replay {args.replay_sample}")
+        service.run(stop)
+    finally:
+        replay.close()
+        coord.close()
+    return 0

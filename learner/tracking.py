@@ -1,0 +1,81 @@
+"""MLflow tracking of a training run: one MLflow run per training, resumed by id after a restart.
+
+``Tracker`` wraps ``mlflow.tracking.MlflowClient`` (no fluent global state, so the learner and the
+evaluator can both write to one run from their own processes). The tracking URI is any MLflow
+store: ``http://host:5000`` (a server, as ``bicnet up`` starts), ``sqlite:///path/mlflow.db`` or a
+``file:`` directory. Params are the run's whole config; metric steps are env steps.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+EXPERIMENT = "bicnet"
+
+
+def default_uri(run_dir: str | os.PathLike) -> str:
+    """A SQLite store under the run directory, used when no tracking URI is given."""
+    return f"sqlite:///{(Path(run_dir) / 'mlflow.db').resolve()}"
+
+
+def artifact_location(uri: str) -> str | None:
+    """For a SQLite store, artifacts in a folder beside the database (MLflow's default is ./mlruns
+    under whatever the working directory happens to be); for a server, its own choice (None)."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    return (Path(uri.removeprefix("sqlite:///")).parent / "artifacts").resolve().as_uri()
+
+
+class Tracker:
+    """One MLflow run: ``start`` (new or resumed), ``log_metrics``, ``log_artifact``, ``finish``."""
+
+    def __init__(self, uri: str, experiment: str = EXPERIMENT):
+        from mlflow.tracking import MlflowClient
+
+        self.uri = uri
+        self.client = MlflowClient(tracking_uri=uri)
+        self.experiment = experiment
+        self.run_id: str | None = None
+
+    def _experiment_id(self) -> str:
+        found = self.client.get_experiment_by_name(self.experiment)
+        if found is not None:
+            return found.experiment_id
+        return self.client.create_experiment(self.experiment, artifact_location=artifact_location(self.uri))
+
+    def start(self, *, params: dict[str, Any], name: str, run_id: str | None = None) -> str:
+        """Open a new run with ``params``, or (``run_id``) resume that run; returns the run id."""
+        if run_id is not None:
+            self.client.get_run(run_id)  # an unknown id fails here, clearly, before training starts
+            self.client.update_run(run_id, status="RUNNING")
+            self.run_id = run_id
+            return run_id
+        run = self.client.create_run(self._experiment_id(), run_name=name, tags={"bicnet.service": "learner"})
+        self.run_id = run.info.run_id
+        from mlflow.entities import Param
+
+        items = [Param(k, str(v)) for k, v in sorted(params.items())]
+        for i in range(0, len(items), 100):  # MLflow takes at most 100 params per batch
+            self.client.log_batch(self.run_id, params=items[i:i + 100])
+        return self.run_id
+
+    def log_metrics(self, metrics: dict[str, float | None], step: int) -> None:
+        """Log the finite numbers of ``metrics`` at ``step`` (env steps); None and NaN are left out."""
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [Metric(k, float(v), now, int(step)) for k, v in metrics.items()
+                 if v is not None and math.isfinite(float(v))]
+        if items:
+            self.client.log_batch(self.run_id, metrics=items)
+
+    def log_artifact(self, path: str | os.PathLike, artifact_path: str | None = None) -> None:
+        self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def finish(self, status: str = "FINISHED") -> None:
+        if self.run_id is not None:
+            self.client.set_terminated(self.run_id, status=status)

@@ -1,0 +1,146 @@
+"""actors: the noise spread, one exploring step, an actor run serially against a real redis-server."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+import proto
+from actors.actor import Actor, explore, noise_scale
+from bicnet import config as cfgmod
+from bicnet import coordination as co
+from bicnet.noise import OUNoise
+from bicnet.replay_buffer import ReplaySpec, UniformReplay, check_batch
+from bicnet.train import build_env
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+CFG = cfgmod.from_dict({"scenario": "3m_vs_1sz", "num_envs": 4, "max_steps": 12, "hidden": 16, "seed": 3})
+
+
+class BufferAdder:
+    """The in-process adder: an actor run serially in one process feeds a local buffer."""
+
+    def __init__(self, env):
+        self.replay = UniformReplay(10_000, ReplaySpec(env.n_agents, env.obs_dim, env.action_space.size))
+
+    def add(self, batch):
+        self.replay.insert(batch)
+
+
+def _actor(coord=None, **kw):
+    env = build_env(CFG, 1, seed=0, stochastic_attack=False)
+    return Actor(CFG, kw.pop("actor_id", 0), BufferAdder(env), coord, **kw)
+
+
+def test_noise_spread_runs_from_full_sigma_down_to_the_spread():
+    scales = [noise_scale(i, 5, 0.2) for i in range(5)]
+    assert scales[0] == 1.0 and scales[-1] == pytest.approx(0.2)
+    assert all(a > b for a, b in zip(scales, scales[1:], strict=False))  # geometric, decreasing
+    assert noise_scale(0, 1, 0.2) == 1.0
+    with pytest.raises(ValueError, match="outside 0..3"):
+        noise_scale(4, 4, 0.2)
+    with pytest.raises(ValueError, match="spread"):
+        noise_scale(0, 2, 0.0)
+
+
+def test_explore_returns_a_transition_batch_that_fits_the_replay():
+    env = build_env(CFG, 4, seed=0, stochastic_attack=True)
+    space = env.action_space
+    noise = OUNoise((4, env.n_agents, space.size), theta=0.15, sigma=5.0, seed=0)  # huge: clipping must hold
+    obs, alive = env.observe(), env.alive
+    for _ in range(15):  # past max_steps: some combats end and restart
+        r, batch = explore(env, lambda o, m: np.zeros((4, env.n_agents, space.size), np.float32), noise, obs, alive)
+        assert check_batch(batch, ReplaySpec(env.n_agents, env.obs_dim, space.size)) == 4
+        assert (batch["action"] >= space.low).all() and (batch["action"] <= space.high).all()
+        assert batch["obs"] is obs and np.array_equal(batch["next_obs"], r.next_obs)
+        assert not (batch["done"] & r.truncated).any()  # truncation is not termination: the critic bootstraps
+        if r.done.any():
+            assert (noise.x[r.done] == 0).all()  # finished combats restart their noise at mu
+        obs, alive = r.obs, r.alive
+
+
+def test_actor_waits_for_weights_then_picks_up_each_new_version_and_reports(redis_server):
+    coord = co.Coordinator(redis_server.url)
+    actor = _actor(coord, actor_id=1, num_actors=3, heartbeat_every=0.0)
+    import threading
+
+    stop = threading.Event()
+    stop.set()
+    assert not actor.wait_for_weights(stop)  # nothing published: it would wait
+    source = _actor().policy.actor
+    coord.publish_weights(co.weights_message(source, version=0, model="bicnet"), env_steps=0, updates=0)
+    assert actor.wait_for_weights(threading.Event()) and actor.weights_version == 0
+    for a, b in zip(actor.policy.actor.parameters(), source.parameters(), strict=True):
+        assert torch.equal(a, b)
+    actor.step()
+    assert len(actor.adder.replay) == CFG.num_envs and actor.env_steps == CFG.num_envs
+
+    with torch.no_grad():
+        for p in source.parameters():
+            p.add_(0.5)
+    coord.publish_weights(co.weights_message(source, version=1, model="bicnet"), env_steps=4, updates=20)
+    deadline = time.monotonic() + 10
+    while actor.weights_version != 1 and time.monotonic() < deadline:
+        actor.step()  # the new version is loaded between steps
+    assert actor.weights_version == 1
+    for a, b in zip(actor.policy.actor.parameters(), source.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+    while actor.episodes < CFG.num_envs:
+        actor.step()
+    episodes, _ = coord.read_episodes()
+    assert len(episodes) == actor.episodes and {e.actor_id for e in episodes} == {1}
+    assert sum(e.length for e in episodes) <= actor.env_steps
+    assert all(1 <= e.length <= CFG.max_steps for e in episodes) and {e.weights_version for e in episodes} <= {0, 1}
+    beat = coord.actors()[1]
+    assert beat.env_steps == actor.env_steps and beat.weights_version == 1
+    assert actor.noise_factor == pytest.approx(noise_scale(1, 3, 0.2))
+    assert actor.sigma() <= CFG.ou_sigma * actor.noise_factor
+
+
+def test_actors_have_their_own_seeds_and_stop_when_the_run_is_finished(redis_server):
+    coord = co.Coordinator(redis_server.url)
+    a, b = (_actor(coord, actor_id=i, num_actors=2, heartbeat_every=0.0) for i in (0, 1))
+    assert a.seed != b.seed and not np.array_equal(a.obs, b.obs)
+    a.step()
+    assert not a.stopped
+    coord.set_status({"state": "finished"})
+    a.step()
+    assert a.stopped
+
+
+def test_actor_keeps_acting_through_a_redis_crash_and_reports_afterwards(redis_server):
+    coord = co.Coordinator(redis_server.url, timeout=1.0)
+    actor = _actor(coord, actor_id=2, num_actors=3, heartbeat_every=0.0)
+    actor.redis_backoff.initial = actor.redis_backoff.max_delay = 0.05
+    actor.watcher.backoff.initial = actor.watcher.backoff.max_delay = 0.05
+    actor.step()
+    redis_server.kill()
+    for _ in range(20):  # > max_steps: episodes finish while Redis is gone
+        actor.step()
+    assert len(actor.adder.replay) == 21 * CFG.num_envs  # the transitions kept flowing
+    assert actor.redis_backoff.down and len(actor.pending) == actor.episodes > 0
+    redis_server.start()  # back, and empty
+    coord.publish_weights(co.weights_message(_actor().policy.actor, version=5, model="bicnet"), env_steps=0,
+                          updates=0)
+    deadline = time.monotonic() + 10
+    while (actor.pending or actor.weights_version != 5) and time.monotonic() < deadline:
+        time.sleep(0.05)
+        actor.step()
+    assert not actor.pending and not actor.redis_backoff.down and actor.weights_version == 5
+    episodes, _ = coord.read_episodes()
+    assert len(episodes) == actor.episodes  # none lost: queued during the outage, sent after it
+    assert 2 in coord.actors()
+
+
+def test_weights_of_another_model_are_refused_with_a_clear_error(redis_server):
+    coord = co.Coordinator(redis_server.url)
+    actor = _actor(coord)
+    wrong = proto.Weights(version=0, model="commnet", tensors={"w": np.zeros(2, np.float32)})
+    coord.publish_weights(wrong, env_steps=0, updates=0)
+    with pytest.raises(ValueError, match="of model 'commnet', this process runs 'bicnet'"):
+        actor.step()

@@ -1,0 +1,184 @@
+"""learner: the learner service and the evaluator in one process, with a real redis-server and a real
+MLflow SQLite store (the replay is an in-process buffer here; tests/test_service_e2e.py runs the real
+replay server and every service as its own process)."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from actors.actor import Actor
+from bicnet import config as cfgmod
+from bicnet import coordination as co
+from bicnet.checkpoint import CheckpointError
+from bicnet.replay_buffer import ReplaySpec, UniformReplay
+from learner.evaluator import Evaluator
+from learner.service import LearnerService, Settings
+from learner.tracking import Tracker
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+BASE = {"scenario": "3m_vs_1sz", "num_envs": 4, "max_steps": 10, "hidden": 16, "batch_size": 16,
+        "learning_starts": 32, "total_steps": 100_000, "checkpoint_every": 100_000, "eval_episodes": 4, "seed": 1}
+
+
+class SharedBuffer:
+    """One in-process buffer the actor adds to and the learner samples from."""
+
+    def __init__(self, cfg):
+        self.replay = UniformReplay(5_000, ReplaySpec(3, 227, 3))  # 3m_vs_1sz's shapes
+
+    def add(self, batch):
+        self.replay.insert(batch)
+
+
+def _cfg(tmp_path, **changes):
+    return cfgmod.from_dict({**BASE, "run_dir": str(tmp_path / "run"), **changes})
+
+
+def _service(cfg, redis_server, mlflow_uri, buffer, **settings):
+    settings = Settings(**{"publish_every": 5, "status_every": 0.0, "log_every": 1e9, **settings})
+    return LearnerService(cfg, co.Coordinator(redis_server.url), buffer.replay, Tracker(mlflow_uri), settings)
+
+
+def _train(service, actor, updates):
+    """Step actor and learner in turn until the learner has made ``updates`` updates."""
+    for _ in range(20 * updates + 100):
+        if service.learner.updates >= updates:
+            return
+        actor.step()
+        service.step()
+    raise AssertionError(f"only {service.learner.updates} updates")
+
+
+def _setup(tmp_path, redis_server, mlflow_uri, **changes):
+    cfg = _cfg(tmp_path, **changes)
+    buffer = SharedBuffer(cfg)
+    service = _service(cfg, redis_server, mlflow_uri, buffer)
+    service.start()
+    actor = Actor(cfg, 0, buffer, co.Coordinator(redis_server.url), heartbeat_every=0.0)
+    return cfg, buffer, service, actor
+
+
+def test_learner_publishes_metadata_and_versions_counts_env_steps_and_logs_to_mlflow(tmp_path, redis_server,
+                                                                                    mlflow_uri):
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    coord = service.coord
+    meta = coord.run_metadata()
+    assert meta.run_id == service.run_id and meta.mlflow_run_id == service.mlflow_run_id
+    assert cfgmod.from_dict(meta.config) == cfg  # actors rebuild the very same config
+    assert coord.weights_version() == 0 and actor.wait_for_weights(threading.Event())
+
+    _train(service, actor, 20)
+    assert service.version == 4 == coord.weights_version()  # every publish_every = 5 updates
+    assert service.learner.updates <= len(buffer.replay) / cfg.num_envs  # at most the serial trainer's ratio
+    service._talk_to_redis()
+    assert service.env_steps == sum(e["length"] for e in service.episodes) > 0  # counted from the actors' reports
+    assert service.env_steps <= actor.env_steps
+    service.log_metrics()
+    status = coord.status()
+    assert status["state"] == "running" and int(status["updates"]) == 20 and int(status["actors_alive"]) == 1
+
+    client = MlflowClient(mlflow_uri)
+    run = client.get_run(service.mlflow_run_id)
+    assert run.data.params["scenario"] == "3m_vs_1sz" and run.data.params["service.publish_every"] == "5"
+    assert set(cfgmod.FIELD_NAMES) <= set(run.data.params)  # the whole config
+    for name in ("critic_loss", "actor_loss", "mean_q", "train_win_rate", "replay_size", "updates_s",
+                 "env_steps_s", "weights_lag", "episode_return"):
+        history = client.get_metric_history(service.mlflow_run_id, name)
+        steps = [m.step for m in history]
+        assert steps[-1] == service.env_steps and steps == sorted(steps), name  # step = env steps
+    assert client.get_metric_history(service.mlflow_run_id, "updates")[-1].value == 20
+
+
+def test_restarted_learner_resumes_its_run_counters_and_versions(tmp_path, redis_server, mlflow_uri):
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    _train(service, actor, 10)
+    service._talk_to_redis()
+    service.stop()  # final checkpoint, MLflow run left KILLED (not finished)
+    before = {k: getattr(service, k) for k in ("run_id", "mlflow_run_id", "env_steps", "version")}
+    updates, params = service.learner.updates, [p.detach().clone() for p in service.learner.actor.parameters()]
+    service.publish()  # published after the checkpoint: the restarted learner must go past it
+    client = MlflowClient(mlflow_uri)
+    assert client.get_run(before["mlflow_run_id"]).info.status == "KILLED"
+
+    again = _service(cfg, redis_server, mlflow_uri, buffer)
+    again.start()
+    assert {k: getattr(again, k) for k in ("run_id", "mlflow_run_id", "env_steps")} == \
+        {k: before[k] for k in ("run_id", "mlflow_run_id", "env_steps")}
+    assert again.learner.updates == updates
+    for a, b in zip(again.learner.actor.parameters(), params, strict=True):
+        assert torch.equal(a, b)
+    assert again.version == before["version"] + 2 == again.coord.weights_version()
+    assert client.get_run(before["mlflow_run_id"]).info.status == "RUNNING"
+    assert again.coord.run_metadata().run_id == before["run_id"]
+    assert len(client.search_runs([client.get_experiment_by_name("bicnet").experiment_id])) == 1
+    _train(again, actor, updates + 5)
+    again._talk_to_redis()
+    assert again.env_steps > before["env_steps"]  # episodes read after the checkpoint's stream position
+
+
+def test_a_checkpoint_of_another_run_is_refused(tmp_path, redis_server, mlflow_uri):
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    service.checkpoint()
+    other = replace(cfg, hidden=32)
+    with pytest.raises(CheckpointError, match="hidden 16 .this run: 32.; use another --run-dir"):
+        _service(other, redis_server, mlflow_uri, SharedBuffer(other)).start()
+
+
+def test_non_finite_weights_are_counted_and_not_published(tmp_path, redis_server, mlflow_uri, caplog):
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    with torch.no_grad():
+        next(service.learner.actor.parameters()).view(-1)[0] = float("nan")
+    assert service.publish() is False
+    assert service.nonfinite_refused == 1 and service.version == 0 == service.coord.weights_version()
+    assert "not publishing weights" in caplog.text and "non-finite" in caplog.text
+    service._talk_to_redis()
+    assert service.coord.status()["nonfinite_refused"] == "1"
+
+
+def test_evaluator_scores_a_version_records_a_gif_and_the_learner_logs_it(tmp_path, redis_server, mlflow_uri):
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    coord = co.Coordinator(redis_server.url)
+    evaluator = Evaluator(cfg, coord, tmp_path / "eval", every=2)
+    evaluator.mlflow = (None, service.mlflow_run_id)  # the URI comes from the learner's status
+    service._talk_to_redis()
+    watcher = coord.watch_weights()
+    result = evaluator.poll(watcher)
+    assert result["version"] == 0 and result["episodes"] == 4 and 0 <= result["win_rate"] <= 1
+    assert open(result["gif"], "rb").read(6) in (b"GIF87a", b"GIF89a")
+    service.publish()
+    assert evaluator.poll(watcher) is None  # version 1: not due with every=2
+    service.publish()
+    assert evaluator.poll(watcher)["version"] == 2
+
+    service._talk_to_redis()
+    assert [e["version"] for e in service.evaluations] == [0, 2]
+    client = MlflowClient(mlflow_uri)
+    assert len(client.get_metric_history(service.mlflow_run_id, "eval_win_rate")) == 2
+    gifs = [a.path for a in client.list_artifacts(service.mlflow_run_id, "eval")]
+    assert gifs == ["eval/eval_v00000.gif", "eval/eval_v00002.gif"]
+
+
+def test_learner_finishes_at_total_steps_with_final_model_and_curve(tmp_path, redis_server, mlflow_uri):
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri, total_steps=60)
+    stop = threading.Event()
+    for _ in range(200):
+        actor.step()
+        if not service.step():
+            break
+    assert service.finished and service.env_steps >= 60
+    service.run(stop)  # returns at once: finished
+    assert service.coord.learner_state() == "finished"
+    actor.step()
+    assert actor.stopped  # actors read it from the status and stop
+    client = MlflowClient(mlflow_uri)
+    assert client.get_run(service.mlflow_run_id).info.status == "FINISHED"
+    artifacts = {a.path for a in client.list_artifacts(service.mlflow_run_id)}
+    assert {"model", "checkpoints", "win_rate.png"} <= artifacts
+    assert np.frombuffer((tmp_path / "run" / "win_rate.png").read_bytes()[:4], np.uint8).tolist() == [137, 80, 78, 71]
