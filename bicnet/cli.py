@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "bench": ("bicnet.bench", "benchmarks (bench sim: the simulator's speed and memory)"),
     "train": ("bicnet.train", "train BiCNet or a baseline (--serial: in this one process)"),
     "guess": ("bicnet.guess", "the paper's guessing game (Table 2): train and test a model"),
+    "replay": ("replay.cli", "the replay server: actors' transitions in, learners' minibatches out (ZeroMQ)"),
     "learner": ("learner.service", "the learner service: trains from the replay server, publishes weights, MLflow"),
     "actors": ("actors.service", "N actor processes: combats with the current policy -> the replay server"),
     "evaluator": ("learner.evaluator", "evaluates each new weights version: 100 greedy games vs the built-in AI"),

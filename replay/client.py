@@ -1,0 +1,316 @@
+"""Clients of the replay server: ``ReplayAdder`` for actors, ``RemoteReplay`` for learners.
+
+``ReplayAdder.add`` sends one ``TransitionBatch`` and returns at once while the server's credit
+(the number of unacknowledged batches it allows) lasts; past it, ``add`` blocks until an Ack frees
+a place, up to ``timeout`` seconds, then raises ``TimeoutError`` saying whether the server is
+silent or alive and holding back (its rate limiter). Batches are kept until acknowledged and sent
+again after a reconnect (see ``replay.connection``), so a server restart loses nothing the client
+still held.
+
+``RemoteReplay`` implements ``bicnet.replay_buffer.Replay``: a background thread keeps ``prefetch``
+sample requests in flight, so ``sample`` usually returns a minibatch that is already there;
+``wait_time`` adds up the seconds it did have to wait.
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import secrets
+import threading
+import time
+from collections import OrderedDict
+from typing import Any
+
+import numpy as np
+import zmq
+
+from bicnet.replay_buffer import Batch
+from proto import (
+    Ack,
+    Error,
+    PriorityUpdate,
+    ProtocolError,
+    SampleBatch,
+    SampleRequest,
+    Stats,
+    StatsRequest,
+    TransitionBatch,
+    encode,
+)
+from replay.connection import Link
+
+
+class ReplayRefused(ValueError):
+    """The replay server refused a batch or request; the text is the server's reason."""
+
+
+class ReplayAdder:
+    """Streams transition batches of actor ``actor_id`` to the server's ingest ``endpoint``."""
+
+    def __init__(self, endpoint: str, actor_id: int, *, timeout: float = 60.0, probe_after: float = 2.0,
+                 initial_credit: int = 4, context: zmq.Context | None = None):
+        if not isinstance(actor_id, int) or actor_id < 0:
+            raise ValueError(f"actor_id must be a non-negative integer, got {actor_id!r}")
+        self.actor_id, self.timeout = actor_id, float(timeout)
+        self.session = secrets.randbits(63)  # a restarted actor is a new session: its seq 0 is no resend
+        self.seq = 0
+        self.credit = initial_credit  # until the server's first Ack says how many it allows
+        self._unacked: OrderedDict[int, list[bytes]] = OrderedDict()
+        self.acked = 0
+        self.link = Link(endpoint, self._resend, probe_after=probe_after, context=context)
+
+    def add(self, batch: Batch) -> None:
+        """Send ``batch`` (the 7 transition fields, leading axis T) as the next sequence number."""
+        frames = encode(TransitionBatch(actor_id=self.actor_id, seq=self.seq, batch=batch, session=self.session))
+        frames = [bytes(f) for f in frames]  # owned copies: the caller may reuse its arrays; kept for resends
+        self._wait(lambda: len(self._unacked) < self.credit, "a place in the send window")
+        self.link.send(frames)
+        self._unacked[self.seq] = frames
+        self.seq += 1
+
+    def flush(self, timeout: float | None = None) -> None:
+        """Wait until the server has acknowledged every batch sent."""
+        self._wait(lambda: not self._unacked, "acknowledgement of every batch", timeout)
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._unacked)
+
+    def _wait(self, ready, what: str, timeout: float | None = None) -> None:
+        self._take_acks(0.0)
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while not ready():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(self._timeout_text(what, timeout))
+            self._take_acks(left)
+
+    def _take_acks(self, timeout: float) -> None:
+        """Handle what the server sent within ``timeout`` s (returns after the first message, or at once
+        with 0 once nothing is waiting)."""
+        msg = self.link.poll(timeout, expecting=bool(self._unacked))
+        while msg is not None:
+            if isinstance(msg, Ack):
+                self.credit = max(1, msg.credit)
+                if self._unacked.pop(msg.seq, None) is not None:
+                    self.acked += 1
+                if not msg.ok:
+                    raise ReplayRefused(f"replay server {self.link.endpoint} refused batch {msg.seq} of actor "
+                                        f"{self.actor_id}: {msg.error}")
+            elif isinstance(msg, Error):
+                raise ReplayRefused(f"replay server {self.link.endpoint} could not read a message: {msg.error}")
+            msg = self.link.poll(0.0, expecting=bool(self._unacked))
+
+    def _resend(self) -> None:
+        for frames in self._unacked.values():
+            self.link.send(frames)
+
+    def _timeout_text(self, what: str, timeout: float | None) -> str:
+        waited = self.timeout if timeout is None else timeout
+        silent = self.link.silent_for()
+        state = (f"it has said nothing for {silent:.0f} s (is it running at {self.link.endpoint}?)"
+                 if silent > 2 * self.link.probe_after else
+                 "it is alive but holds the batches back (its samples-per-insert rate limiter waits for the learner)")
+        return (f"actor {self.actor_id}: no {what} from the replay server in {waited:.0f} s "
+                f"({len(self._unacked)} batches unacknowledged): {state}")
+
+    def close(self, flush_timeout: float = 0.0) -> None:
+        """Close the socket, after waiting up to ``flush_timeout`` s for outstanding acknowledgements."""
+        try:
+            if flush_timeout > 0 and self._unacked:
+                self.flush(flush_timeout)
+        finally:
+            self.link.close()
+
+    def __enter__(self) -> ReplayAdder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class RemoteReplay:
+    """The ``Replay`` protocol over the server's sample ``endpoint``, with ``prefetch`` minibatches in flight.
+
+    ``sample`` ignores its ``rng``: the server draws (with its own seed). Minibatch arrays are
+    writable copies owned by the caller. ``last_weights`` holds the importance weights of the last
+    minibatch (all 1 unless the server is prioritised); ``sample_weighted`` returns them too.
+    """
+
+    def __init__(self, endpoint: str, prefetch: int = 4, *, timeout: float = 60.0, probe_after: float = 2.0,
+                 context: zmq.Context | None = None):
+        if not isinstance(prefetch, int) or prefetch < 1:
+            raise ValueError(f"prefetch must be a positive integer, got {prefetch!r}")
+        self.endpoint, self.prefetch, self.timeout = endpoint, prefetch, float(timeout)
+        self.context = context or zmq.Context.instance()
+        self.wait_time = 0.0  # seconds sample() spent waiting for a minibatch
+        self.last_weights: np.ndarray | None = None
+        self._ready: queue.Queue = queue.Queue()  # (batch_size, batch, ids, weights) or an exception
+        self._replies: queue.Queue = queue.Queue()  # Stats replies
+        self._ids = itertools.count(1)
+        self._lock = threading.Lock()
+        self._batch_size: int | None = None
+        pipe_name = f"inproc://remote-replay-{id(self)}-{secrets.token_hex(4)}"
+        self._pipe = self.context.socket(zmq.PAIR)  # this side: the caller's thread, under _lock
+        self._pipe.setsockopt(zmq.LINGER, 0)
+        self._pipe.bind(pipe_name)
+        self._worker = _Prefetcher(endpoint, pipe_name, prefetch, probe_after, self.context, self._ready,
+                                   self._replies)
+        self._worker.start()
+
+    # --------------------------------------------------------------------- the Replay protocol
+    def sample(self, batch_size: int, rng: np.random.Generator | None = None) -> tuple[Batch, np.ndarray]:
+        batch, ids, _ = self.sample_weighted(batch_size)
+        return batch, ids
+
+    def sample_weighted(self, batch_size: int) -> tuple[Batch, np.ndarray, np.ndarray]:
+        """``(batch, ids, importance weights)`` of one minibatch of ``batch_size`` transitions."""
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        if batch_size != self._batch_size:
+            self._command([b"size", batch_size.to_bytes(8, "little")])
+            self._batch_size = batch_size
+        t0 = time.perf_counter()
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                item = self._ready.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                self.wait_time += time.perf_counter() - t0
+                raise TimeoutError(
+                    f"no minibatch from the replay server at {self.endpoint} in {self.timeout:.0f} s: is it "
+                    "running, does it hold enough transitions, or does its rate limiter wait for actors?") from None
+            if isinstance(item, Exception):
+                raise item
+            size, batch, ids, weights = item
+            if size == batch_size:  # minibatches prefetched for an older batch size are dropped
+                break
+        self.wait_time += time.perf_counter() - t0
+        self.last_weights = weights
+        return batch, ids, weights
+
+    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
+        msg = PriorityUpdate(indices=np.asarray(indices, np.int64), priorities=np.asarray(priorities, np.float32))
+        self._command([b"send", *encode(msg)])
+
+    def insert(self, batch: Batch) -> None:
+        raise NotImplementedError("RemoteReplay only samples; actors add transitions with replay.client.ReplayAdder")
+
+    def __len__(self) -> int:
+        return int(self.stats()["size"])
+
+    def stats(self, timeout: float | None = None) -> dict[str, Any]:
+        """The server's counters (size, inserted, gaps, refused, ...) plus this client's wait_time and
+        reconnects; TimeoutError if the server does not answer."""
+        request_id = next(self._ids)
+        self._command([b"send", *encode(StatsRequest(request_id=request_id))])
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            try:
+                reply = self._replies.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise TimeoutError(f"the replay server at {self.endpoint} did not answer a stats request "
+                                   f"in {self.timeout:.0f} s (is it running?)") from None
+            if isinstance(reply, Exception):
+                raise reply
+            if reply.request_id == request_id:
+                return dict(reply.values, wait_time=self.wait_time, reconnects=self._worker.reconnects)
+
+    def _command(self, frames: list) -> None:
+        if not self._worker.is_alive():
+            raise RuntimeError(f"RemoteReplay for {self.endpoint} is closed")
+        with self._lock:
+            self._pipe.send_multipart(frames, copy=False)
+
+    def close(self) -> None:
+        if self._worker.is_alive():
+            with self._lock:
+                self._pipe.send_multipart([b"stop"])
+            self._worker.join(10)
+        self._pipe.close(linger=0)
+
+    def __enter__(self) -> RemoteReplay:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class _Prefetcher(threading.Thread):
+    """Owns the DEALER: keeps ``prefetch`` sample requests in flight, forwards the caller's messages."""
+
+    def __init__(self, endpoint, pipe_name, prefetch, probe_after, context, ready, replies):
+        super().__init__(name="remote-replay-prefetch", daemon=True)
+        self.endpoint, self.pipe_name, self.prefetch, self.probe_after = endpoint, pipe_name, prefetch, probe_after
+        self.context, self.ready, self.replies = context, ready, replies
+        self.outstanding: dict[int, int] = {}  # request_id -> batch_size
+        self.batch_size: int | None = None
+        self.ids = itertools.count(1)
+        self.reconnects = 0
+
+    def run(self) -> None:
+        pipe = self.context.socket(zmq.PAIR)
+        pipe.setsockopt(zmq.LINGER, 0)
+        pipe.connect(self.pipe_name)
+        link = Link(self.endpoint, lambda: self._reissue(link), probe_after=self.probe_after, context=self.context)
+        try:
+            while True:
+                self._top_up(link)
+                if pipe.poll(0):
+                    if not self._command(pipe.recv_multipart(copy=False), link):
+                        return
+                    continue  # a new batch size wants requests sent before waiting
+                msg = self._poll(link, pipe)
+                if msg is not None:
+                    self._deliver(msg)
+        finally:
+            link.close()
+            pipe.close(linger=0)
+
+    def _poll(self, link: Link, pipe: zmq.Socket):
+        """A message from the server, or None once the caller's pipe has something (checked every 10 ms
+        at worst: the Link's poll watches only the server socket)."""
+        while not pipe.poll(0):
+            try:
+                msg = link.poll(0.01, expecting=bool(self.outstanding))
+            except ProtocolError as err:
+                self.ready.put(ProtocolError(f"unreadable reply from the replay server at {self.endpoint}: {err}"))
+                continue
+            self.reconnects = link.reconnects
+            if msg is not None:
+                return msg
+        return None
+
+    def _top_up(self, link: Link) -> None:
+        while self.batch_size and len(self.outstanding) + self.ready.qsize() < self.prefetch:
+            request_id = next(self.ids)
+            self.outstanding[request_id] = self.batch_size
+            link.send_message(SampleRequest(request_id=request_id, batch_size=self.batch_size))
+
+    def _reissue(self, link: Link) -> None:
+        for request_id, size in self.outstanding.items():
+            link.send_message(SampleRequest(request_id=request_id, batch_size=size))
+
+    def _command(self, frames: list, link: Link) -> bool:
+        verb = frames[0].bytes
+        if verb == b"stop":
+            return False
+        if verb == b"size":
+            self.batch_size = int.from_bytes(frames[1].bytes, "little")
+        elif verb == b"send":
+            link.send(frames[1:])
+        return True
+
+    def _deliver(self, msg) -> None:
+        if isinstance(msg, SampleBatch):
+            size = self.outstanding.pop(msg.request_id, None)
+            if size is not None:  # a reply to a request re-issued after a reconnect may come twice
+                batch = {name: np.array(value) for name, value in msg.batch.items()}  # writable, owned
+                self.ready.put((size, batch, np.array(msg.indices), np.array(msg.weights)))
+        elif isinstance(msg, Stats):
+            self.replies.put(msg)
+        elif isinstance(msg, Error):
+            error = ReplayRefused(f"replay server {self.endpoint} refused a request: {msg.error}")
+            self.ready.put(error)
+            self.replies.put(error)

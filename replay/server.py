@@ -1,0 +1,326 @@
+"""The replay server: actors' transition batches in, learners' minibatches out, over ZeroMQ.
+
+Sockets (both ROUTER, so every reply goes back to the peer that asked; clients are DEALERs):
+
+- *ingest* (actors): ``TransitionBatch`` -> ``Ack``. Back-pressure is credit-based: each Ack carries
+  ``credit``, the number of batches an actor may have unacknowledged, and a batch is acknowledged
+  only once stored. A server that cannot keep up, or a rate limiter that holds inserts back, stops
+  acknowledging and so blocks the actors; nothing is dropped. ``StatsRequest`` is answered at once
+  (clients use it as a liveness probe).
+- *sample* (learners): ``SampleRequest`` -> ``SampleBatch`` (held while the rate limiter or
+  ``min_size_to_sample`` forbid sampling), ``PriorityUpdate`` (no reply), ``StatsRequest`` -> ``Stats``.
+
+Every message is checked (proto, then the scenario's shapes); a bad one is refused with an
+``Ack(ok=False)`` or ``Error`` naming the problem, counted in ``refused_*``, and the server goes on.
+Sequence numbers are tracked per actor session: a jump counts the missing batches in ``gaps``; a
+number seen before (a resend after a reconnect) is acknowledged but not stored (``duplicates``).
+
+One thread does all of it (``serve_forever``), so the table needs no locks; ``start`` runs it in a
+background thread, ``stop`` ends it. Snapshots (``replay.snapshot``) are taken every
+``snapshot_every`` seconds (written by a helper thread) and at ``stop``, and restored at start.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+
+from bicnet.replay_buffer import ReplaySpec, check_batch
+from proto import (
+    Ack,
+    Error,
+    MessageTooLarge,
+    PriorityUpdate,
+    ProtocolError,
+    SampleBatch,
+    SampleRequest,
+    Stats,
+    StatsRequest,
+    TransitionBatch,
+    VersionMismatch,
+    decode,
+    encode,
+)
+from replay import snapshot
+from replay.buffers import PrioritizedReplay, make_table
+from replay.ratelimit import RateLimiter
+
+log = logging.getLogger("replay")
+MAX_PER_WAKE = 256  # messages handled from one socket before looking at the other: neither side starves
+
+
+class ReplayServer:
+    def __init__(self, spec: ReplaySpec, capacity: int, ingest_endpoint: str = "tcp://*:5555",
+                 sample_endpoint: str = "tcp://*:5556", *, prioritized: bool = False, alpha: float = 0.6,
+                 beta: float = 0.4, samples_per_insert: float | None = None, min_size_to_sample: int = 1,
+                 spi_tolerance: float | None = None, snapshot_path: str | Path | None = None,
+                 snapshot_every: float | None = None, credit: int = 16, max_message_bytes: int = 64 << 20,
+                 seed: int = 0, context: zmq.Context | None = None):
+        if not isinstance(credit, int) or credit < 1:
+            raise ValueError(f"credit must be a positive integer, got {credit!r}")
+        if snapshot_every is not None and not snapshot_every > 0:
+            raise ValueError(f"snapshot_every must be a positive number of seconds, got {snapshot_every!r}")
+        self.spec, self.credit, self.max_message_bytes = spec, credit, int(max_message_bytes)
+        per = {"alpha": alpha, "beta": beta} if prioritized else {}
+        self.table = make_table(capacity, spec, prioritized, **per)
+        self.limiter = RateLimiter(samples_per_insert, min_size_to_sample, spi_tolerance)
+        self.rng = np.random.default_rng(seed)
+        self.snapshot_path = Path(snapshot_path) if snapshot_path else None
+        self.snapshot_every = snapshot_every
+        self.counters = {key: 0 for key in (
+            "batches", "sampled", "sample_requests", "gaps", "duplicates", "refused_malformed", "refused_version",
+            "refused_oversized", "refused_shape", "refused_priority", "priority_updates", "insert_waits",
+            "sample_waits", "snapshots", "restored", "bytes_in", "internal_errors")}
+        self.sequences: dict[tuple[int, int], int] = {}  # (actor_id, session) -> last seq
+        self.restored_from: Path | None = None
+        if self.snapshot_path is not None and self.snapshot_path.exists():
+            self.restore(self.snapshot_path)
+        self._pending_inserts: deque = deque()  # (identity, TransitionBatch) held by the rate limiter
+        self._pending_samples: deque = deque()  # (identity, SampleRequest)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._writer: threading.Thread | None = None
+        self._started = time.monotonic()
+        self.context = context or zmq.Context.instance()
+        self.ingest = self._bind(ingest_endpoint)
+        self.sample_socket = self._bind(sample_endpoint)
+        self.ingest_endpoint = self.ingest.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.sample_endpoint = self.sample_socket.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    def _bind(self, endpoint: str) -> zmq.Socket:
+        socket = self.context.socket(zmq.ROUTER)
+        socket.setsockopt(zmq.LINGER, 0)
+        # replies to a peer that went away are dropped instead of raising (it reconnects as a new peer)
+        socket.setsockopt(zmq.ROUTER_MANDATORY, 0)
+        # a frame far beyond the limit is cut off by ZeroMQ itself before it fills memory; up to the
+        # limit's double it arrives and is refused and counted here
+        socket.setsockopt(zmq.MAXMSGSIZE, 2 * self.max_message_bytes)
+        try:
+            socket.bind(endpoint)
+        except zmq.ZMQError as err:
+            socket.close()
+            raise ValueError(f"replay server cannot bind {endpoint}: {err}") from None
+        return socket
+
+    # ------------------------------------------------------------------------------ the loop
+    def serve_forever(self) -> None:
+        """Serve until ``stop``; then a last snapshot (if a path is set) and the sockets close."""
+        poller = zmq.Poller()
+        poller.register(self.ingest, zmq.POLLIN)
+        poller.register(self.sample_socket, zmq.POLLIN)
+        next_snapshot = time.monotonic() + (self.snapshot_every or float("inf"))
+        try:
+            while not self._stop.is_set():
+                events = dict(poller.poll(50))  # short: stop() and the snapshot clock are checked between
+                if self.ingest in events:
+                    self._drain(self.ingest, self._on_ingest)
+                if self.sample_socket in events:
+                    self._drain(self.sample_socket, self._on_sample)
+                self._serve_pending()
+                if time.monotonic() >= next_snapshot:
+                    self._snapshot_in_background()
+                    next_snapshot = time.monotonic() + self.snapshot_every
+        finally:
+            if self._writer is not None:
+                self._writer.join()
+            if self.snapshot_path is not None:
+                self.save_snapshot(self.snapshot_path)
+            self.ingest.close(linger=0)
+            self.sample_socket.close(linger=0)
+
+    def start(self) -> ReplayServer:
+        """Serve in a background thread (in-process use and tests); ``stop`` ends it."""
+        self._thread = threading.Thread(target=self.serve_forever, name="replay-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Ask the loop to end (it snapshots first); waits for the thread ``start`` made."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise TimeoutError(f"replay server did not stop within {timeout} s")
+
+    def _drain(self, socket: zmq.Socket, handler) -> None:
+        for _ in range(MAX_PER_WAKE):
+            try:
+                frames = socket.recv_multipart(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
+                return
+            try:
+                handler(frames[0], frames[1:])
+            except Exception as err:  # a bug of ours must not take the server down for every actor
+                self.counters["internal_errors"] += 1
+                log.exception("replay server: internal error handling a message")
+                self._reply(socket, frames[0], Error(error=f"replay server internal error: {err!r}"))
+
+    def _reply(self, socket: zmq.Socket, identity, msg) -> None:
+        socket.send_multipart([identity, *encode(msg)], copy=False)
+
+    def _read(self, socket: zmq.Socket, identity, body: list, expect: tuple):
+        """The decoded message, or None after refusing it (an Error reply and a count)."""
+        self.counters["bytes_in"] += sum(len(f) for f in body)
+        try:
+            return decode(body, expect=expect, max_bytes=self.max_message_bytes)
+        except ProtocolError as err:
+            kind = "version" if isinstance(err, VersionMismatch) else \
+                "oversized" if isinstance(err, MessageTooLarge) else "malformed"
+            self._refuse(socket, identity, kind, Error(error=f"refused: {err}"))
+            return None
+
+    def _refuse(self, socket: zmq.Socket, identity, kind: str, reply) -> None:
+        self.counters[f"refused_{kind}"] += 1
+        if self.counters[f"refused_{kind}"] <= 10:  # the first few in the log; all of them in the counters
+            log.warning("replay server refused a message (%s): %s", kind, reply.error)
+        self._reply(socket, identity, reply)
+
+    # ------------------------------------------------------------------------------ ingest
+    def _on_ingest(self, identity, body: list) -> None:
+        msg = self._read(self.ingest, identity, body, (TransitionBatch, StatsRequest))
+        if isinstance(msg, StatsRequest):
+            self._reply(self.ingest, identity, self._stats_message(msg.request_id))
+        elif msg is not None:
+            if self._pending_inserts or not self.limiter.can_insert():
+                self.counters["insert_waits"] += 1
+                self._pending_inserts.append((identity, msg))
+            else:
+                self._insert(identity, msg)
+
+    def _insert(self, identity, msg: TransitionBatch) -> None:
+        fresh = self._track_sequence(msg)
+        try:
+            t = check_batch(msg.batch, self.spec)
+        except ValueError as err:
+            self._refuse(self.ingest, identity, "shape",
+                         Ack(seq=msg.seq, ok=False, credit=self.credit, error=f"refused: {err}"))
+            return
+        if fresh:
+            self.table.insert(msg.batch)
+            self.limiter.inserted += t
+            self.counters["batches"] += 1
+        self._reply(self.ingest, identity, Ack(seq=msg.seq, ok=True, credit=self.credit))
+
+    def _track_sequence(self, msg: TransitionBatch) -> bool:
+        """False for a batch seen before (a resend); counts the batches a jump skipped."""
+        key = (msg.actor_id, msg.session)
+        last = self.sequences.get(key)
+        if last is not None and msg.seq <= last:
+            self.counters["duplicates"] += 1
+            return False
+        if last is not None and msg.seq > last + 1:
+            self.counters["gaps"] += msg.seq - last - 1
+        self.sequences[key] = msg.seq
+        return True
+
+    # ------------------------------------------------------------------------------ sampling
+    def _on_sample(self, identity, body: list) -> None:
+        msg = self._read(self.sample_socket, identity, body, (SampleRequest, PriorityUpdate, StatsRequest))
+        if isinstance(msg, SampleRequest):
+            self.counters["sample_requests"] += 1
+            if self._pending_samples or not self.limiter.can_sample(len(self.table)):
+                self.counters["sample_waits"] += 1
+                self._pending_samples.append((identity, msg))
+            else:
+                self._send_sample(identity, msg)
+        elif isinstance(msg, PriorityUpdate):
+            try:
+                self.table.update_priorities(msg.indices, msg.priorities)
+                self.counters["priority_updates"] += 1
+            except ValueError as err:
+                self._refuse(self.sample_socket, identity, "priority", Error(error=f"refused: {err}"))
+        elif isinstance(msg, StatsRequest):
+            self._reply(self.sample_socket, identity, self._stats_message(msg.request_id))
+
+    def _send_sample(self, identity, msg: SampleRequest) -> None:
+        batch, ids, weights = self.table.sample_weighted(msg.batch_size, self.rng)
+        self.limiter.sampled += msg.batch_size
+        self.counters["sampled"] += msg.batch_size
+        self._reply(self.sample_socket, identity,
+                    SampleBatch(request_id=msg.request_id, batch=batch, indices=ids, weights=weights))
+
+    def _serve_pending(self) -> None:
+        """Admit held inserts and samples as far as the rate limiter now allows (each unblocks the other)."""
+        progress = True
+        while progress:
+            progress = False
+            while self._pending_inserts and self.limiter.can_insert():
+                self._insert(*self._pending_inserts.popleft())
+                progress = True
+            while self._pending_samples and self.limiter.can_sample(len(self.table)):
+                self._send_sample(*self._pending_samples.popleft())
+                progress = True
+
+    # ------------------------------------------------------------------------------ stats
+    def stats(self) -> dict[str, float]:
+        """Counters: size, capacity, inserted (transitions), batches, sampled, gaps, duplicates,
+        refused (all kinds) and refused_* by kind, pending inserts/samples, ..."""
+        values: dict[str, float] = dict(self.counters)
+        values.update(
+            size=len(self.table), capacity=self.table.capacity, inserted=self.table.inserted,
+            refused=sum(v for k, v in self.counters.items() if k.startswith("refused_")),
+            actors=len({actor for actor, _ in self.sequences}), sessions=len(self.sequences),
+            pending_inserts=len(self._pending_inserts), pending_samples=len(self._pending_samples),
+            stale_priority_updates=self.table.stale_updates, credit=self.credit,
+            prioritized=int(isinstance(self.table, PrioritizedReplay)),
+            uptime_s=time.monotonic() - self._started,
+        )
+        return values
+
+    def _stats_message(self, request_id: int) -> Stats:
+        return Stats(request_id=request_id, values=self.stats())
+
+    # ------------------------------------------------------------------------------ snapshots
+    def state(self) -> dict[str, Any]:
+        """Everything a restart needs: the table, the rate limiter, counters and sequence numbers."""
+        keys = list(self.sequences)
+        return {
+            "table": self.table.state_dict(),
+            "limiter": self.limiter.state(),
+            "counters": dict(self.counters),
+            "sequences": {"actor": np.array([a for a, _ in keys], np.int64),
+                          "session": np.array([s for _, s in keys], np.int64),
+                          "seq": np.array(list(self.sequences.values()), np.int64)},
+        }
+
+    def save_snapshot(self, path: str | Path, state: dict[str, Any] | None = None) -> None:
+        t0 = time.monotonic()
+        size = snapshot.save(path, state if state is not None else self.state())
+        self.counters["snapshots"] += 1
+        log.info("replay snapshot: %d transitions, %.1f MB in %.2f s -> %s", len(self.table), size / 1e6,
+                 time.monotonic() - t0, path)
+
+    def _snapshot_in_background(self) -> None:
+        """Copy the state here (consistent: the loop is not running meanwhile), write it in a thread."""
+        if self._writer is not None and self._writer.is_alive():
+            return  # the last one is still being written: skip this turn rather than queue copies
+        state = self.state()
+        self._writer = threading.Thread(target=self.save_snapshot, args=(self.snapshot_path, state),
+                                        name="replay-snapshot", daemon=True)
+        self._writer.start()
+
+    def restore(self, path: str | Path) -> None:
+        """Load a snapshot; ValueError naming the file if it is corrupt or for another spec or capacity."""
+        state = snapshot.load(path)
+        try:
+            self.table.load_state_dict(state["table"])
+            self.limiter.load(state["limiter"])
+            for key, value in state["counters"].items():
+                if key in self.counters:
+                    self.counters[key] = int(value)
+            seqs = state["sequences"]
+            actors, sessions, last = (np.atleast_1d(seqs[k]) for k in ("actor", "session", "seq"))
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"replay snapshot {path} lacks an entry ({err}): not written by this server?") from None
+        except ValueError as err:
+            raise ValueError(f"replay snapshot {path} does not fit this server: {err}") from None
+        self.sequences = {(int(a), int(s)): int(q) for a, s, q in zip(actors, sessions, last, strict=True)}
+        self.counters["restored"] = len(self.table)
+        self.restored_from = Path(path)
