@@ -18,6 +18,7 @@ import json
 import re
 import shutil
 import subprocess
+import sys
 import tomllib
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -240,6 +241,35 @@ def test_mlflow_accepts_its_command_and_the_service_name_as_host():
         for host in hosts:
             assert is_allowed_host_header(allowed, host), f"MLflow would refuse Host {host!r} with {allowed}"
         assert not is_allowed_host_header(allowed, "evil.example:5000"), f"{allowed} lets every host in"
+
+
+def test_the_compose_replay_service_starts_passes_its_healthcheck_and_snapshots_on_sigterm(tmp_path):
+    """The replay service as compose runs it, a real child process: its command and environment
+    (loopback binds on free ports instead of the container's), its healthcheck, and `docker compose
+    stop` (SIGTERM: the snapshot on the volume, exit 0)."""
+    if "replay" not in cli.SUBCOMMANDS:
+        pytest.skip("`bicnet replay` is not written yet: no 'replay' in bicnet.cli.SUBCOMMANDS")
+    from bicnet.supervisor import Service, Supervisor, free_port
+
+    service = load_compose()["services"]["replay"]
+    ingest, sample = free_port(), free_port()
+    snapshot = tmp_path / "snapshots" / "replay.npz"
+    snapshot.parent.mkdir()
+    env = {**compose_env(service), "BICNET_REPLAY_INGEST_BIND": f"tcp://127.0.0.1:{ingest}",
+           "BICNET_REPLAY_SAMPLE_BIND": f"tcp://127.0.0.1:{sample}", "BICNET_REPLAY_SNAPSHOT": str(snapshot)}
+    kind, program, *health_args = service["healthcheck"]["test"]
+    assert (kind, program) == ("CMD", "python")
+    healthcheck = [sys.executable, *(a.replace("5556", str(sample)) for a in health_args)]
+    assert subprocess.run(healthcheck, capture_output=True, timeout=30).returncode != 0, "healthy with no server"
+    supervisor = Supervisor(tmp_path / "logs", max_restarts=0, echo=lambda _: None)
+    try:
+        supervisor.start(Service("replay", [sys.executable, "-m", "bicnet.cli", *service["command"]], env=env,
+                                 ready_line="replay server ready", ready_timeout=120, stop_timeout=60))
+        assert subprocess.run(healthcheck, capture_output=True, timeout=30).returncode == 0
+    finally:
+        codes = supervisor.stop_all()
+    assert codes == {"replay": 0}, supervisor.log_dir.joinpath("replay.log").read_text()[-2000:]
+    assert snapshot.exists(), "SIGTERM left no snapshot"
 
 
 # ---------------------------------------------------------------- compose schema and structure
