@@ -23,6 +23,7 @@ import tomllib
 from pathlib import Path
 from urllib.parse import urlsplit
 
+import dockerfile
 import jsonschema
 import kubernetes_validate
 import pytest
@@ -517,22 +518,43 @@ def test_the_rendered_kustomizations_are_valid(folder):
 # ---------------------------------------------------------------- image and packaging
 
 
+def _dockerfile() -> dict[str, list]:
+    """Instruction -> the values of each of its lines, by Docker's own parser (buildkit's, in Go)."""
+    instructions: dict[str, list] = {}
+    for command in dockerfile.parse_file(str(ROOT / "deploy" / "Dockerfile")):
+        instructions.setdefault(command.cmd, []).append(command.value)
+    return instructions
+
+
 def test_the_dockerfile_installs_every_package_with_pyprojects_torch():
-    dockerfile = (ROOT / "deploy" / "Dockerfile").read_text()
+    image = _dockerfile()
     pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
     packages = [p.rstrip("*") for p in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]]
-    copied = re.findall(r"^COPY (\S+) ", dockerfile, flags=re.M)
+    copied = {value[0] for value in image["COPY"]}
     assert [p for p in packages if p not in copied] == [], "the image would miss these packages"
     (torch,) = [d for d in pyproject["project"]["dependencies"] if d.startswith("torch")]
-    assert f'ARG TORCH_SPEC="{torch}"' in dockerfile, f"the image's torch range differs from pyproject's {torch}"
-    assert 'ENTRYPOINT ["bicnet"]' in dockerfile and 'CMD ["--help"]' in dockerfile
+    assert (f'TORCH_SPEC="{torch}"',) in image["ARG"], f"the image's torch range differs from pyproject's {torch}"
+    assert ("pip install .",) in image["RUN"]
+    assert image["ENTRYPOINT"] == [("bicnet",)] and image["CMD"] == [("--help",)]
     with pytest.raises(SystemExit) as exit_:  # the image's default command
         cli.main(["--help"])
     assert exit_.value.code == 0
 
 
+def test_the_image_user_owns_every_volume_mount_point():
+    """Docker gives a new named volume the owner of the image's folder under it: each mount point
+    must exist in the image, owned by the user the services run as."""
+    image = _dockerfile()
+    (user,) = image["USER"]
+    setup = " ".join(value[0] for value in image["RUN"])
+    owned = re.search(rf"chown {user[0]}:{user[0]} ([^&]+)", setup).group(1).split()
+    for name, service in load_compose()["services"].items():
+        for target in compose_mounts(service) if service.get("image", "").startswith("bicnet") else []:
+            assert target in owned, f"compose {name} mounts {target}, which the image's user {user[0]} does not own"
+
+
 def test_make_test_installs_the_validators():
     dev = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["dev"]
     names = {re.split(r"[<>=!~ \[]", d)[0].lower() for d in dev}
-    assert {"jsonschema", "check-jsonschema", "kubernetes-validate", "pyyaml"} <= names
+    assert {"jsonschema", "check-jsonschema", "kubernetes-validate", "pyyaml", "dockerfile"} <= names
     assert "'.[dev]'" in (ROOT / "Makefile").read_text()
