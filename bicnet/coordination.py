@@ -193,7 +193,7 @@ class Coordinator:
         return {k.decode(): v.decode() for k, v in self.redis.hgetall(self.key("learner", "status")).items()}
 
     def learner_state(self) -> str | None:
-        """'running' or 'finished' once a learner has reported, else None."""
+        """'running', 'stopped' or 'finished' once a learner has reported, else None."""
         raw = self.redis.hget(self.key("learner", "status"), "state")
         return None if raw is None else raw.decode()
 

@@ -94,6 +94,7 @@ class LearnerService:
         self._next_status = self._next_log = 0.0
         self._next_ckpt = cfg.checkpoint_every
         self.learning = False
+        self.stopping = False
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
@@ -246,7 +247,7 @@ class LearnerService:
         lags = [self.version - b.weights_version for b in actors.values()]
         rates = self._window.rates(self.env_steps, self.learner.updates)
         return {
-            "state": "finished" if self.finished else "running", "run_id": self.run_id,
+            "state": "finished" if self.finished else "stopped" if self.stopping else "running", "run_id": self.run_id,
             "mlflow_run_id": self.mlflow_run_id or "", "mlflow_uri": self.tracker.uri,
             "env_steps": self.env_steps, "updates": self.learner.updates,
             "updates_s": rates["updates_s"], "env_steps_s": rates["env_steps_s"], "replay_size": self.replay_size(),
@@ -341,6 +342,7 @@ class LearnerService:
 
     def stop(self) -> None:
         """Final checkpoint, status and numbers; the final model and curve to MLflow when finished."""
+        self.stopping = True
         self._talk_to_redis()
         self.log_metrics()
         path = self.checkpoint()
@@ -400,6 +402,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--updates-per-insert", type=float, default=None,
                    help="most updates per transition inserted (default: updates_per_step / num_envs; 0: no limit)")
     p.add_argument("--prefetch", type=int, default=4, help="minibatches the replay client prefetches (default: 4)")
+    p.add_argument("--torch-threads", type=int, default=int(co.env_default("BICNET_TORCH_THREADS", 1)),
+                   help="CPU threads of torch (env BICNET_TORCH_THREADS; default: %(default)s: the networks are small "
+                        "and the cores are shared with actors, where more threads make updates slower, not faster)")
     p.add_argument("--log-every", type=float, default=Settings.log_every,
                    help="seconds between MLflow metric logs (default: %(default)s)")
 
@@ -414,8 +419,13 @@ def config_from_args(args):
 def run(args) -> int:
     if args.publish_every < 1:
         raise ValueError(f"--publish-every must be at least 1, got {args.publish_every}")
+    if args.torch_threads < 1:
+        raise ValueError(f"--torch-threads must be at least 1, got {args.torch_threads}")
     cfg = config_from_args(args)
     co.setup_logging("learner")
+    import torch
+
+    torch.set_num_threads(args.torch_threads)
     stop = co.stop_on_signals()
     from learner.tracking import Tracker, default_uri
     from replay.client import RemoteReplay
