@@ -87,6 +87,11 @@ class Coordinator:
     def publish_run(self, meta: proto.RunMetadata) -> None:
         self.redis.set(self.key("run"), to_bytes(meta))
 
+    def has_run(self) -> bool:
+        """Whether run metadata is stored (False after Redis restarted empty, which a client's
+        transparent reconnect may never report as an error)."""
+        return bool(self.redis.exists(self.key("run")))
+
     def run_metadata(self) -> proto.RunMetadata | None:
         return from_bytes(proto.RunMetadata, self.redis.get(self.key("run")))
 

@@ -5,7 +5,8 @@ MLflow run, step counters, networks, optimisers and stream positions), else open
 run with the whole config as params. It then writes the run metadata to Redis (actors and the
 evaluator read it) and publishes its weights, and loops:
 
-- once the replay holds ``learning_starts`` transitions: sample a minibatch, ``Learner.update``;
+- once the replay holds ``learning_starts`` transitions: sample a minibatch, ``Learner.update``, and
+  for a prioritised replay send back the minibatch's |TD errors| as its new priorities;
   at most ``updates_per_insert`` updates per transition in the replay (by default the serial
   trainer's ratio, ``updates_per_step / num_envs``), so that slow actors are not over-fitted to;
 - every ``publish_every`` updates: publish the actor's weights as the next version, unless a
@@ -181,8 +182,10 @@ class LearnerService:
                 return False
         if not self._may_update():
             return False
-        batch, _ = self.replay.sample(cfg.batch_size, self.rng)
+        batch, indices = self.replay.sample(cfg.batch_size, self.rng)
         self._window.add(dataclasses.asdict(self.learner.update(batch)))
+        if self._replay_counter("prioritized"):
+            self.replay.update_priorities(indices, td_priorities(self.learner, batch))
         if self.learner.updates % self.settings.publish_every == 0 and self.redis_backoff.ready():
             try:
                 self.publish()
@@ -201,7 +204,7 @@ class LearnerService:
     def _replay_counter(self, name: str) -> float | None:
         """A counter of the replay (size, inserted) from its stats, asked at most every 0.2 s."""
         stats = getattr(self.replay, "stats", None)
-        if not callable(stats):  # an in-process buffer
+        if not callable(stats):  # an in-process buffer (uniform)
             return {"size": len(self.replay), "inserted": getattr(self.replay, "inserted", None)}.get(name)
         now = time.monotonic()
         if now - self._counters_at > 0.2:
@@ -216,7 +219,7 @@ class LearnerService:
         if not self.redis_backoff.ready():
             return
         try:
-            if self.redis_backoff.down or not self._announced:
+            if self.redis_backoff.down or not self._announced or not self.coord.has_run():
                 self._announce()
             self._read_streams()
             self.coord.set_status(self.status())
@@ -351,6 +354,19 @@ class LearnerService:
         self.tracker.finish("FINISHED" if self.finished else "KILLED")
         log.info("%s at %d env steps, %d updates, weights version %d",
                  "finished" if self.finished else "stopped", self.env_steps, self.learner.updates, self.version)
+
+
+def td_priorities(learner, batch: dict[str, np.ndarray], eps: float = 1e-3) -> np.ndarray:
+    """Each transition's |TD error| (mean over the agents alive in it, after the update), plus ``eps``
+    so that no transition stops being sampled: the priorities of a prioritised replay."""
+    import torch
+
+    with torch.no_grad():
+        b = learner._tensors(batch)
+        error = (learner.critic(b["obs"], b["action"], b["alive"]) - learner.critic_targets(b)).abs()
+        alive = b["alive"].float()
+        per_transition = (error * alive).sum(1) / alive.sum(1).clamp(min=1.0)
+    return per_transition.cpu().numpy().astype(np.float32) + eps
 
 
 class _Window:

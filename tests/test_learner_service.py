@@ -182,3 +182,28 @@ def test_learner_finishes_at_total_steps_with_final_model_and_curve(tmp_path, re
     artifacts = {a.path for a in client.list_artifacts(service.mlflow_run_id)}
     assert {"model", "checkpoints", "win_rate.png"} <= artifacts
     assert np.frombuffer((tmp_path / "run" / "win_rate.png").read_bytes()[:4], np.uint8).tolist() == [137, 80, 78, 71]
+
+
+def test_learner_trains_from_a_prioritised_replay_server_and_sends_priorities(tmp_path, redis_server, mlflow_uri):
+    from bicnet.supervisor import free_port
+    from replay.client import RemoteReplay, ReplayAdder
+    from replay.server import ReplayServer
+
+    cfg = _cfg(tmp_path)
+    ingest, sample = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    server = ReplayServer(ReplaySpec(3, 227, 3), 5_000, ingest, sample, prioritized=True).start()
+    remote = RemoteReplay(sample, prefetch=2, timeout=10)
+    adder = ReplayAdder(ingest, 0, timeout=10)
+    try:
+        service = LearnerService(cfg, co.Coordinator(redis_server.url), remote, Tracker(mlflow_uri),
+                                 Settings(publish_every=5, status_every=0.0, log_every=1e9))
+        service.start()
+        actor = Actor(cfg, 0, adder, co.Coordinator(redis_server.url))
+        _train(service, actor, 10)
+        stats = remote.stats()
+        assert stats["priority_updates"] >= 9 and stats["prioritized"] == 1
+        assert 0 < service.replay_size() <= stats["size"]  # read a moment ago
+    finally:
+        adder.close()
+        remote.close()
+        server.stop()

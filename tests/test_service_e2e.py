@@ -35,7 +35,8 @@ def bicnet(*args: str) -> list[str]:
 
 
 def until(predicate, what: str, timeout: float = WAIT):
-    """Poll ``predicate`` until it returns something true (returned) or ``timeout`` passes."""
+    """Poll ``predicate`` until it returns something true (returned) or ``timeout`` passes (then the
+    services' last log lines go into the failure message)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
@@ -45,10 +46,13 @@ def until(predicate, what: str, timeout: float = WAIT):
         if value:
             return value
         time.sleep(0.25)
-    raise AssertionError(f"not within {timeout:.0f} s: {what}")
+    logs = Cluster.current.logs() if Cluster.current is not None else ""
+    raise AssertionError(f"not within {timeout:.0f} s: {what}\n{logs}")
 
 
 class Cluster:
+    current: Cluster | None = None  # the one running, whose logs a failed wait shows
+
     def __init__(self, root, redis, mlflow_uri):
         self.root, self.redis, self.mlflow_uri = root, redis, mlflow_uri
         self.run_dir = root / "run"
@@ -92,7 +96,7 @@ def cluster(tmp_path_factory, _empty_mlflow_db):
     (root / "mlflow").mkdir()
     shutil.copy(_empty_mlflow_db, root / "mlflow" / "mlflow.db")
     redis = RedisProcess(root / "redis").start()
-    c = Cluster(root, redis, f"sqlite:///{root / 'mlflow' / 'mlflow.db'}")
+    c = Cluster.current = Cluster(root, redis, f"sqlite:///{root / 'mlflow' / 'mlflow.db'}")
     try:
         c.start()
         yield c
@@ -102,22 +106,24 @@ def cluster(tmp_path_factory, _empty_mlflow_db):
     finally:
         c.sup.stop_all()
         redis.stop()
+        Cluster.current = None
 
 
 def test_transitions_flow_versions_rise_actors_follow_and_metrics_land_in_mlflow(cluster):
     c = cluster
     meta = until(c.coord.run_metadata, "run metadata in Redis")
     assert meta.scenario == "3m_vs_1sz" and meta.config["num_envs"] == 4 and meta.mlflow_run_id
-    until(lambda: int(c.status().get("updates", 0)) > 0, f"the learner updating\n{c.logs()}")
-    until(lambda: c.coord.weights_version() >= 3, f"weights version 3\n{c.logs()}")
+    until(lambda: int(c.status().get("updates", 0)) > 0, "the learner updating")
+    until(lambda: c.coord.weights_version() >= 3, "weights version 3")
     version = c.coord.weights_version()
     until(lambda: len(c.coord.actors()) == 2 and all(b.weights_version >= version for b in c.coord.actors().values()),
-          f"both actors running weights version {version}\n{c.logs()}")
-    status = until(lambda: int(c.status().get("env_steps", 0)) > 0 and c.status(), "episodes counted")
-    assert int(status["replay_size"]) > 0 and int(status["actors_alive"]) == 2
+          f"both actors running weights version {version}")
+    status = until(lambda: (s := c.status()) and int(s["env_steps"]) > 0 and s["actors_alive"] == "2" and s,
+                   "episodes counted, both actors in the learner's status")
+    assert int(status["replay_size"]) > 0
     episodes, _ = c.coord.read_episodes()
     assert {e.actor_id for e in episodes} == {0, 1}
-    evals = until(lambda: c.coord.read_evals()[0], f"an evaluation\n{c.logs()}")
+    evals = until(lambda: c.coord.read_evals()[0], "an evaluation")
     assert evals[0]["episodes"] == 10 and os.path.exists(evals[0]["gif"])
 
     client = MlflowClient(c.mlflow_uri)
@@ -135,7 +141,7 @@ def test_an_actor_killed_with_sigkill_is_restarted_with_its_id(cluster):
     victim = until(lambda: c.coord.actors().get(0), "actor 0's heartbeat")
     os.kill(victim.pid, signal.SIGKILL)
     reborn = until(lambda: (b := c.coord.actors().get(0)) is not None and b.pid != victim.pid and b,
-                   f"actor 0 back with a new pid\n{c.logs()}")
+                   "actor 0 back with a new pid")
     until(lambda: (b := c.coord.actors().get(0)) and b.env_steps > 0 and b.weights_version >= 0,
           "the restarted actor 0 acting")
     assert reborn.actor_id == 0 and c.sup.alive("actors")
@@ -149,7 +155,7 @@ def test_actors_ride_out_a_redis_crash(cluster):
     c.redis.kill()  # nothing saved: it comes back empty
     time.sleep(1.0)
     c.redis.start()
-    after = until(lambda: len(b := c.coord.actors()) == 2 and b, f"both actors beating again\n{c.logs()}")
+    after = until(lambda: len(b := c.coord.actors()) == 2 and b, "both actors beating again")
     assert {i: b.pid for i, b in after.items()} == pids  # the same processes: they reconnected, nobody restarted them
     until(c.coord.run_metadata, "the learner writing its run metadata again")
     version = until(c.coord.weights_version, "weights in Redis again")
@@ -169,7 +175,7 @@ def test_a_restarted_learner_resumes_its_run(cluster):
 
     c.sup.start(c.learner)
     assert f"run {meta.run_id}" in c.sup.log_tail("learner", 5) and f"{steps} env steps" in c.sup.log_tail("learner", 5)
-    until(lambda: int(c.status().get("updates", 0)) > updates, f"updates going on past {updates}\n{c.logs()}")
+    until(lambda: int(c.status().get("updates", 0)) > updates, f"updates going on past {updates}")
     assert int(c.status()["env_steps"]) >= steps and c.coord.weights_version() > version
     assert c.coord.run_metadata().mlflow_run_id == meta.mlflow_run_id
     client = MlflowClient(c.mlflow_uri)
