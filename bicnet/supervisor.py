@@ -6,7 +6,8 @@ A ``Service`` is a command line and the line it prints once it is ready (or a re
 
 - ``start`` waits for the ready line (or the probe) with a timeout, and raises
   ``ServiceError`` naming the service and quoting the end of its log if it exits or times out;
-- ``check`` restarts a service that died on its own (up to ``max_restarts`` times each);
+- ``check`` restarts a service that crashed (a non-zero exit or a signal; up to ``max_restarts``
+  times each); one that exited with 0 has finished its work and is left alone (``finished``);
 - ``stop_all`` stops services in the reverse order of their start, SIGTERM first (so that a
   learner writes its final checkpoint and the replay server its snapshot), SIGKILL after a grace
   period.
@@ -105,17 +106,20 @@ class Supervisor:
     def _wait_ready(self, entry: _Running) -> None:
         service, deadline = entry.service, time.monotonic() + entry.service.ready_timeout
         while time.monotonic() < deadline:
-            if entry.process.poll() is not None:
+            exited = entry.process.poll() is not None
+            if self._is_ready(entry, probe=not exited):
+                return
+            if exited:
                 raise ServiceError(f"{service.name} exited with code {entry.process.returncode} before it was ready"
                                    f"; the end of {entry.log_path}:\n{self.log_tail(service.name)}")
-            if self._is_ready(entry):
-                return
             time.sleep(0.1)
         raise ServiceError(f"{service.name} was not ready after {service.ready_timeout:.0f} s; "
                            f"the end of {entry.log_path}:\n{self.log_tail(service.name)}")
 
-    def _is_ready(self, entry: _Running) -> bool:
+    def _is_ready(self, entry: _Running, *, probe: bool = True) -> bool:
         if entry.service.probe is not None:
+            if not probe:
+                return False
             try:
                 return bool(entry.service.probe())
             except OSError:
@@ -135,11 +139,11 @@ class Supervisor:
 
     # ------------------------------------------------------------------ watch
     def check(self) -> list[str]:
-        """Restart every service that died; returns their names. ServiceError past ``max_restarts``."""
+        """Restart every service that crashed; returns their names. ServiceError past ``max_restarts``."""
         restarted = []
         for name, entry in list(self.running.items()):
             code = entry.process.poll()
-            if code is None:
+            if code is None or code == 0:
                 continue
             if entry.restarts >= self.max_restarts:
                 raise ServiceError(f"{name} exited with code {code} and was restarted {entry.restarts} times "
@@ -149,6 +153,11 @@ class Supervisor:
             self.start(entry.service)
             restarted.append(name)
         return restarted
+
+    def finished(self, name: str) -> bool:
+        """Whether service ``name`` exited by itself with code 0."""
+        entry = self.running.get(name)
+        return entry is not None and entry.process.poll() == 0
 
     def alive(self, name: str) -> bool:
         entry = self.running.get(name)

@@ -1,4 +1,4 @@
-"""Pictures of combats (combat.render) and the commands that record them (bicnet record, bicnet up)."""
+"""Pictures of combats (combat.render) and the commands that record them (bicnet record)."""
 
 from __future__ import annotations
 
@@ -200,15 +200,3 @@ def test_bad_policy_is_exit_code_2_with_the_known_ones(tmp_path, capsys):
     assert cli.main(["record", "--policy", "nope", "--out", str(tmp_path / "r.gif")]) == 2
     err = capsys.readouterr().err
     assert "bicnet record: error: unknown policy 'nope'; known policies: builtin, weakest" in err
-
-
-def test_up_plays_the_kiting_demo_and_writes_its_gif(tmp_path, capsys):
-    out = tmp_path / "runs" / "demo" / "demo.gif"
-    assert cli.main(["up", "--out", str(out)]) == 0
-    text = capsys.readouterr().out
-    line = RESULT_LINE.search(text)
-    assert line is not None and line.group(1, 2) == ("3m_vs_1zl", "hit_and_run")
-    assert text.startswith("3m_vs_1zl") and " won " in text  # the script beats the Zealot
-    assert str(out.resolve()) in text
-    with Image.open(out) as im:
-        assert im.n_frames > 1

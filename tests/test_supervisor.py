@@ -77,6 +77,14 @@ def test_check_restarts_a_killed_service_until_max_restarts(tmp_path):
     sup.stop_all()
 
 
+def test_a_service_that_exits_with_0_has_finished_and_is_not_restarted(tmp_path):
+    sup = Supervisor(tmp_path / "logs")
+    done = sup.start(Service("job", _python("print('ready', flush=True)"), ready_line="ready"))
+    done.wait()
+    assert sup.check() == [] and sup.finished("job") and not sup.alive("job")
+    assert sup.running["job"].process.pid == done.pid
+
+
 def test_redis_service_is_a_real_private_redis(tmp_path):
     sup = Supervisor(tmp_path / "logs")
     service, url = redis_service(tmp_path / "redis")

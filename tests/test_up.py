@@ -1,0 +1,98 @@
+"""``bicnet up`` as a user runs it: real redis-server, MLflow server, replay, learner, evaluator, actors.
+
+One run is interrupted with SIGINT (Ctrl-C) once the learner has published new weights: everything stops
+cleanly after a final checkpoint. The same command again resumes from that checkpoint, in the same
+MLflow run, and finishes its step budget by itself.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+SCENARIO = "3m_vs_1sz"
+SMALL = ["--hidden", "16", "--num-envs", "4", "--learning-starts", "64", "--eval-episodes", "8",
+         "--checkpoint-every", "100000", "--eval-every", "100000"]
+
+
+def _up(run_dir: Path, steps: int) -> subprocess.Popen:
+    argv = [sys.executable, "-m", "bicnet.cli", "up", "--scenario", SCENARIO, "--num-actors", "1", "--steps",
+            str(steps), "--run-dir", str(run_dir), "--no-live", *SMALL]
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for(path: Path, pattern: str, process: subprocess.Popen, timeout: float) -> re.Match:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists():
+            match = re.search(pattern, path.read_text(errors="replace"))
+            if match:
+                return match
+        if process.poll() is not None:
+            pytest.fail(f"bicnet up exited ({process.returncode}) before {pattern!r} appeared in {path}:\n"
+                        f"{process.stdout.read()}")
+        time.sleep(0.5)
+    process.kill()
+    pytest.fail(f"{pattern!r} did not appear in {path} within {timeout:.0f} s:\n{process.communicate()[0]}")
+
+
+def _mlflow_run(run_dir: Path):
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{run_dir / 'mlflow' / 'mlflow.db'}")
+    runs = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]
+    assert len(runs) == 1, f"expected one MLflow run, found {len(runs)}"
+    return client, runs[0]
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--steps", "10", "--total-steps", "20"], "--steps 10 and --total-steps 20 disagree"),
+    (["--num-actors", "0"], "--num-actors must be at least 1, got 0"),
+    (["--scenario", "nope"], "unknown scenario 'nope'"),
+])
+def test_up_refuses_bad_flags_before_starting_anything(tmp_path, capsys, flags, message):
+    from bicnet import cli
+
+    assert cli.main(["up", "--run-dir", str(tmp_path / "run"), *flags]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run" / "logs").exists()
+
+
+def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path):
+    run_dir = tmp_path / "run"
+    logs = run_dir / "logs"
+
+    first = _up(run_dir, steps=1_000_000)
+    _wait_for(logs / "learner.log", r"learner ready", first, timeout=300)
+    _wait_for(logs / "evaluator.log", r"weights version [1-9]\d* \(", first, timeout=300)  # weights rise
+    first.send_signal(signal.SIGINT)
+    out, _ = first.communicate(timeout=240)
+    assert first.returncode == 0, out
+    assert "stopping (the learner writes a final checkpoint)" in out
+    stopped_at = int(re.findall(r"checkpoint at (\d+) env steps", (logs / "learner.log").read_text())[-1])
+    assert stopped_at > 0 and (run_dir / "checkpoint.pt").exists()
+    assert "replay snapshot" in (logs / "replay.log").read_text()  # the replay server stopped cleanly too
+    _, run = _mlflow_run(run_dir)
+    first_run_id = run.info.run_id
+
+    second = _up(run_dir, steps=stopped_at + 400)
+    out, _ = second.communicate(timeout=400)
+    assert second.returncode == 0, out
+    learner_log = (logs / "learner.log").read_text()
+    assert re.search(rf"learner ready: .*MLflow run {first_run_id}\b.*, {stopped_at} env steps", learner_log), \
+        learner_log[-2000:]
+    finished = re.search(r"bicnet up: bicnet on 3m_vs_1sz: (\d+) env steps, (\d+) updates", out)
+    assert finished, out
+    assert int(finished.group(1)) >= stopped_at + 400 and int(finished.group(2)) > 0
+
+    client, run = _mlflow_run(run_dir)  # still the one run
+    assert run.info.run_id == first_run_id
+    assert run.data.params["scenario"] == SCENARIO and run.data.params["hidden"] == "16"
+    steps = [m.step for m in client.get_metric_history(first_run_id, "env_steps_s")]
+    assert steps and max(steps) > stopped_at, "metrics of the resumed part are logged with env steps as step"
