@@ -25,10 +25,10 @@ obs, action, reward, next_obs float32 and done, alive, next_alive bool, leading 
 message            fields                                                                between
 =================  ====================================================================  =====================
 TransitionBatch    actor_id, seq, batch, session (random per adder)                       actor -> replay
-Ack                seq, ok, credit (batches allowed in flight), error                     replay -> actor
+Ack                seq, ok, credit (batches allowed in flight), error, server_id          replay -> actor
 Error              error (reply to a message that could not be read)                      replay -> anyone
 SampleRequest      request_id, batch_size                                                 learner -> replay
-SampleBatch        request_id, batch, indices (int64), weights (float32, PER importance)  replay -> learner
+SampleBatch        request_id, batch, indices (int64), weights (float32, PER), server_id  replay -> learner
 PriorityUpdate     indices (int64), priorities (float32/64, finite, >= 0)                 learner -> replay
 StatsRequest       request_id                                                             anyone -> replay
 Stats              request_id, values (name -> number: size, inserted, gaps, refused...)  replay -> anyone

@@ -256,6 +256,7 @@ class Ack(Message):
     ok: bool
     credit: int
     error: str = ""
+    server_id: int = 0  # random per server start: a client that sees it change knows its in-flight work is lost
 
 
 @dataclass
@@ -289,6 +290,7 @@ class SampleBatch(Message):
     batch: dict[str, np.ndarray]
     indices: np.ndarray
     weights: np.ndarray
+    server_id: int = 0  # as in Ack
 
     def check(self) -> None:
         t = check_transitions(self.KIND, self.batch)
@@ -321,7 +323,8 @@ class StatsRequest(Message):
 
 @dataclass
 class Stats(Message):
-    """Replay -> asker: ``values`` maps counter names (size, capacity, inserted, gaps, refused, ...) to numbers."""
+    """Replay -> asker: ``values`` maps counter names (size, capacity, inserted, gaps, refused, ..., server_id)
+    to numbers."""
 
     KIND: ClassVar[str] = "Stats"
     request_id: int

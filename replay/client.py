@@ -112,8 +112,8 @@ class ReplayAdder:
         state = (f"it has said nothing for {silent:.0f} s (is it running at {self.link.endpoint}?)"
                  if silent > 2 * self.link.probe_after else
                  "it is alive but holds the batches back (its samples-per-insert rate limiter waits for the learner)")
-        return (f"actor {self.actor_id}: no {what} from the replay server in {waited:.0f} s "
-                f"({len(self._unacked)} batches unacknowledged): {state}")
+        return (f"actor {self.actor_id}: waited {waited:g} s for {what} from the replay server "
+                f"({len(self._unacked)} batches unacknowledged, credit {self.credit}): {state}")
 
     def close(self, flush_timeout: float = 0.0) -> None:
         """Close the socket, after waiting up to ``flush_timeout`` s for outstanding acknowledgements."""
@@ -183,12 +183,18 @@ class RemoteReplay:
                     "running, does it hold enough transitions, or does its rate limiter wait for actors?") from None
             if isinstance(item, Exception):
                 raise item
+            self._command([b"took"])
             size, batch, ids, weights = item
             if size == batch_size:  # minibatches prefetched for an older batch size are dropped
                 break
         self.wait_time += time.perf_counter() - t0
         self.last_weights = weights
         return batch, ids, weights
+
+    @property
+    def prefetched(self) -> int:
+        """Minibatches that arrived and wait for ``sample``."""
+        return self._ready.qsize()
 
     def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
         msg = PriorityUpdate(indices=np.asarray(indices, np.int64), priorities=np.asarray(priorities, np.float32))
@@ -204,7 +210,7 @@ class RemoteReplay:
         """The server's counters (size, inserted, gaps, refused, ...) plus this client's wait_time and
         reconnects; TimeoutError if the server does not answer."""
         request_id = next(self._ids)
-        self._command([b"send", *encode(StatsRequest(request_id=request_id))])
+        self._command([b"stats", request_id.to_bytes(8, "little")])
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
             try:
@@ -215,7 +221,8 @@ class RemoteReplay:
             if isinstance(reply, Exception):
                 raise reply
             if reply.request_id == request_id:
-                return dict(reply.values, wait_time=self.wait_time, reconnects=self._worker.reconnects)
+                return dict(reply.values, wait_time=self.wait_time, reconnects=self._worker.reconnects,
+                            resends=self._worker.resends)
 
     def _command(self, frames: list) -> None:
         if not self._worker.is_alive():
@@ -245,9 +252,10 @@ class _Prefetcher(threading.Thread):
         self.endpoint, self.pipe_name, self.prefetch, self.probe_after = endpoint, pipe_name, prefetch, probe_after
         self.context, self.ready, self.replies = context, ready, replies
         self.outstanding: dict[int, int] = {}  # request_id -> batch_size
+        self.stats_wanted: set[int] = set()  # request_ids of stats requests not yet answered
         self.batch_size: int | None = None
         self.ids = itertools.count(1)
-        self.reconnects = 0
+        self.reconnects = self.resends = 0
 
     def run(self) -> None:
         pipe = self.context.socket(zmq.PAIR)
@@ -257,30 +265,29 @@ class _Prefetcher(threading.Thread):
         try:
             while True:
                 self._top_up(link)
-                if pipe.poll(0):
-                    if not self._command(pipe.recv_multipart(copy=False), link):
-                        return
-                    continue  # a new batch size wants requests sent before waiting
-                msg = self._poll(link, pipe)
-                if msg is not None:
-                    self._deliver(msg)
+                wait = link.tick(expecting=bool(self.outstanding or self.stats_wanted))
+                poller = zmq.Poller()  # anew each time: a reconnect replaces the link's socket
+                poller.register(pipe, zmq.POLLIN)
+                poller.register(link.socket, zmq.POLLIN)
+                events = dict(poller.poll(int(wait * 1000) + 1))
+                if pipe in events and not self._command(pipe.recv_multipart(copy=False), link):
+                    return
+                self._receive(link)
+                self.reconnects, self.resends = link.reconnects, link.resends
         finally:
             link.close()
             pipe.close(linger=0)
 
-    def _poll(self, link: Link, pipe: zmq.Socket):
-        """A message from the server, or None once the caller's pipe has something (checked every 10 ms
-        at worst: the Link's poll watches only the server socket)."""
-        while not pipe.poll(0):
+    def _receive(self, link: Link) -> None:
+        while True:
             try:
-                msg = link.poll(0.01, expecting=bool(self.outstanding))
+                msg = link.receive()
             except ProtocolError as err:
                 self.ready.put(ProtocolError(f"unreadable reply from the replay server at {self.endpoint}: {err}"))
                 continue
-            self.reconnects = link.reconnects
-            if msg is not None:
-                return msg
-        return None
+            if msg is None:
+                return
+            self._deliver(msg)
 
     def _top_up(self, link: Link) -> None:
         while self.batch_size and len(self.outstanding) + self.ready.qsize() < self.prefetch:
@@ -291,13 +298,21 @@ class _Prefetcher(threading.Thread):
     def _reissue(self, link: Link) -> None:
         for request_id, size in self.outstanding.items():
             link.send_message(SampleRequest(request_id=request_id, batch_size=size))
+        for request_id in self.stats_wanted:
+            link.send_message(StatsRequest(request_id=request_id))
 
     def _command(self, frames: list, link: Link) -> bool:
         verb = frames[0].bytes
         if verb == b"stop":
             return False
+        if verb == b"took":  # the caller took a minibatch: the loop tops the requests up again
+            return True
         if verb == b"size":
             self.batch_size = int.from_bytes(frames[1].bytes, "little")
+        elif verb == b"stats":
+            request_id = int.from_bytes(frames[1].bytes, "little")
+            self.stats_wanted.add(request_id)
+            link.send_message(StatsRequest(request_id=request_id))
         elif verb == b"send":
             link.send(frames[1:])
         return True
@@ -309,8 +324,8 @@ class _Prefetcher(threading.Thread):
                 batch = {name: np.array(value) for name, value in msg.batch.items()}  # writable, owned
                 self.ready.put((size, batch, np.array(msg.indices), np.array(msg.weights)))
         elif isinstance(msg, Stats):
+            self.stats_wanted.discard(msg.request_id)
             self.replies.put(msg)
         elif isinstance(msg, Error):
             error = ReplayRefused(f"replay server {self.endpoint} refused a request: {msg.error}")
             self.ready.put(error)
-            self.replies.put(error)

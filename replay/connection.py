@@ -5,11 +5,13 @@ tell a slow server (rate-limited, busy) from a dead one. So while replies are aw
 ``probe_after`` seconds sends a ``StatsRequest`` probe, which the server answers at once even when
 it withholds acknowledgements; a second silence closes the socket, opens a fresh one and calls
 ``on_reconnect`` so the owner resends what was not acknowledged (the server drops duplicates by
-sequence number).
+sequence number). Replies carry the server's random ``server_id``; a new one means the server
+restarted, and what was in flight is sent again at once too.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 
@@ -17,6 +19,7 @@ import zmq
 
 from proto import Message, Stats, StatsRequest, decode, encode
 
+log = logging.getLogger("replay.client")
 PROBE_ID = -1  # request_id of liveness probes; their replies never reach the owner
 
 
@@ -30,9 +33,13 @@ class Link:
         self.endpoint, self.on_reconnect = endpoint, on_reconnect
         self.probe_after, self.max_bytes = probe_after, max_bytes
         self.context = context or zmq.Context.instance()
-        self.reconnects = 0
+        self.reconnects = 0  # fresh sockets after a silence
+        self.resends = 0  # times in-flight work was sent again (after a reconnect or a server restart)
+        self.server_id: int | None = None
+        self._restart_seen = False
         self.last_heard = time.monotonic()  # when the server last said anything
         self._probing = False
+        self._outage_logged = False
         self._next_check = self.last_heard + probe_after
         self.socket = self._open()
 
@@ -55,24 +62,60 @@ class Link:
         replies, silences are probed and a dead server is reconnected to (see the module doc)."""
         end = time.monotonic() + timeout
         while True:
-            now = time.monotonic()
-            wait = max(0.0, min(end, self._next_check) - now) if expecting else max(0.0, end - now)
-            if self.socket.poll(int(wait * 1000) + (wait > 0)):
-                msg = decode(self.socket.recv_multipart(copy=False), max_bytes=self.max_bytes)
-                self._heard()
-                if isinstance(msg, Stats) and msg.request_id == PROBE_ID:
-                    continue
+            msg = self.receive()
+            if msg is not None:
                 return msg
-            now = time.monotonic()
-            if expecting and now >= self._next_check:
-                self._on_silence(now)
-            if now >= end:
+            wait = min(end - time.monotonic(), self.tick(expecting))
+            if wait <= 0 and time.monotonic() >= end:
                 return None
+            self.socket.poll(int(max(0.0, wait) * 1000) + 1)
+
+    def receive(self) -> Message | None:
+        """A message that has arrived (probe replies are taken in here), or None at once."""
+        self._after_restart()
+        while self.socket.poll(0):
+            msg = decode(self.socket.recv_multipart(copy=False), max_bytes=self.max_bytes)
+            self._heard()
+            self._check_server(msg)
+            if not (isinstance(msg, Stats) and msg.request_id == PROBE_ID):
+                return msg
+        return None
+
+    def tick(self, expecting: bool) -> float:
+        """Probe or reconnect if the server has been silent too long while ``expecting`` replies;
+        the seconds until the next check is due (to bound the caller's wait)."""
+        self._after_restart()
+        now = time.monotonic()
+        if not expecting:
+            self._next_check = max(self._next_check, now + self.probe_after)  # idle silence is no sign of death
+            return self.probe_after
+        if now >= self._next_check:
+            self._on_silence(now)
+        return max(0.0, self._next_check - now)
 
     def _heard(self) -> None:
+        if self._outage_logged:
+            log.warning("replay server %s answers again", self.endpoint)
         self.last_heard = time.monotonic()
-        self._probing = False
+        self._probing = self._outage_logged = False
         self._next_check = self.last_heard + self.probe_after
+
+    def _check_server(self, msg: Message) -> None:
+        """A new ``server_id`` means the server restarted: what it had not answered is lost, even where
+        ZeroMQ reconnected the old socket by itself before any probe noticed."""
+        server_id = msg.values.get("server_id") if isinstance(msg, Stats) else getattr(msg, "server_id", None)
+        if not server_id:
+            return
+        if self.server_id is not None and server_id != self.server_id:
+            log.warning("replay server %s restarted: sending again what it had not answered", self.endpoint)
+            self._restart_seen = True  # acted on at the next receive or tick, once the owner has taken msg
+        self.server_id = server_id
+
+    def _after_restart(self) -> None:
+        if self._restart_seen:
+            self._restart_seen = False
+            self.resends += 1
+            self.on_reconnect()
 
     def _on_silence(self, now: float) -> None:
         if self._probing:  # the probe went unanswered too: the server is gone or restarting
@@ -84,10 +127,14 @@ class Link:
 
     def reconnect(self) -> None:
         """A fresh socket (what the old one held in flight is dropped), then ``on_reconnect``."""
+        if not self._outage_logged:  # one line per outage, however many tries it takes
+            log.warning("replay server %s silent for %.1f s: reconnecting", self.endpoint, self.silent_for())
+            self._outage_logged = True
         self.socket.close(linger=0)
         self.socket = self._open()
         self._probing = False
         self.reconnects += 1
+        self.resends += 1
         self.on_reconnect()
 
     def silent_for(self) -> float:

@@ -23,6 +23,7 @@ background thread, ``stop`` ends it. Snapshots (``replay.snapshot``) are taken e
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from collections import deque
@@ -88,6 +89,7 @@ class ReplayServer:
         self._thread: threading.Thread | None = None
         self._writer: threading.Thread | None = None
         self._started = time.monotonic()
+        self.server_id = secrets.randbits(52) + 1  # new at every start (fits a float in Stats exactly)
         self.context = context or zmq.Context.instance()
         self.ingest = self._bind(ingest_endpoint)
         self.sample_socket = self._bind(sample_endpoint)
@@ -200,13 +202,14 @@ class ReplayServer:
             t = check_batch(msg.batch, self.spec)
         except ValueError as err:
             self._refuse(self.ingest, identity, "shape",
-                         Ack(seq=msg.seq, ok=False, credit=self.credit, error=f"refused: {err}"))
+                         Ack(seq=msg.seq, ok=False, credit=self.credit, error=f"refused: {err}",
+                             server_id=self.server_id))
             return
         if fresh:
             self.table.insert(msg.batch)
             self.limiter.inserted += t
             self.counters["batches"] += 1
-        self._reply(self.ingest, identity, Ack(seq=msg.seq, ok=True, credit=self.credit))
+        self._reply(self.ingest, identity, Ack(seq=msg.seq, ok=True, credit=self.credit, server_id=self.server_id))
 
     def _track_sequence(self, msg: TransitionBatch) -> bool:
         """False for a batch seen before (a resend); counts the batches a jump skipped."""
@@ -244,7 +247,8 @@ class ReplayServer:
         self.limiter.sampled += msg.batch_size
         self.counters["sampled"] += msg.batch_size
         self._reply(self.sample_socket, identity,
-                    SampleBatch(request_id=msg.request_id, batch=batch, indices=ids, weights=weights))
+                    SampleBatch(request_id=msg.request_id, batch=batch, indices=ids, weights=weights,
+                                server_id=self.server_id))
 
     def _serve_pending(self) -> None:
         """Admit held inserts and samples as far as the rate limiter now allows (each unblocks the other)."""
@@ -270,7 +274,7 @@ class ReplayServer:
             pending_inserts=len(self._pending_inserts), pending_samples=len(self._pending_samples),
             stale_priority_updates=self.table.stale_updates, credit=self.credit,
             prioritized=int(isinstance(self.table, PrioritizedReplay)),
-            uptime_s=time.monotonic() - self._started,
+            uptime_s=time.monotonic() - self._started, server_id=self.server_id,
         )
         return values
 

@@ -1,0 +1,366 @@
+"""The replay server over real ZeroMQ sockets on loopback: in a thread, and as a real ``bicnet replay``
+child process that is stopped, killed and restarted."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+from test_replay_tables import SPEC, make_batch
+
+from bicnet.replay_buffer import ReplaySpec
+from bicnet.supervisor import Service, Supervisor, free_port
+from proto import (
+    PROTOCOL_VERSION,
+    Error,
+    PriorityUpdate,
+    SampleRequest,
+    Stats,
+    StatsRequest,
+    TransitionBatch,
+    decode,
+    encode,
+)
+from replay import snapshot
+from replay.client import RemoteReplay, ReplayAdder, ReplayRefused
+from replay.server import ReplayServer
+
+LOOPBACK = "tcp://127.0.0.1:*"
+
+
+@pytest.fixture
+def serve():
+    """``serve(**options)``: a ReplayServer for SPEC on loopback ports, serving in a thread; stopped after."""
+    servers = []
+
+    def start(capacity=1000, **options):
+        servers.append(ReplayServer(SPEC, capacity, LOOPBACK, LOOPBACK, **options).start())
+        return servers[-1]
+
+    yield start
+    for server in servers:
+        server.stop()
+
+
+@pytest.fixture
+def raw():
+    """``raw(endpoint)``: a bare DEALER socket, to send whatever bytes a test likes."""
+    sockets = []
+
+    def connect(endpoint):
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.RCVTIMEO, 10_000)  # a missing reply fails the test instead of hanging it
+        sock.connect(endpoint)
+        sockets.append(sock)
+        return sock
+
+    yield connect
+    for sock in sockets:
+        sock.close()
+
+
+def ask(sock, frames):
+    sock.send_multipart(frames)
+    return decode(sock.recv_multipart())
+
+
+def stats(sock):
+    reply = ask(sock, encode(StatsRequest(request_id=5)))
+    assert isinstance(reply, Stats) and reply.request_id == 5
+    return reply.values
+
+
+def test_transitions_flow_in_and_sample_back_bit_identical(serve):
+    server = serve()
+    sent = [make_batch(start, 6, seed=7) for start in range(0, 60, 6)]
+    with ReplayAdder(server.ingest_endpoint, actor_id=1) as adder, \
+            RemoteReplay(server.sample_endpoint, prefetch=3, timeout=10) as remote:
+        for batch in sent:
+            adder.add(batch)
+        adder.flush(timeout=10)
+        assert len(remote) == 60
+        everything = {name: np.concatenate([b[name] for b in sent]) for name in sent[0]}
+        for _ in range(5):
+            batch, ids = remote.sample(16)
+            assert batch["obs"].flags.writeable and remote.last_weights.tolist() == [1.0] * 16
+            for name, values in batch.items():
+                expected = everything[name][ids]
+                assert values.dtype == expected.dtype and values.tobytes() == expected.tobytes(), name
+        info = remote.stats()
+    assert info["inserted"] == 60 and info["batches"] == 10 and info["gaps"] == 0 and info["refused"] == 0
+    assert info["sampled"] >= 80 and info["wait_time"] >= 0
+
+
+def _damaged_messages():
+    good = encode(TransitionBatch(actor_id=0, seq=0, batch=make_batch(0, 4)))
+    truncated = [good[0], bytes(good[1])[:-3], *good[2:]]
+    header = msgpack.unpackb(good[0])
+    header[1] = PROTOCOL_VERSION + 7
+    other_version = [msgpack.packb(header), *good[1:]]
+    big = encode(TransitionBatch(actor_id=0, seq=0, batch=make_batch(0, 2000)))  # ~500 kB > the 100 kB limit
+    return [
+        ("garbage", [b"\x00\xffnot msgpack at all"], "refused_malformed", "not a bicnet message"),
+        ("empty frame", [b""], "refused_malformed", "not a bicnet message"),
+        ("truncated", truncated, "refused_malformed", "truncated"),
+        ("missing frame", good[:-1], "refused_malformed", "describes 7 array"),
+        ("other version", other_version, "refused_version",
+         f"peer speaks version {PROTOCOL_VERSION + 7}, this side speaks {PROTOCOL_VERSION}"),
+        ("oversized", big, "refused_oversized", "exceeds the limit of 100000 bytes"),
+        ("wrong kind", encode(SampleRequest(request_id=1, batch_size=4)), "refused_malformed",
+         "unexpected message type 'SampleRequest'"),
+    ]
+
+
+DAMAGED = _damaged_messages()
+
+
+@pytest.mark.parametrize("name, frames, counter, text", DAMAGED, ids=[case[0] for case in DAMAGED])
+def test_bad_messages_to_the_ingest_socket_are_refused_counted_and_the_server_keeps_serving(
+        serve, raw, name, frames, counter, text):
+    server = serve(max_message_bytes=100_000)
+    sock = raw(server.ingest_endpoint)
+    reply = ask(sock, frames)
+    assert isinstance(reply, Error) and text in reply.error
+    counts = stats(sock)
+    assert counts[counter] == 1 and counts["refused"] == 1 and counts["size"] == 0
+    with ReplayAdder(server.ingest_endpoint, actor_id=2) as adder:  # business as usual afterwards
+        adder.add(make_batch(0, 4))
+        adder.flush(timeout=10)
+    assert stats(sock)["size"] == 4
+
+
+def test_the_sample_socket_refuses_bad_messages_and_bad_priority_ids(serve, raw):
+    server = serve()
+    sock = raw(server.sample_endpoint)
+    reply = ask(sock, [b"\x92\x01"])
+    assert isinstance(reply, Error) and "not a bicnet message" in reply.error
+    reply = ask(sock, encode(TransitionBatch(actor_id=0, seq=0, batch=make_batch(0, 2))))
+    assert isinstance(reply, Error) and "unexpected message type 'TransitionBatch'" in reply.error
+    reply = ask(sock, encode(PriorityUpdate(indices=np.array([3]), priorities=np.array([1.0]))))
+    assert isinstance(reply, Error) and "ids must be in 0..-1" in reply.error
+    counts = stats(sock)
+    assert counts["refused_malformed"] == 2 and counts["refused_priority"] == 1
+
+
+def test_batches_of_the_wrong_scenario_shape_are_refused_naming_the_field(serve):
+    server = serve()
+    wrong = make_batch(0, 3, spec=ReplaySpec(SPEC.n_agents, SPEC.obs_dim + 1, SPEC.action_dim))
+    with ReplayAdder(server.ingest_endpoint, actor_id=4) as adder:
+        adder.add(wrong)
+        with pytest.raises(ReplayRefused, match=r"refused batch 0 of actor 4: refused: .*'obs' must have shape"):
+            adder.flush(timeout=10)
+        adder.add(make_batch(3, 3))
+        adder.flush(timeout=10)
+    info = server.stats()
+    assert info["refused_shape"] == 1 and info["size"] == 3 and info["gaps"] == 0
+
+
+def test_sequence_gaps_are_counted_and_resends_are_not_stored_twice(serve, raw):
+    server = serve()
+    sock = raw(server.ingest_endpoint)
+    for seq in (0, 1, 4, 1, 5):  # 2 and 3 went missing; 1 comes again
+        reply = ask(sock, encode(TransitionBatch(actor_id=9, seq=seq, batch=make_batch(seq * 2, 2), session=77)))
+        assert reply.ok and reply.seq == seq
+    ask(sock, encode(TransitionBatch(actor_id=9, seq=0, batch=make_batch(0, 2), session=78)))  # a restarted actor
+    counts = stats(sock)
+    assert counts["gaps"] == 2 and counts["duplicates"] == 1 and counts["size"] == 10
+    assert counts["actors"] == 1 and counts["sessions"] == 2
+
+
+def test_back_pressure_blocks_a_fast_sender_and_nothing_is_dropped(serve):
+    server = ReplayServer(SPEC, 100_000, LOOPBACK, LOOPBACK, credit=2)  # not serving yet: nothing is acknowledged
+    try:
+        adder = ReplayAdder(server.ingest_endpoint, actor_id=0, initial_credit=2, timeout=0.5)
+        adder.add(make_batch(0, 1))
+        adder.add(make_batch(1, 1))
+        with pytest.raises(TimeoutError, match=r"waited 0.5 s for a place in the send window .*2 batches unack"):
+            adder.add(make_batch(2, 1))  # blocks instead of sending past the window, then gives up
+        server.start()
+        adder.timeout = 10.0
+        for i in range(2, 400):
+            adder.add(make_batch(i, 1))
+            assert adder.in_flight <= 2
+        adder.flush(timeout=10)
+        adder.close()
+    finally:
+        server.stop()
+    info = server.stats()
+    assert info["inserted"] == 400 and info["batches"] == 400 and info["gaps"] == 0 and info["duplicates"] == 0
+    np.testing.assert_array_equal(server.table.oldest_first()["reward"][:, 0], np.arange(400))  # in order
+
+
+def test_sample_requests_wait_until_the_replay_holds_min_size_to_sample(serve):
+    server = serve(min_size_to_sample=8)
+    with RemoteReplay(server.sample_endpoint, prefetch=1, timeout=0.5) as remote, \
+            ReplayAdder(server.ingest_endpoint, actor_id=0, timeout=10) as adder:
+        adder.add(make_batch(0, 4))
+        adder.flush()
+        with pytest.raises(TimeoutError, match="no minibatch from the replay server"):
+            remote.sample(4)  # 4 < 8: the request waits on the server
+        assert server.stats()["pending_samples"] == 1
+        adder.add(make_batch(4, 4))
+        remote.timeout = 10.0
+        batch, ids = remote.sample(4)  # the request that waited
+    assert server.stats()["sample_waits"] == 1 and ids.max() < 8
+
+
+def test_the_rate_limiter_holds_inserts_back_until_the_learner_samples(serve):
+    server = serve(samples_per_insert=1.0, min_size_to_sample=8, spi_tolerance=0.0)
+    with ReplayAdder(server.ingest_endpoint, actor_id=0, timeout=10) as adder:
+        for i in range(4):
+            adder.add(make_batch(4 * i, 4))
+        # the first 8 transitions owe no samples (the offset), 12 owe 4: the fourth batch waits
+        with pytest.raises(TimeoutError, match="alive but holds the batches back"):
+            adder.flush(timeout=0.5)
+        assert server.stats()["pending_inserts"] == 1 and len(server.table) == 12
+        with RemoteReplay(server.sample_endpoint, prefetch=1, timeout=10) as remote:
+            remote.sample(4)  # 4 samples pay for the 4 extra transitions: the last batch goes in
+            adder.flush(timeout=10)
+    info = server.stats()
+    assert info["inserted"] == 16 and info["insert_waits"] == 1
+
+
+def test_prioritized_server_samples_by_the_learners_priorities(serve):
+    server = serve(prioritized=True, alpha=1.0, beta=1.0)
+    with ReplayAdder(server.ingest_endpoint, actor_id=0) as adder, \
+            RemoteReplay(server.sample_endpoint, prefetch=2, timeout=10) as remote:
+        for i in range(4):
+            adder.add(make_batch(5 * i, 5))
+        adder.flush(timeout=10)
+        remote.update_priorities(np.arange(20), np.where(np.arange(20) == 7, 1000.0, 1e-3))
+        assert remote.stats()["priority_updates"] == 1  # the stats reply comes after the update was applied
+        for _ in range(2):
+            remote.sample(64)  # drop what was prefetched before the update
+        batch, ids, weights = remote.sample_weighted(256)
+    share = np.mean(ids == 7)
+    assert share > 0.95
+    np.testing.assert_array_equal(batch["reward"][:, 0], ids)
+    assert weights[ids == 7].max() < 1e-3 < weights[ids != 7].min() if (ids != 7).any() else True
+
+
+def test_snapshots_restore_the_table_counters_and_sequences(serve, raw, tmp_path):
+    path = tmp_path / "replay.npz"
+    first = ReplayServer(SPEC, 50, LOOPBACK, LOOPBACK, prioritized=True, snapshot_path=path).start()
+    with ReplayAdder(first.ingest_endpoint, actor_id=3) as adder:
+        for i in range(3):
+            adder.add(make_batch(20 * i, 20))
+        adder.flush(timeout=10)
+    first.table.update_priorities(np.array([15, 59]), np.array([4.0, 0.5]))
+    first.stop()
+    second = serve(capacity=50, prioritized=True, snapshot_path=path)
+    assert second.restored_from == path and second.stats()["restored"] == 50
+    for name, values in first.table.oldest_first().items():
+        np.testing.assert_array_equal(second.table.oldest_first()[name], values)
+    np.testing.assert_array_equal(second.table.priorities(), first.table.priorities())
+    assert second.sequences == first.sequences and second.stats()["inserted"] == 60
+    session = next(iter(first.sequences))[1]
+    reply = ask(raw(second.ingest_endpoint),
+                encode(TransitionBatch(actor_id=3, seq=2, batch=make_batch(0, 20), session=session)))
+    assert reply.ok and second.stats()["duplicates"] == 1  # a resend of a batch the snapshot holds
+
+
+def test_a_corrupt_or_mismatched_snapshot_is_refused_naming_the_file(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(ValueError, match=r"bad\.npz is corrupt or not a snapshot"):
+        ReplayServer(SPEC, 10, LOOPBACK, LOOPBACK, snapshot_path=bad)
+    good = tmp_path / "good.npz"
+    server = ReplayServer(SPEC, 10, LOOPBACK, LOOPBACK, snapshot_path=good)
+    server.table.insert(make_batch(0, 4))
+    server.start().stop()
+    other = ReplaySpec(SPEC.n_agents + 1, SPEC.obs_dim, SPEC.action_dim)
+    with pytest.raises(ValueError, match=r"good\.npz does not fit this server: replay state is for capacity 10"):
+        ReplayServer(other, 10, LOOPBACK, LOOPBACK, snapshot_path=good)
+    with pytest.raises(ValueError, match="capacity 10 .* this replay has capacity 20"):
+        ReplayServer(SPEC, 20, LOOPBACK, LOOPBACK, snapshot_path=good)
+
+
+def test_snapshots_are_taken_on_a_schedule(serve, tmp_path):
+    server = serve(snapshot_path=tmp_path / "s.npz", snapshot_every=0.05)
+    wait_until(lambda: server.stats()["snapshots"] >= 2)
+    assert snapshot.load(tmp_path / "s.npz")["table"]["capacity"] == 1000
+
+
+# ----------------------------------------------------------------------------- a real child process
+
+def wait_until(condition, seconds=60.0):
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.05)
+
+
+def replay_service(tmp_path, ingest: int, sample: int) -> Service:
+    argv = [sys.executable, "-m", "bicnet.cli", "replay", "--scenario", "2m_vs_1sz", "--capacity", "5000",
+            "--ingest", f"tcp://127.0.0.1:{ingest}", "--sample", f"tcp://127.0.0.1:{sample}",
+            "--snapshot-every", "0.2"]
+    env = {"BICNET_REPLAY_SNAPSHOT": str(tmp_path / "replay.npz"), "OMP_NUM_THREADS": "1"}
+    return Service("replay", argv, ready_line="replay server ready", env=env, ready_timeout=120, stop_timeout=20)
+
+
+def test_a_killed_and_restarted_replay_server_restores_its_snapshot_and_clients_reconnect(tmp_path):
+    from replay.cli import spec_for_scenario
+
+    spec = spec_for_scenario("2m_vs_1sz")
+    service = replay_service(tmp_path, free_port(), free_port())
+    ingest, sample = service.argv[service.argv.index("--ingest") + 1], service.argv[service.argv.index("--sample") + 1]
+    supervisor = Supervisor(tmp_path / "logs", echo=lambda line: None)
+    supervisor.start(service)
+    adder = ReplayAdder(ingest, actor_id=0, timeout=60, probe_after=0.3)
+    remote = RemoteReplay(sample, prefetch=2, timeout=60, probe_after=0.3)
+    try:
+        for i in range(5):
+            adder.add(make_batch(10 * i, 10, spec=spec))
+        adder.flush()
+        remote.sample(8)
+        assert supervisor.stop("replay") == 0  # SIGTERM: a last snapshot, exit 0
+        assert "replay server stopped: 50 transitions" in (tmp_path / "logs" / "replay.log").read_text()
+
+        adder.add(make_batch(50, 10, spec=spec))  # held by the adder until the server is back
+        supervisor.start(service)
+        assert "restored 50 transitions" in supervisor.log_tail("replay")
+        adder.flush()
+        batch, ids = remote.sample(8)  # the prefetcher's requests died with the server: it re-issued them
+        assert batch["obs"].shape == (8, spec.n_agents, spec.obs_dim)
+        info = remote.stats()
+        assert info["size"] == 60 and info["restored"] == 50 and info["gaps"] == 0
+
+        # now SIGKILL after two more scheduled snapshots (no last snapshot), while the server is frozen
+        # (SIGSTOP) with a batch and sample requests sitting unread in its sockets: they die with it
+        snapshots = info["snapshots"]
+        wait_until(lambda: remote.stats()["snapshots"] >= snapshots + 2 and remote.prefetched == 2)
+        process = supervisor.running["replay"].process
+        os.killpg(process.pid, signal.SIGSTOP)
+        adder.add(make_batch(60, 10, spec=spec))
+        for _ in range(2):
+            remote.sample(8)  # the two prefetched; the prefetcher's new requests go to the frozen server
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait(10)
+        supervisor.start(service)
+        adder.flush()
+        remote.sample(8)
+        info = remote.stats()
+        assert info["restored"] == 60 and info["size"] == 70 and info["gaps"] == 0
+        assert adder.link.resends >= 1 and info["resends"] >= 1  # what ZeroMQ lost, the clients sent again
+    finally:
+        adder.close()
+        remote.close()
+        supervisor.stop_all()
+
+
+def test_bicnet_replay_refuses_a_corrupt_snapshot_with_a_clear_error(tmp_path):
+    import subprocess
+
+    (tmp_path / "replay.npz").write_bytes(b"garbage")
+    service = replay_service(tmp_path, free_port(), free_port())
+    result = subprocess.run(service.argv, env={**os.environ, **service.env}, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 2
+    assert f"bicnet replay: error: replay snapshot {tmp_path / 'replay.npz'} is corrupt" in result.stderr
