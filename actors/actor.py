@@ -124,6 +124,7 @@ class Actor:
         while not stop.is_set():
             if self.refresh_weights() or self.weights_version >= 0:
                 return True
+            self.report()  # registered meanwhile, with weights version -1
             stop.wait(poll)
         return False
 

@@ -32,10 +32,10 @@ ADD_TIMEOUT = 5.0  # seconds an add may wait for the replay server before the ac
 def actor_main(actor_id: int, num_actors: int, options: dict) -> None:
     """The body of one actor child process (a spawn target: plain arguments only)."""
     co.setup_logging(f"actor {actor_id}")
+    stop = co.stop_on_signals()  # first: a SIGTERM during the slow imports below still stops cleanly
     import torch
 
     torch.set_num_threads(1)  # many actors share the cores; tiny networks gain nothing from threads
-    stop = co.stop_on_signals()
     parent = os.getppid()
     coord = co.Coordinator(options["redis_url"], namespace=options["namespace"])
     meta = coord.wait_run_metadata(stop, who=f"actor {actor_id}: ")

@@ -69,8 +69,9 @@ def test_actor_waits_for_weights_then_picks_up_each_new_version_and_reports(redi
     import threading
 
     stop = threading.Event()
-    stop.set()
-    assert not actor.wait_for_weights(stop)  # nothing published: it would wait
+    threading.Timer(0.5, stop.set).start()
+    assert not actor.wait_for_weights(stop, poll=0.05)  # nothing published: it waits until stopped
+    assert coord.actors()[1].weights_version == -1  # registered while waiting
     source = _actor().policy.actor
     coord.publish_weights(co.weights_message(source, version=0, model="bicnet"), env_steps=0, updates=0)
     assert actor.wait_for_weights(threading.Event()) and actor.weights_version == 0
@@ -144,3 +145,16 @@ def test_weights_of_another_model_are_refused_with_a_clear_error(redis_server):
     coord.publish_weights(wrong, env_steps=0, updates=0)
     with pytest.raises(ValueError, match="of model 'commnet', this process runs 'bicnet'"):
         actor.step()
+
+
+def test_bad_flags_are_refused_with_a_clear_message(capsys):
+    from bicnet.cli import main
+
+    assert main(["actors", "--num-actors", "0"]) == 2
+    assert "--num-actors must be at least 1, got 0" in capsys.readouterr().err
+    assert main(["actors", "--heartbeat-ttl", "1", "--heartbeat-every", "2"]) == 2
+    assert "--heartbeat-ttl (1.0) must be longer than --heartbeat-every (2.0)" in capsys.readouterr().err
+    assert main(["learner", "--publish-every", "0"]) == 2
+    assert "--publish-every must be at least 1" in capsys.readouterr().err
+    assert main(["evaluator", "--every", "0"]) == 2
+    assert "--every must be at least 1" in capsys.readouterr().err
