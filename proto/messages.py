@@ -248,8 +248,8 @@ class TransitionBatch(Message):
 
 @dataclass
 class Ack(Message):
-    """Replay -> actor: batch ``seq`` stored (ok) or refused (``error`` says why); ``credit`` is how many
-    batches the actor may have unacknowledged (the back-pressure window)."""
+    """Replay -> actor: every batch up to ``seq`` stored (ok), or batch ``seq`` refused (``error`` says why);
+    ``credit`` is how many batches the actor may have unacknowledged (the back-pressure window)."""
 
     KIND: ClassVar[str] = "Ack"
     seq: int

@@ -102,12 +102,14 @@ def _shape(name: str, shape: Any) -> tuple[int, ...]:
 
 
 def _array(spec: Any, frame) -> tuple[str, np.ndarray]:
-    if not isinstance(spec, list) or len(spec) != 3 or not isinstance(spec[0], str):
+    # the hot path of every message: plain checks, messages built only on failure
+    if type(spec) is not list or len(spec) != 3 or type(spec[0]) is not str:
         raise ProtocolError(f"malformed array description {spec!r}: expected [name, dtype, shape]")
-    name, dtype, shape = spec[0], spec[1], _shape(spec[0], spec[2])
-    if dtype not in DTYPES:
+    name, dtype, shape = spec
+    dt = DTYPES.get(dtype) if type(dtype) is str else None
+    if dt is None:
         raise ProtocolError(f"array {name!r}: dtype {dtype!r} is not allowed (allowed: {', '.join(DTYPES)})")
-    dt = DTYPES[dtype]
+    shape = _shape(name, shape)
     buf = memoryview(frame)
     expected = math.prod(shape) * dt.itemsize  # exact Python ints: no overflow for any shape _shape allows
     if buf.nbytes != expected:
@@ -122,7 +124,7 @@ def unpack(frames: Sequence, max_bytes: int | None = None) -> tuple[str, dict, d
     if not isinstance(frames, list | tuple) or not frames:
         raise ProtocolError("empty message: expected at least a header frame")
     if max_bytes is not None:
-        total = sum(memoryview(f).nbytes for f in frames)
+        total = sum(map(len, frames))  # bytes: frames are bytes, zmq Frames or byte memoryviews
         if total > max_bytes:
             raise MessageTooLarge(f"message of {total} bytes exceeds the limit of {max_bytes} bytes")
     _, _, kind, fields, specs = _unpack_header(memoryview(frames[0]))

@@ -29,9 +29,27 @@ class RingReplay(UniformReplay):
     def __init__(self, capacity: int, spec: ReplaySpec):
         super().__init__(capacity, spec)
         self.stale_updates = 0  # priority updates for transitions already evicted
+        for store in self._storage.values():
+            store.fill(0)  # claim the memory now: the first fill then runs at full speed, not page fault by fault
+        self._fields = tuple((name, shape, dtype) for name, (shape, dtype) in spec.fields().items())
+
+    def _length(self, batch: Batch) -> int:
+        """T, by a quick look that accepts exactly what ``check_batch`` accepts; ``check_batch`` (and its
+        message naming the field) where anything looks off. Once per insert: worth the few lines."""
+        if type(batch) is dict and len(batch) == len(self._fields):
+            t = None
+            for name, shape, dtype in self._fields:
+                value = batch.get(name)
+                if type(value) is not np.ndarray or value.dtype != dtype or value.shape[1:] != shape \
+                        or value.ndim != len(shape) + 1 or (t is not None and value.shape[0] != t):
+                    break
+                t = value.shape[0]
+            else:
+                return t
+        return check_batch(batch, self.spec)
 
     def insert(self, batch: Batch) -> None:
-        t = check_batch(batch, self.spec)
+        t = self._length(batch)
         if t == 0:
             return
         skip = max(0, t - self.capacity)  # more than fits: only the newest `capacity` survive anyway
@@ -39,8 +57,11 @@ class RingReplay(UniformReplay):
         first = min(n, self.capacity - pos)
         for name, store in self._storage.items():
             values = batch[name]
-            store[pos:pos + first] = values[skip:skip + first]
-            store[:n - first] = values[skip + first:]
+            if skip == 0 and first == n:  # the usual case: one contiguous copy
+                store[pos:pos + n] = values
+            else:
+                store[pos:pos + first] = values[skip:skip + first]
+                store[:n - first] = values[skip + first:]
         self._stored(pos, n)
         self.inserted += t
         self._pos = (pos + n) % self.capacity

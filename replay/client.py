@@ -93,9 +93,12 @@ class ReplayAdder:
         while msg is not None:
             if isinstance(msg, Ack):
                 self.credit = max(1, msg.credit)
-                if self._unacked.pop(msg.seq, None) is not None:
-                    self.acked += 1
-                if not msg.ok:
+                if msg.ok:  # cumulative: every batch up to seq is stored
+                    while self._unacked and next(iter(self._unacked)) <= msg.seq:
+                        self._unacked.popitem(last=False)
+                        self.acked += 1
+                else:
+                    self._unacked.pop(msg.seq, None)
                     raise ReplayRefused(f"replay server {self.link.endpoint} refused batch {msg.seq} of actor "
                                         f"{self.actor_id}: {msg.error}")
             elif isinstance(msg, Error):

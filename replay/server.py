@@ -4,8 +4,9 @@ Sockets (both ROUTER, so every reply goes back to the peer that asked; clients a
 
 - *ingest* (actors): ``TransitionBatch`` -> ``Ack``. Back-pressure is credit-based: each Ack carries
   ``credit``, the number of batches an actor may have unacknowledged, and a batch is acknowledged
-  only once stored. A server that cannot keep up, or a rate limiter that holds inserts back, stops
-  acknowledging and so blocks the actors; nothing is dropped. ``StatsRequest`` is answered at once
+  only once stored (cumulatively: one Ack "up to seq" answers all the batches handled in one turn).
+  A server that cannot keep up, or a rate limiter that holds inserts back, stops acknowledging and
+  so blocks the actors; nothing is dropped. ``StatsRequest`` is answered at once
   (clients use it as a liveness probe).
 - *sample* (learners): ``SampleRequest`` -> ``SampleBatch`` (held while the rate limiter or
   ``min_size_to_sample`` forbid sampling), ``PriorityUpdate`` (no reply), ``StatsRequest`` -> ``Stats``.
@@ -33,7 +34,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from bicnet.replay_buffer import ReplaySpec, check_batch
+from bicnet.replay_buffer import ReplaySpec
 from proto import (
     Ack,
     Error,
@@ -85,6 +86,7 @@ class ReplayServer:
             self.restore(self.snapshot_path)
         self._pending_inserts: deque = deque()  # (identity, TransitionBatch) held by the rate limiter
         self._pending_samples: deque = deque()  # (identity, SampleRequest)
+        self._acks: dict = {}  # identity -> the highest seq stored for it and not yet acknowledged
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._writer: threading.Thread | None = None
@@ -126,6 +128,7 @@ class ReplayServer:
                 if self.sample_socket in events:
                     self._drain(self.sample_socket, self._on_sample)
                 self._serve_pending()
+                self._send_acks()
                 if time.monotonic() >= next_snapshot:
                     self._snapshot_in_background()
                     next_snapshot = time.monotonic() + self.snapshot_every
@@ -158,11 +161,11 @@ class ReplayServer:
             except zmq.Again:
                 return
             try:
-                handler(frames[0], frames[1:])
+                handler(frames[0].bytes, frames[1:])  # the identity as bytes: cheaper to send back and to key by
             except Exception as err:  # a bug of ours must not take the server down for every actor
                 self.counters["internal_errors"] += 1
                 log.exception("replay server: internal error handling a message")
-                self._reply(socket, frames[0], Error(error=f"replay server internal error: {err!r}"))
+                self._reply(socket, frames[0].bytes, Error(error=f"replay server internal error: {err!r}"))
 
     def _reply(self, socket: zmq.Socket, identity, msg) -> None:
         socket.send_multipart([identity, *encode(msg)], copy=False)
@@ -197,19 +200,23 @@ class ReplayServer:
                 self._insert(identity, msg)
 
     def _insert(self, identity, msg: TransitionBatch) -> None:
-        fresh = self._track_sequence(msg)
-        try:
-            t = check_batch(msg.batch, self.spec)
-        except ValueError as err:
-            self._refuse(self.ingest, identity, "shape",
-                         Ack(seq=msg.seq, ok=False, credit=self.credit, error=f"refused: {err}",
-                             server_id=self.server_id))
-            return
-        if fresh:
-            self.table.insert(msg.batch)
-            self.limiter.inserted += t
+        if self._track_sequence(msg):
+            try:
+                self.table.insert(msg.batch)  # checks the scenario's shapes first; stores nothing if one is off
+            except ValueError as err:
+                self._refuse(self.ingest, identity, "shape", Ack(seq=msg.seq, ok=False, credit=self.credit,
+                                                                 error=f"refused: {err}", server_id=self.server_id))
+                return
+            self.limiter.inserted += len(msg.batch["done"])
             self.counters["batches"] += 1
-        self._reply(self.ingest, identity, Ack(seq=msg.seq, ok=True, credit=self.credit, server_id=self.server_id))
+        self._acks[identity] = msg.seq
+
+    def _send_acks(self) -> None:
+        """One cumulative Ack per actor for all its batches stored since the last: "up to seq" (a session's
+        batches are handled in order), so a burst of batches costs one reply."""
+        for identity, seq in self._acks.items():
+            self._reply(self.ingest, identity, Ack(seq=seq, ok=True, credit=self.credit, server_id=self.server_id))
+        self._acks.clear()
 
     def _track_sequence(self, msg: TransitionBatch) -> bool:
         """False for a batch seen before (a resend); counts the batches a jump skipped."""

@@ -175,7 +175,7 @@ def test_sequence_gaps_are_counted_and_resends_are_not_stored_twice(serve, raw):
 
 
 def test_back_pressure_blocks_a_fast_sender_and_nothing_is_dropped(serve):
-    server = ReplayServer(SPEC, 100_000, LOOPBACK, LOOPBACK, credit=2)  # not serving yet: nothing is acknowledged
+    server = ReplayServer(SPEC, 1000, LOOPBACK, LOOPBACK, credit=2)  # not serving yet: nothing is acknowledged
     try:
         adder = ReplayAdder(server.ingest_endpoint, actor_id=0, initial_credit=2, timeout=0.5)
         adder.add(make_batch(0, 1))

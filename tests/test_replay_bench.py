@@ -1,0 +1,20 @@
+"""The replay benchmark runs end to end (its figures are for docs/replay.md, not asserted here)."""
+
+from replay import bench
+from replay.cli import spec_for_scenario
+
+
+def test_the_benchmark_uses_the_shapes_of_5m_vs_5m():
+    spec = spec_for_scenario("5m_vs_5m")
+    assert bench.SCENARIO_SPEC == (spec.n_agents, spec.obs_dim, spec.action_dim)
+    t = bench.transitions_per_message(64)
+    assert abs(sum(v.nbytes for v in bench.make_batch(t).values()) - 64 * 1024) < 64 * 1024 / t
+
+
+def test_ingest_benchmark_measures_zmq_ingest_and_sampling_in_one_run():
+    result = bench.ingest_benchmark(seconds=0.2, repeats=2, capacity=2000)
+    for key in ("zmq_push_pull_mb_s", "replay_ingest_transitions_s", "replay_ingest_mb_s", "sample_minibatches_s"):
+        assert result[key] > 0, key
+    assert len(result["runs"]["ingest_transitions_s"]) == 2
+    assert result["replay_share_of_zmq"] == result["replay_ingest_mb_s"] / result["zmq_push_pull_mb_s"]
+    assert result["gaps"] == 0 and result["refused"] == 0  # nothing lost or refused on the way
