@@ -70,22 +70,27 @@ def _bicnet(*argv: str) -> list[str]:
     return [sys.executable, "-m", "bicnet.cli", *argv]
 
 
-def services(cfg, args, *, redis_url: str, mlflow_uri: str) -> dict[str, Service]:
-    """The four services of a run, wired to each other by freshly chosen loopback ports."""
+def services(cfg, *, num_actors: int, redis_url: str, mlflow_uri: str, rate_limit: bool = True,
+             actor_flags: tuple[str, ...] = ()) -> dict[str, Service]:
+    """The four services of a run, wired to each other by freshly chosen loopback ports.
+
+    With ``rate_limit`` the replay server keeps Reverb's samples-per-insert ratio at the serial
+    trainer's (batch_size x updates_per_step per num_envs transitions), so actors never outrun
+    the learner; without it (``bicnet bench system``) every process runs as fast as it can.
+    """
     run_dir = Path(cfg.run_dir)
     ingest, sample = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     redis_flag = ("--redis-url", redis_url)
-    # Reverb's samples-per-insert limit keeps the serial trainer's ratio of learning to acting
-    # (batch_size x updates_per_step per num_envs transitions), so actors never outrun the learner.
     spi = cfg.batch_size * cfg.updates_per_step / cfg.num_envs
+    limit = ("--samples-per-insert", f"{spi:g}") if rate_limit else ()
     return {
         "replay": Service("replay", _bicnet(
             "replay", "--scenario", cfg.scenario, "--ingest", ingest, "--sample", sample,
             "--capacity", str(cfg.replay_size), "--snapshot", str(run_dir / "replay.npz"), "--snapshot-every", "60",
-            "--samples-per-insert", f"{spi:g}", "--min-size-to-sample", str(max(cfg.learning_starts, cfg.batch_size))),
+            "--min-size-to-sample", str(max(cfg.learning_starts, cfg.batch_size)), *limit),
             ready_line="replay server ready"),
-        "actors": Service("actors", _bicnet("actors", "--num-actors", str(args.num_actors), *redis_flag,
-                                            "--replay-ingest", ingest), ready_line="actors ready"),
+        "actors": Service("actors", _bicnet("actors", "--num-actors", str(num_actors), *redis_flag,
+                                            "--replay-ingest", ingest, *actor_flags), ready_line="actors ready"),
         "evaluator": Service("evaluator", _bicnet("evaluator", *redis_flag, "--mlflow-uri", mlflow_uri,
                                                   "--out-dir", str(run_dir / "eval")), ready_line="evaluator ready"),
         "learner": Service("learner", _bicnet("learner", "--config", str(run_dir / "config.toml"), *redis_flag,
@@ -114,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
             service, mlflow_uri = mlflow_service(run_dir / "mlflow")
             supervisor.start(service, wait=False)  # it takes a while: start the rest meanwhile
             dashboard = mlflow_uri
-        parts = services(cfg, args, redis_url=redis_url, mlflow_uri=mlflow_uri)
+        parts = services(cfg, num_actors=args.num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri)
         supervisor.start(parts["replay"])
         supervisor.start(parts["actors"], wait=False)
         supervisor.start(parts["evaluator"], wait=False)

@@ -1,0 +1,163 @@
+"""``bicnet bench system``: the distributed service's throughput, measured on real processes.
+
+For each actor count (default 1, 2 and 4) a fresh redis-server, replay server, learner and
+``bicnet actors`` run with no rate limiter (every process as fast as it can, unlike ``bicnet up``,
+which holds actors to the learner's pace). After a warm-up (the learner updating, every actor
+beating) a window of ``--seconds`` measures:
+
+- env steps/s end to end: transitions the replay server took in (one per combat step);
+- learner updates/s, and the share of its time spent waiting for minibatches (the learner's own
+  ``replay_wait_share`` metric, median over the window);
+- weight-broadcast latency: for each weights version the learner publishes (``weights:info``
+  holds its publication time), the time until every actor's heartbeat reports that version or a
+  later one. Actors beat every ``HEARTBEAT`` s for the benchmark, so a latency is known to within
+  that plus the poll interval.
+
+Then the replay server's ingest alone against a raw ZeroMQ PUSH/PULL loopback baseline, both in
+this run (``replay.bench``). Everything shares this machine's cores: compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from bicnet import config as cfgmod
+from bicnet.coordination import Coordinator
+from bicnet.supervisor import Supervisor, redis_service
+
+HEARTBEAT = 0.05  # seconds between actor heartbeats during the benchmark
+POLL = 0.01  # seconds between polls of Redis for versions and heartbeats
+WARMUP_TIMEOUT = 300.0
+
+
+def bench_config(scenario: str, run_dir: Path) -> cfgmod.TrainConfig:
+    return replace(cfgmod.TrainConfig(), scenario=scenario, run_dir=str(run_dir), total_steps=10**12,
+                   eval_every=10**12, checkpoint_every=10**12)
+
+
+def end_to_end(num_actors: int, *, scenario: str = "5m_vs_5m", seconds: float = 20.0, work_dir: Path,
+               progress=None) -> dict:
+    """One measurement with ``num_actors`` actor processes (see the module docstring)."""
+    from bicnet.up import services
+    from replay.client import RemoteReplay
+
+    run_dir = work_dir / f"actors-{num_actors}"
+    cfg = bench_config(scenario, run_dir)
+    run_dir.mkdir(parents=True)
+    cfgmod.save(cfg, run_dir / "config.toml")
+    supervisor = Supervisor(run_dir / "logs", max_restarts=0)
+    mlflow_uri = f"sqlite:///{(run_dir / 'mlflow.db').resolve()}"
+    try:
+        service, redis_url = redis_service(run_dir / "redis")
+        supervisor.start(service)
+        parts = services(cfg, num_actors=num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri, rate_limit=False,
+                         actor_flags=("--heartbeat-every", str(HEARTBEAT), "--heartbeat-ttl", "3"))
+        for name in ("replay", "actors", "learner"):
+            supervisor.start(parts[name], wait=name == "replay")
+        for name in ("learner", "actors"):
+            supervisor.wait_ready(name)
+        coord = Coordinator(redis_url)
+        stats_client = RemoteReplay(parts["replay"].argv[parts["replay"].argv.index("--sample") + 1], timeout=10)
+        try:
+            _warm_up(coord, supervisor, num_actors)
+            return _measure(coord, stats_client, supervisor, num_actors, seconds, mlflow_uri, progress)
+        finally:
+            stats_client.close()
+            coord.close()
+    finally:
+        supervisor.stop_all()
+
+
+def _warm_up(coord: Coordinator, supervisor: Supervisor, num_actors: int) -> None:
+    deadline = time.monotonic() + WARMUP_TIMEOUT
+    while time.monotonic() < deadline:
+        supervisor.check()
+        status = coord.status()
+        if int(float(status.get("updates", 0) or 0)) > 0 and len(coord.actors()) == num_actors:
+            return
+        time.sleep(0.2)
+    raise TimeoutError(f"the learner did not update or not all {num_actors} actors beat within {WARMUP_TIMEOUT:.0f} s")
+
+
+def _measure(coord, stats_client, supervisor, num_actors, seconds, mlflow_uri, progress) -> dict:
+    inserted0, updates0 = stats_client.stats()["inserted"], float(coord.status()["updates"])
+    t0 = time.monotonic()
+    wall0 = time.time()
+    published: dict[int, float] = {}  # version -> publication time (wall clock, from weights:info)
+    reached: dict[int, float] = {}  # version -> when every actor first reported it (or a later one)
+    task = progress.add_task(f"{num_actors} actor(s)", total=seconds) if progress else None
+    while (elapsed := time.monotonic() - t0) < seconds:
+        supervisor.check()
+        info = coord.weights_info()
+        if info and int(info["version"]) not in published:
+            published[int(info["version"])] = float(info["time"])
+        beats = coord.actors()
+        if len(beats) == num_actors:
+            lowest = min(b.weights_version for b in beats.values())
+            for version in published:
+                if version <= lowest and version not in reached:
+                    reached[version] = time.time()
+        if progress:
+            progress.update(task, completed=elapsed)
+        time.sleep(POLL)
+    dt = time.monotonic() - t0
+    inserted, updates = stats_client.stats()["inserted"], float(coord.status()["updates"])
+    latencies = [reached[v] - published[v] for v in reached if published[v] >= wall0]  # published in the window
+    return {
+        "actors": num_actors,
+        "env_steps_per_s": (inserted - inserted0) / dt,
+        "updates_per_s": (updates - updates0) / dt,
+        "learner_wait_share": _median_metric(mlflow_uri, "replay_wait_share", since=wall0),
+        "broadcast_latency_ms_median": 1000 * statistics.median(latencies) if latencies else None,
+        "broadcast_latency_ms_max": 1000 * max(latencies) if latencies else None,
+        "versions_measured": len(latencies),
+        "seconds": dt,
+    }
+
+
+def _median_metric(uri: str, key: str, *, since: float) -> float | None:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    runs = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]
+    values = [m.value for r in runs for m in client.get_metric_history(r.info.run_id, key)
+              if m.timestamp / 1000 >= since]
+    return statistics.median(values) if values else None
+
+
+def bench_system(actor_counts=(1, 2, 4), *, scenario: str = "5m_vs_5m", seconds: float = 20.0,
+                 ingest_seconds: float = 3.0, show_progress: bool = True) -> dict:
+    from replay.bench import ingest_benchmark
+
+    results: dict = {"scenario": scenario, "end_to_end": []}
+    with tempfile.TemporaryDirectory(prefix="bicnet-bench-") as tmp, \
+            Progress(disable=not show_progress, transient=True) as progress:
+        for n in actor_counts:
+            results["end_to_end"].append(end_to_end(n, scenario=scenario, seconds=seconds, work_dir=Path(tmp),
+                                                    progress=progress))
+    results["replay_ingest"] = ingest_benchmark(seconds=ingest_seconds)
+    return results
+
+
+def print_table(results: dict, console: Console | None = None) -> None:
+    console = console or Console()
+    table = Table(title=f"bicnet bench system ({results['scenario']}, no rate limit)")
+    for column in ("actors", "env steps/s", "learner updates/s", "learner waiting", "broadcast ms (median / max)"):
+        table.add_column(column, justify="right")
+    for r in results["end_to_end"]:
+        wait = "-" if r["learner_wait_share"] is None else f"{100 * r['learner_wait_share']:.0f} %"
+        lat = ("-" if r["broadcast_latency_ms_median"] is None else
+               f"{r['broadcast_latency_ms_median']:.0f} / {r['broadcast_latency_ms_max']:.0f} "
+               f"({r['versions_measured']} versions)")
+        table.add_row(str(r["actors"]), f"{r['env_steps_per_s']:,.0f}", f"{r['updates_per_s']:,.1f}", wait, lat)
+    console.print(table)
+    console.print_json(json.dumps(results["replay_ingest"]))
