@@ -29,13 +29,18 @@ class UpdateMetrics:
     critic_loss: float
     actor_loss: float
     mean_q: float
+    critic_grad_norm: float = 0.0  # before clipping
+    actor_grad_norm: float = 0.0  # before clipping
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """``target ← tau · source + (1 - tau) · target``, parameter by parameter (buffers copied)."""
-    with torch.no_grad():
-        for t, s in zip(target.parameters(), source.parameters(), strict=True):
-            t.mul_(1.0 - tau).add_(s, alpha=tau)
+    targets, sources = list(target.parameters()), list(source.parameters())
+    if len(targets) != len(sources):
+        raise ValueError(f"soft_update: target has {len(targets)} parameters, source {len(sources)}")
+    with torch.no_grad():  # one fused call over all parameters: a small net's update is mostly per-op overhead
+        torch._foreach_mul_(targets, 1.0 - tau)
+        torch._foreach_add_(targets, sources, alpha=tau)
         for t, s in zip(target.buffers(), source.buffers(), strict=True):
             t.copy_(s)
 
@@ -44,23 +49,50 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
+def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float | None) -> float:
+    """Backward, clip the gradient norm (if ``clip``), step; returns the norm before clipping."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(params, clip if clip else float("inf"))
+    opt.step()
+    return float(norm)
+
+
+def saturation_penalty(actor: nn.Module, actions: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+    """Mean square of the living agents' pre-squash values, recovered from actions in [low, high].
+
+    The actor's sigmoid flattens out far from 0, where its gradient vanishes and an action pinned
+    at a bound can no longer move; a small penalty on these logits keeps the policy where the
+    critic's gradient still reaches it. Entries pinned at ``low`` on purpose (dead agents,
+    entries beyond a type's action size) sit at the clamp and get no gradient.
+    """
+    unit = (actions - actor.low) / (actor.high - actor.low)
+    return _masked_mean(torch.logit(unit, eps=1e-6).pow(2).mean(-1), alive)
+
+
 class Learner:
     """Actor, critic, their targets and optimisers, and the update of Algorithm 1."""
 
     def __init__(self, actor: nn.Module, critic: nn.Module, *, actor_lr: float = 0.002, critic_lr: float = 0.002,
-                 gamma: float = 0.99, tau: float = 0.01, device: str | torch.device = "cpu"):
+                 gamma: float = 0.99, tau: float = 0.01, device: str | torch.device = "cpu",
+                 reward_scale: float = 1.0, grad_clip: float | None = None, action_reg: float = 0.0):
+        """``reward_scale`` multiplies every reward before the critic sees it (Eq. 1 rewards are
+        hundredths per step); ``grad_clip`` caps each network's gradient norm; ``action_reg``
+        weighs ``saturation_penalty`` in the actor's loss. The defaults change nothing."""
         self.device = torch.device(device)
         self.actor = actor.to(self.device)
         self.critic = critic.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=critic_lr)
+        # foreach: the multi-tensor Adam (PyTorch's default on CUDA only) is 2x cheaper for small nets on CPU too
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=actor_lr, foreach=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=critic_lr, foreach=True)
         self.gamma, self.tau = gamma, tau
+        self.reward_scale, self.grad_clip, self.action_reg = float(reward_scale), grad_clip, float(action_reg)
         self.updates = 0
 
     # ------------------------------------------------------------------ acting
-    @torch.no_grad()
+    @torch.inference_mode()  # cheaper than no_grad: no version counters or views tracked
     def act(self, obs: np.ndarray, alive: np.ndarray) -> np.ndarray:
         """Greedy actions (B, N, A) for observations (B, N, D), as numpy."""
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
@@ -81,7 +113,7 @@ class Learner:
             next_action = self.actor_target(b["next_obs"], b["next_alive"])
             next_q = self.critic_target(b["next_obs"], next_action, b["next_alive"])
             keep = (~b["done"]).float()[:, None] * b["next_alive"].float()
-            return b["reward"] + self.gamma * keep * next_q
+            return self.reward_scale * b["reward"] + self.gamma * keep * next_q
 
     def update(self, batch: dict[str, np.ndarray]) -> UpdateMetrics:
         """One critic step, one actor step and the soft target updates on a minibatch."""
@@ -91,21 +123,27 @@ class Learner:
         y = self.critic_targets(b)
         q = self.critic(b["obs"], b["action"], b["alive"])
         critic_loss = _masked_mean((q - y) ** 2, alive)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
+        critic_norm = _step(self.critic_opt, critic_loss, self.critic.parameters(), self.grad_clip)
 
         # Σ_i Q_i(s, a_θ(s)) over living agents, averaged over the batch: every Q_i reaches every a_j.
-        q_pi = self.critic(b["obs"], self.actor(b["obs"], b["alive"]), b["alive"])
-        actor_loss = -((q_pi * alive).sum(1)).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
+        # The critic's weights are frozen for this pass: the gradient goes through it to the actions
+        # only, and the critic's own gradient (kept for inspection) is not overwritten or computed twice.
+        pi = self.actor(b["obs"], b["alive"])
+        self.critic.requires_grad_(False)
+        try:
+            q_pi = self.critic(b["obs"], pi, b["alive"])
+            actor_loss = -((q_pi * alive).sum(1)).mean()
+            if self.action_reg:
+                actor_loss = actor_loss + self.action_reg * saturation_penalty(self.actor, pi, alive)
+            actor_norm = _step(self.actor_opt, actor_loss, self.actor.parameters(), self.grad_clip)
+        finally:
+            self.critic.requires_grad_(True)
 
         soft_update(self.actor_target, self.actor, self.tau)
         soft_update(self.critic_target, self.critic, self.tau)
         self.updates += 1
-        return UpdateMetrics(critic_loss.item(), actor_loss.item(), _masked_mean(q.detach(), alive).item())
+        return UpdateMetrics(critic_loss.item(), actor_loss.item(), _masked_mean(q.detach(), alive).item(),
+                             critic_norm, actor_norm)
 
     # ------------------------------------------------------------------ save / restore
     def state_dict(self) -> dict:

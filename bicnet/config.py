@@ -57,15 +57,15 @@ class TrainConfig:
     """reward: 'global' (one team reward) or 'local' (eq. 4: per agent, over its reward_k nearest allies and enemies)"""
     reward_k: int = 3
     """K, the nearest allies and enemies each agent's 'local' reward counts"""
-    stochastic_attack: bool = True
-    """training actions attack with probability action[0] (else attack when action[0] > 0.5)"""
+    stochastic_attack: bool = False
+    """training actions attack with probability action[0] (else when action[0] > 0.5, like the greedy policy)"""
 
     # --- model ---
     model: Literal["bicnet", "commnet", "ind", "fc", "gmezo"] = "bicnet"
     """agent architecture: bicnet, commnet, ind (independent), fc (fully connected) or gmezo"""
     rnn: Literal["gru", "lstm"] = "gru"
     """recurrent cell of the bidirectional communication layer"""
-    hidden: int = 64
+    hidden: int = 32
     """hidden units per layer (and per RNN direction)"""
 
     # --- optimisation (Algorithm 1) ---
@@ -79,8 +79,14 @@ class TrainConfig:
     """discount factor (the paper's lambda), in (0, 1)"""
     tau: float = 0.01
     """soft target-network update rate, in (0, 1]"""
-    updates_per_step: int = 1
+    updates_per_step: int = 2
     """gradient updates per batched env step once learning has started"""
+    reward_scale: float = 10.0
+    """factor on every reward before the critic's regression (Eq. 1 rewards are hundredths per step)"""
+    grad_clip: float = 0.0
+    """cap on each network's gradient norm per update (0: no clipping)"""
+    action_reg: float = 0.01
+    """weight of the penalty on the actor's squared pre-sigmoid outputs (keeps actions off their bounds)"""
     replay_size: int = 100_000
     """replay capacity in transitions (oldest evicted first)"""
 
@@ -95,7 +101,7 @@ class TrainConfig:
     # --- exploration (Ornstein-Uhlenbeck noise) ---
     ou_theta: float = 0.15
     """OU mean-reversion rate theta"""
-    ou_sigma: float = 0.2
+    ou_sigma: float = 0.1
     """OU noise scale sigma at the start of training"""
     ou_sigma_final: float = 0.05
     """OU noise scale sigma after ou_decay_steps (linear decay)"""
@@ -219,6 +225,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         need(math.isfinite(value) and value > 0, f"{name} must be a positive number, got {value}")
     need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
     need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
+    for name in ("reward_scale", "grad_clip", "action_reg"):
+        value = getattr(cfg, name)
+        need(math.isfinite(value) and value >= 0, f"{name} must be a number >= 0, got {value}")
+    need(cfg.reward_scale > 0, f"reward_scale must be > 0, got {cfg.reward_scale}")
     need(math.isfinite(cfg.ou_theta) and cfg.ou_theta >= 0, f"ou_theta must be >= 0, got {cfg.ou_theta}")
     for name in ("ou_sigma", "ou_sigma_final"):
         value = getattr(cfg, name)

@@ -43,7 +43,8 @@ def build_learner(cfg, env: CombatEnv) -> Learner:
     actor = networks.make_actor(cfg.model, env.obs_dim, space.low, space.high, **common)
     critic = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common)
     return Learner(actor, critic, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma, tau=cfg.tau,
-                   device=_device(cfg.device))
+                   device=_device(cfg.device), reward_scale=cfg.reward_scale, grad_clip=cfg.grad_clip or None,
+                   action_reg=cfg.action_reg)
 
 
 def _device(name: str) -> str:

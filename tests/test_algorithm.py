@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch import nn
 
-from bicnet.algorithm import Learner, soft_update
+from bicnet.algorithm import Learner, saturation_penalty, soft_update
 from bicnet.networks import make_actor, make_critic
 from combat.actions import ACTION_HIGH, ACTION_LOW
 
@@ -289,13 +289,14 @@ def scramble_dead(batch, seed: int = 99):
     return out
 
 
-@pytest.mark.parametrize("model", ["bicnet", "commnet", "ind", "fc"])
-def test_dead_agents_do_not_move_any_loss_or_update(model):
+@pytest.mark.parametrize("model, options", [("bicnet", {}), ("commnet", {}), ("ind", {}), ("fc", {}),
+                                            ("bicnet", {"reward_scale": 10.0, "action_reg": 0.5, "grad_clip": 0.1})])
+def test_dead_agents_do_not_move_any_loss_or_update(model, options):
     batch = make_batch()
     assert (~batch["alive"]).sum() == 3 and (batch["alive"] & ~batch["next_alive"]).sum() == 1
     other = scramble_dead(batch)
     assert not np.array_equal(other["obs"], batch["obs"]) and not np.array_equal(other["reward"], batch["reward"])
-    first, second = make_learner(model), make_learner(model)
+    first, second = make_learner(model, **options), make_learner(model, **options)
     for _ in range(2):  # two updates: the second also runs through Adam's moments and the moved targets
         m1, m2 = first.update(batch), second.update(other)
         assert m1 == m2
@@ -313,6 +314,55 @@ def test_a_living_agents_data_does_move_the_update():
     m1, m2 = first.update(batch), second.update(other)
     assert m1.critic_loss != m2.critic_loss
     assert any(not torch.equal(p, q) for p, q in zip(params(first.critic), params(second.critic), strict=True))
+
+
+# ---------------------------------------------------------------------------- options: scale, clip, penalty
+def test_reward_scale_multiplies_the_rewards_in_the_critic_target():
+    batch = make_batch()
+    scaled, plain = make_learner(reward_scale=10.0), make_learner()
+    perturb(scaled.critic_target, 9)
+    plain.critic_target.load_state_dict(scaled.critic_target.state_dict())
+    times_ten = {**batch, "reward": 10.0 * batch["reward"]}
+    y_scaled = scaled.critic_targets(as_tensors(batch))
+    torch.testing.assert_close(y_scaled, plain.critic_targets(as_tensors(times_ten)), rtol=1e-6, atol=1e-5)
+    assert not torch.allclose(y_scaled, plain.critic_targets(as_tensors(batch)), atol=1e-2)
+
+
+def test_grad_clip_caps_each_networks_gradient_norm_and_reports_the_raw_norm():
+    batch = {**make_batch(), "reward": 50.0 * make_batch()["reward"]}  # large TD errors: large gradients
+    clip = 1e-3
+    learner = make_learner(grad_clip=clip)
+    metrics = learner.update(batch)
+    assert metrics.critic_grad_norm > 100 * clip and metrics.actor_grad_norm > clip
+    for net in (learner.critic, learner.actor):  # the gradients the optimisers stepped with are still there
+        norm = torch.sqrt(sum((p.grad**2).sum() for p in net.parameters() if p.grad is not None))
+        assert norm <= clip * (1 + 1e-4)
+    raw = make_learner().update(batch)  # same networks and data without clipping: the same raw norms
+    assert raw.critic_grad_norm == pytest.approx(metrics.critic_grad_norm, rel=1e-5)
+
+
+def test_saturation_penalty_is_the_mean_squared_logit_of_living_agents():
+    learner = make_learner()
+    logits = torch.tensor([[[0.5, -2.0, 1.0, 3.0], [4.0, 4.0, 4.0, 4.0], [-1.0, 0.0, 2.0, 0.0]]])
+    actions = learner.actor.squash(logits)
+    alive = torch.tensor([[True, False, True]])  # agent 1's logits do not count
+    expected = ((logits[0, [0, 2]] ** 2).mean(-1)).mean()
+    torch.testing.assert_close(saturation_penalty(learner.actor, actions, alive), expected, rtol=1e-4, atol=1e-5)
+
+
+def test_action_reg_pulls_a_saturated_policy_back_from_its_bounds():
+    obs = torch.as_tensor(make_batch()["obs"])
+    alive = torch.ones(M, N, dtype=torch.bool)
+    penalty = {}
+    for reg in (0.0, 100.0):  # without the penalty (the control) and with one that outweighs the critic's pull
+        learner = make_learner(action_reg=reg, actor_lr=0.05)
+        with torch.no_grad():
+            learner.actor.head.copies[0][-1].bias.fill_(6.0)  # every action near its upper bound
+        before = saturation_penalty(learner.actor, learner.actor(obs, alive), alive).item()
+        for _ in range(30):
+            learner.update(make_batch())
+        penalty[reg] = saturation_penalty(learner.actor, learner.actor(obs, alive), alive).item() / before
+    assert penalty[100.0] < 0.2 and penalty[0.0] > 0.5, penalty
 
 
 # ---------------------------------------------------------------------------- save / restore

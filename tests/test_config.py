@@ -22,7 +22,10 @@ def test_paper_defaults_and_every_field_documented():
     cfg = TrainConfig()
     assert (cfg.actor_lr, cfg.critic_lr, cfg.batch_size, cfg.max_steps, cfg.frame_skip) == (0.002, 0.002, 32, 800, 2)
     assert (cfg.scenario, cfg.model, cfg.rnn, cfg.reward, cfg.device) == ("5m_vs_5m", "bicnet", "gru", "global", "cpu")
-    assert cfg.stochastic_attack is True
+    # tuned on 3m_vs_1sz (docs/training.md): the paper gives none of these
+    assert cfg.stochastic_attack is False
+    tuned = (cfg.reward_scale, cfg.action_reg, cfg.grad_clip, cfg.hidden, cfg.updates_per_step)
+    assert tuned == (10.0, 0.01, 0.0, 32, 2)
     C.validate(cfg)
     names = [f.name for f in dataclasses.fields(TrainConfig)]
     for name in names:
@@ -135,6 +138,9 @@ def test_bad_toml_and_missing_file(tmp_path):
         ({"actor_lr": 0.0}, "actor_lr must be a positive number"),
         ({"learning_starts": -1}, "learning_starts must be >= 0"),
         ({"device": "gpu"}, "device must be"),
+        ({"reward_scale": 0.0}, "reward_scale must be > 0"),
+        ({"grad_clip": -1.0}, "grad_clip must be a number >= 0"),
+        ({"action_reg": float("nan")}, "action_reg must be a number >= 0"),
         ({"scenario": "nowhere_vs_nobody"}, "unknown scenario 'nowhere_vs_nobody'"),
         ({"scenario": "missing/file.toml"}, "does not exist"),
     ],
@@ -155,5 +161,5 @@ def test_apply_overrides_returns_new_config_and_accepts_kebab_keys():
     cfg = TrainConfig()
     new = C.apply_overrides(cfg, {"ou-sigma": 0.3, "seed": 3})
     assert (new.ou_sigma, new.seed) == (0.3, 3)
-    assert (cfg.ou_sigma, cfg.seed) == (0.2, 0)
+    assert (cfg.ou_sigma, cfg.seed) == (0.1, 0)
     assert C.from_dict({"hidden": 16}).hidden == 16

@@ -15,7 +15,7 @@ import torch
 from bicnet import cli
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
-from bicnet.train import SerialTrainer, checkpoint_payload, train
+from bicnet.train import SerialTrainer, checkpoint_payload, evaluate_policy, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -79,7 +79,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path):
     resumed = train(cfg, steps=64, resume=str(tmp_path / "split" / "checkpoint.pt"), progress=False)
 
     assert whole.env_steps == resumed.env_steps == 64
-    assert whole.learner.updates == resumed.learner.updates == 25  # from 16 stored transitions on, 2 a step
+    assert whole.learner.updates == resumed.learner.updates == 50  # 25 batched steps, 2 updates each
     assert len(whole.episodes) > 0  # combats ended and were reset inside the run (max_steps 20)
     a, b = whole.state_dict(), resumed.state_dict()
     # the split run also evaluated at its stop (32 steps); the final evaluation is the same
@@ -199,7 +199,7 @@ def cli_run(tmp_path_factory):
 def test_train_command_writes_the_run(cli_run):
     run_dir, code, out = cli_run
     assert code == 0
-    summary = re.search(r"bicnet on 3m_vs_1sz: 64 env steps, 25 updates, greedy win rate (\d\.\d\d) over 4 games "
+    summary = re.search(r"bicnet on 3m_vs_1sz: 64 env steps, 50 updates, greedy win rate (\d\.\d\d) over 4 games "
                         r"-> (\S+)", out)
     assert summary, out
     assert summary.group(2) == str(run_dir)
@@ -215,7 +215,7 @@ def test_train_command_writes_the_run(cli_run):
                                                                                   str(run_dir))
     payload = load_checkpoint(run_dir / "checkpoint.pt", expect_model="bicnet")
     assert payload["config"] == cfgmod.to_dict(cfg)
-    assert payload["state"]["env_steps"] == 64 and payload["state"]["learner"]["updates"] == 25
+    assert payload["state"]["env_steps"] == 64 and payload["state"]["learner"]["updates"] == 50
 
 
 def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
@@ -248,3 +248,26 @@ def test_eval_refuses_an_fc_checkpoint_on_another_team_size(capsys, fc_checkpoin
     assert code == 2
     assert err.startswith("bicnet eval: error: ")
     assert "fc" in err and "3m_vs_1sz" in err and "5m_vs_5m" in err, err
+
+
+# ---------------------------------------------------------------------------- it learns
+LEARN_STEPS = 16_000
+
+
+def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
+    """The default config on 3m_vs_1sz: 16,000 env steps (3,752 updates) take the greedy policy from
+    losing every game to winning most of them, where random actions and the plain scripts win none
+    (random: 0.00 over 306 games; `bicnet eval --table easy`: 0.00). Winning needs kiting.
+
+    Measured (seed 0): greedy win rate 0.98 over 100 games at 16,000 steps (0.21 at 12,000, 0.00 at
+    8,000), about 60 s on one free core. The threshold of 0.5 leaves room for other platforms' float
+    rounding to change the trajectory a little.
+    """
+    cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "total_steps": LEARN_STEPS, "eval_every": LEARN_STEPS,
+                            "checkpoint_every": LEARN_STEPS, "eval_episodes": 100, "seed": 0,
+                            "run_dir": str(tmp_path)})
+    untrained = evaluate_policy(SerialTrainer(cfg).learner, cfg, 100)
+    trainer = train(cfg, progress=False)
+    assert trainer.learner.updates == 3_752  # from 1,000 stored transitions on: 1,876 batched steps x 2
+    assert untrained == 0.0
+    assert trainer.evaluations[-1]["win_rate"] >= 0.5, trainer.evaluations
