@@ -61,6 +61,7 @@ def actor_main(actor_id: int, num_actors: int, options: dict) -> None:
     finally:
         actor.close()
         coord.close()
+    co.skip_exit_gc()
 
 
 # ---------------------------------------------------------------------- the pool
@@ -172,4 +173,5 @@ def supervise(pool: ActorPool, stop: threading.Event, every: float = 0.5) -> int
     finally:
         pool.stop()
     log.info("all actors stopped (restarts: %s)", ", ".join(f"{i}: {n}" for i, n in pool.restarts.items()))
+    co.skip_exit_gc()
     return 0

@@ -31,6 +31,7 @@ that keeps working meanwhile and logs the outage once and the recovery once.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import signal
@@ -352,6 +353,12 @@ def setup_logging(name: str) -> None:
     """One line per record on stderr, prefixed with the service's name (child logs are read by people)."""
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s",
                         datefmt="%H:%M:%S", force=True)
+
+
+def skip_exit_gc() -> None:
+    """Call as a service returns: the interpreter's last garbage collection over torch, MLflow and
+    numba's object graphs takes seconds on a busy machine, and a supervisor waits for the exit."""
+    gc.freeze()  # everything alive now is left to the OS, which frees the whole process at once
 
 
 def ready(line: str) -> None:

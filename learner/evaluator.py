@@ -163,4 +163,5 @@ def run(args) -> int:
              f"every {args.every} weights version(s), redis {args.redis_url}")
     evaluator.run(stop)
     coord.close()
+    co.skip_exit_gc()
     return 0

@@ -45,7 +45,8 @@ log = logging.getLogger("bicnet.learner")
 DEFAULT_SAMPLE = "tcp://127.0.0.1:5556"
 SHAPE_KEYS = ("scenario", "model", "hidden", "rnn")  # what a checkpoint's networks are tied to
 TRAIN_WINDOW = 100  # episodes in the running training win rate
-SAMPLE_TIMEOUT = 5.0  # seconds a sample or stats request may wait before the learner logs and goes on
+SAMPLE_TIMEOUT = 5.0  # seconds a minibatch may take before the learner logs and goes on
+STATS_TIMEOUT = 1.0  # seconds for the replay's counters: the server answers them at once when it is up
 
 
 @dataclass
@@ -207,12 +208,12 @@ class LearnerService:
         if not callable(stats):  # an in-process buffer (uniform)
             return {"size": len(self.replay), "inserted": getattr(self.replay, "inserted", None)}.get(name)
         now = time.monotonic()
-        if now - self._counters_at > 0.2:
+        if now - self._counters_at > 0.2 and self.replay_backoff.ready():
             self._counters_at = now
             try:
-                self._counters = stats()
-            except TimeoutError as err:  # keep the last numbers; training handles the outage
-                log.debug("replay stats: %s", err)
+                self._counters = stats(timeout=STATS_TIMEOUT)
+            except TimeoutError as err:  # keep the last numbers, and ask again after a back-off
+                self.replay_backoff.failed(err)
         return self._counters.get(name)
 
     def _talk_to_redis(self) -> None:
@@ -462,4 +463,5 @@ def run(args) -> int:
     finally:
         replay.close()
         coord.close()
+    co.skip_exit_gc()
     return 0

@@ -16,6 +16,10 @@ from typing import Any
 
 EXPERIMENT = "bicnet"
 
+# MLflow's usage telemetry would try to reach MLflow's servers from every training process (and
+# flush at exit, which holds a stopping service up); a user who wants it sets the variable to false.
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
 
 def default_uri(run_dir: str | os.PathLike) -> str:
     """A SQLite store under the run directory, used when no tracking URI is given."""
