@@ -67,43 +67,59 @@ def bench_one(name: str, batch: int, seconds: float = 1.0) -> dict:
 
 
 def bench_learner(model: str = "bicnet", scenario: str = "5m_vs_5m", batch: int = 32, infer_batch: int = 1024,
-                  repeats: int = 50) -> dict:
-    """Median cost of one learner update (batch ``batch``) and of one greedy actor inference for
-    ``infer_batch`` combats, beside the simulator's batched step at the same B."""
+                  repeats: int = 50, hidden: int | None = None) -> dict:
+    """Median cost of one learner update (batch ``batch``), of one greedy actor inference for
+    ``infer_batch`` combats and of the simulator's batched step at the same B.
+
+    The three are timed in turn within each of ``repeats`` rounds, so a stall of a shared machine
+    hits all of them alike; the ratio reported is the median of the rounds' inference/step ratios.
+    """
     import torch
 
     from bicnet.config import TrainConfig
     from bicnet.train import build_learner
 
-    cfg = TrainConfig(scenario=scenario, model=model)
-    env = CombatEnv(scenario, infer_batch, seed=0, stochastic_attack=True)
+    cfg = TrainConfig(scenario=scenario, model=model, **({} if hidden is None else {"hidden": hidden}))
+    env = CombatEnv(scenario, infer_batch, seed=0, stochastic_attack=cfg.stochastic_attack)
     learner = build_learner(cfg, env)
+    minibatch = _minibatch(env, batch)
+    obs, alive = env.observe(), env.alive
+    actions = np.clip(learner.act(obs, alive), env.action_space.low, env.action_space.high)
+    jobs = {"update": lambda: learner.update(minibatch), "inference": lambda: learner.act(obs, alive),
+            "sim_step": lambda: env.step(actions)}
+    times: dict[str, list[float]] = {k: [] for k in jobs}
+    for job in jobs.values():  # warm-up: first calls allocate and (for the sim) compile
+        job()
+    for _ in range(repeats):
+        for name, job in jobs.items():
+            t0 = time.perf_counter()
+            job()
+            times[name].append(time.perf_counter() - t0)
+    ms = {k: 1000.0 * float(np.median(v)) for k, v in times.items()}
+    ratio = float(np.median(np.array(times["inference"]) / np.array(times["sim_step"])))
+    return {"model": model, "scenario": scenario, "hidden": cfg.hidden, "torch_threads": torch.get_num_threads(),
+            "repeats": repeats, "update_batch": batch, "update_ms": ms["update"], "inference_batch": infer_batch,
+            "inference_ms": ms["inference"], "sim_step_ms": ms["sim_step"], "inference_over_sim_step": ratio}
+
+
+def _minibatch(env: CombatEnv, batch: int) -> dict[str, np.ndarray]:
+    """A replay-format minibatch of ``batch`` transitions from the env's first observations."""
     n, a = env.n_agents, env.action_dim
     rs = np.random.default_rng(0)
     obs = env.observe()
-    minibatch = {
-        "obs": obs[:batch], "next_obs": obs[batch:2 * batch], "alive": np.ones((batch, n), bool),
+    pick = lambda: obs[rs.integers(0, len(obs), batch)]  # noqa: E731
+    return {
+        "obs": pick(), "next_obs": pick(), "alive": np.ones((batch, n), bool),
         "next_alive": np.ones((batch, n), bool), "done": np.zeros(batch, bool),
-        "reward": rs.normal(size=(batch, n)).astype(np.float32),
+        "reward": rs.normal(scale=0.03, size=(batch, n)).astype(np.float32),
         "action": rs.uniform(env.action_space.low, env.action_space.high, (batch, n, a)).astype(np.float32),
     }
 
-    def median_ms(fn) -> float:
-        fn()
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        return 1000.0 * float(np.median(times))
 
-    update = median_ms(lambda: learner.update(minibatch))
-    infer = median_ms(lambda: learner.act(obs, env.alive))
-    actions = np.clip(learner.act(obs, env.alive), env.action_space.low, env.action_space.high)
-    sim = median_ms(lambda: env.step(actions))
-    return {"model": model, "scenario": scenario, "torch_threads": torch.get_num_threads(), "update_batch": batch,
-            "update_ms": update, "inference_batch": infer_batch, "inference_ms": infer, "sim_step_ms": sim,
-            "inference_over_sim_step": infer / sim}
+def _check_positive(**values: int) -> None:
+    bad = [f"--{k.replace('_', '-')} must be a positive integer, got {v}" for k, v in values.items() if v < 1]
+    if bad:
+        raise ValueError("; ".join(bad))
 
 
 def add_arguments(p) -> None:
@@ -111,6 +127,10 @@ def add_arguments(p) -> None:
     learner = sub.add_parser("learner", help="cost of a learner update and of a batched actor inference")
     learner.add_argument("--model", default="bicnet")
     learner.add_argument("--scenario", default="5m_vs_5m")
+    learner.add_argument("--hidden", type=int, help="hidden units (default: the training config's)")
+    learner.add_argument("--infer-batch", type=int, default=1024, help="combats per actor inference and sim step")
+    learner.add_argument("--repeats", type=int, default=50, help="timed rounds (update, inference, sim step)")
+    learner.add_argument("--threads", type=int, default=1, help="torch threads (default 1, like the simulator)")
     learner.add_argument("--json", action="store_true")
     sim = sub.add_parser("sim", help="simulator speed and memory per scenario and batch size")
     sim.add_argument("--scenario", action="append", help="only these scenarios (repeatable; default all)")
@@ -121,12 +141,19 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     if args.what == "learner":
-        r = bench_learner(args.model, args.scenario)
+        import torch
+
+        hidden = 1 if args.hidden is None else args.hidden
+        _check_positive(hidden=hidden, infer_batch=args.infer_batch, repeats=args.repeats, threads=args.threads)
+        torch.set_num_threads(args.threads)
+        r = bench_learner(args.model, args.scenario, infer_batch=args.infer_batch, repeats=args.repeats,
+                          hidden=args.hidden)
         print(json.dumps(r) if args.json else
-              f"{r['model']} on {r['scenario']} ({r['torch_threads']} torch threads): update (batch "
+              f"{r['model']} (hidden {r['hidden']}) on {r['scenario']} ({r['torch_threads']} torch threads, median of "
+              f"{r['repeats']}): update (batch "
               f"{r['update_batch']}) {r['update_ms']:.2f} ms; actor inference (B={r['inference_batch']}) "
               f"{r['inference_ms']:.2f} ms vs simulator step {r['sim_step_ms']:.2f} ms "
-              f"({r['inference_over_sim_step']:.2f}x)")
+              f"(ratio {r['inference_over_sim_step']:.2f})")
         return 0
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
