@@ -124,8 +124,11 @@ def _split_fields(msg: Message) -> tuple[dict, dict[str, np.ndarray]]:
     return fields, arrays
 
 
-def encode(msg: Message) -> list:
-    """The frames of ``msg`` (header first) for ``send_multipart(frames, copy=False)``; checked first."""
+def encode(msg: Message, packed: bool = False) -> list:
+    """The frames of ``msg`` (header first) for ``send_multipart(frames, copy=False)``; checked first.
+
+    ``packed``: all arrays copied into one frame instead of one zero-copy frame each (see
+    ``proto.wire.pack``); ``decode`` reads both."""
     if not isinstance(msg, Message):
         raise ProtocolError(f"only proto messages can be encoded, got {type(msg).__name__}")
     fields, arrays = _split_fields(msg)
@@ -133,7 +136,7 @@ def encode(msg: Message) -> list:
         if not isinstance(array, np.ndarray):
             raise ProtocolError(f"{msg.KIND}.{name} must be a numpy array, got {type(array).__name__}")
     msg.check()
-    return pack(msg.KIND, fields, arrays)
+    return pack(msg.KIND, fields, arrays, packed)
 
 
 def encode_bytes(msg: Message) -> bytes:

@@ -1,7 +1,9 @@
 """The framing every message shares: a msgpack header frame, then one raw frame per numpy array.
 
 Header (msgpack array): ``[MAGIC, version, kind, fields, arrays]`` where ``fields`` is a map of the
-message's scalar fields and ``arrays`` a list of ``[name, dtype, shape]``, one per following frame.
+message's scalar fields and ``arrays`` a list of ``[name, dtype, shape]``, one per following frame,
+or, *packed*, of ``[name, dtype, shape, offset]`` into one following frame that holds them all
+(in order, each at the next multiple of ``ALIGN``, nothing after the last).
 The magic and the version come first so that a peer of any other layout is still told both
 versions. Arrays travel as raw little-endian bytes (C order); decoding wraps the received buffer
 with ``np.frombuffer`` (no copy), after checking that its length is exactly what dtype and shape
@@ -27,6 +29,7 @@ DTYPES = {
 MAX_NDIM = 8
 MAX_ARRAYS = 4096
 MAX_HEADER_BYTES = 4 << 20
+ALIGN = 16  # packed arrays start at multiples of this, so numpy views of them are aligned
 
 
 class ProtocolError(ValueError):
@@ -59,18 +62,35 @@ def array_frame(name: str, value: Any) -> tuple[list, np.ndarray]:
     return [name, dtype, list(array.shape)], array
 
 
-def pack(kind: str, fields: dict, arrays: dict[str, np.ndarray]) -> list:
-    """Frames ``[header, *buffers]`` ready for ``socket.send_multipart(frames, copy=False)``."""
-    specs, buffers = [], []
+def _aligned(offset: int) -> int:
+    return -(-offset // ALIGN) * ALIGN
+
+
+def pack(kind: str, fields: dict, arrays: dict[str, np.ndarray], packed: bool = False) -> list:
+    """Frames ``[header, *buffers]`` ready for ``socket.send_multipart(frames, copy=False)``: one frame
+    per array (zero-copy views), or with ``packed`` all arrays copied into one frame (each at an
+    offset rounded up to ``ALIGN``), which costs a copy but saves the per-frame price of ZeroMQ and
+    pyzmq: the better choice for many small arrays, such as a transition batch."""
+    specs, buffers, offset = [], [], 0
     for name, value in arrays.items():
         spec, array = array_frame(name, value)
+        if packed:
+            offset = _aligned(offset)
+            spec.append(offset)
+            offset += array.nbytes
         specs.append(spec)
         buffers.append(memoryview(array).cast("B") if array.size else b"")
     try:
         header = msgpack.packb([MAGIC, PROTOCOL_VERSION, kind, fields, specs], use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as err:
         raise ProtocolError(f"{kind}: a field cannot be encoded with msgpack: {err}") from None
-    return [header, *buffers]
+    if not packed or not specs:
+        return [header, *buffers]
+    data = bytearray(offset)
+    view = memoryview(data)
+    for spec, buf in zip(specs, buffers, strict=True):
+        view[spec[3]:spec[3] + len(buf)] = buf
+    return [header, data]
 
 
 def _unpack_header(frame) -> list:
@@ -101,18 +121,27 @@ def _shape(name: str, shape: Any) -> tuple[int, ...]:
     return tuple(shape)
 
 
-def _array(spec: Any, frame) -> tuple[str, np.ndarray]:
+def _array(spec: Any, frame, offset: int | None = None) -> tuple[str, np.ndarray]:
+    """One array: the whole ``frame``, or (packed) the bytes from ``offset`` that its shape needs."""
     # the hot path of every message: plain checks, messages built only on failure
-    if type(spec) is not list or len(spec) != 3 or type(spec[0]) is not str:
-        raise ProtocolError(f"malformed array description {spec!r}: expected [name, dtype, shape]")
-    name, dtype, shape = spec
+    if type(spec) is not list or len(spec) != 3 + (offset is not None) or type(spec[0]) is not str:
+        layout = "[name, dtype, shape, offset]" if offset is not None else "[name, dtype, shape]"
+        raise ProtocolError(f"malformed array description {spec!r}: expected {layout}")
+    name, dtype, shape = spec[:3]
     dt = DTYPES.get(dtype) if type(dtype) is str else None
     if dt is None:
         raise ProtocolError(f"array {name!r}: dtype {dtype!r} is not allowed (allowed: {', '.join(DTYPES)})")
     shape = _shape(name, shape)
     buf = memoryview(frame)
     expected = math.prod(shape) * dt.itemsize  # exact Python ints: no overflow for any shape _shape allows
-    if buf.nbytes != expected:
+    if offset is not None:
+        if spec[3] != offset:
+            raise ProtocolError(f"array {name!r}: packed at offset {spec[3]!r}, expected {offset}")
+        if offset + expected > buf.nbytes:
+            raise ProtocolError(f"array {name!r}: shape {shape} of {dt} needs bytes {offset}..{offset + expected} "
+                                f"of a {buf.nbytes}-byte data frame (truncated?)")
+        buf = buf[offset:offset + expected]
+    elif buf.nbytes != expected:
         raise ProtocolError(
             f"array {name!r}: {buf.nbytes} bytes received, shape {shape} of {dt} needs {expected} (truncated?)"
         )
@@ -128,16 +157,25 @@ def unpack(frames: Sequence, max_bytes: int | None = None) -> tuple[str, dict, d
         if total > max_bytes:
             raise MessageTooLarge(f"message of {total} bytes exceeds the limit of {max_bytes} bytes")
     _, _, kind, fields, specs = _unpack_header(memoryview(frames[0]))
-    if len(specs) > MAX_ARRAYS or len(specs) != len(frames) - 1:
-        raise ProtocolError(
-            f"{kind}: the header describes {len(specs)} array(s) but {len(frames) - 1} data frame(s) came"
-        )
+    packed = bool(specs) and type(specs[0]) is list and len(specs[0]) == 4
+    data_frames = 1 if packed else len(specs)
+    if len(specs) > MAX_ARRAYS or len(frames) - 1 != data_frames:
+        raise ProtocolError(f"{kind}: the header describes {len(specs)} array(s){' packed in one frame' * packed} "
+                            f"but {len(frames) - 1} data frame(s) came")
     arrays: dict[str, np.ndarray] = {}
-    for spec, frame in zip(specs, frames[1:], strict=True):
-        name, array = _array(spec, frame)
+    offset = 0
+    for i, spec in enumerate(specs):
+        if packed:
+            offset = _aligned(offset)
+            name, array = _array(spec, frames[1], offset)
+            offset += array.nbytes
+        else:
+            name, array = _array(spec, frames[1 + i])
         if name in arrays:
             raise ProtocolError(f"{kind}: array {name!r} appears twice")
         arrays[name] = array
+    if packed and len(frames[1]) != offset:
+        raise ProtocolError(f"{kind}: the data frame has {len(frames[1])} bytes, its arrays fill {offset}")
     return kind, fields, arrays
 
 

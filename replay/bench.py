@@ -2,10 +2,12 @@
 
 - *raw ZeroMQ*: a child process PUSHes ``message_kb`` messages as fast as it can to a PULL socket
   here, over TCP loopback: the ceiling any ZeroMQ service on this machine can reach.
-- *replay ingest*: a child process streams transition batches of the same size (5m_vs_5m shapes,
+- *replay ingest*: ``senders`` child processes stream transition batches of the same size (5m_vs_5m shapes,
   T transitions to ``message_kb``) through a ``ReplayAdder`` to a ``ReplayServer`` in another
   child process: decoding, checks, sequence numbers, the copy into the table and the
-  acknowledgements included; the rate is read from the server's stats.
+  acknowledgements included; the rate is read from the server's stats, and so is the server
+  thread's CPU time, whose ratio to the bytes taken in is the server's own capacity (the end-to-end
+  rate is bounded by the senders too, and, on a small shared machine, by the scheduler).
 - *replay sample*: a ``RemoteReplay`` (prefetching) here draws minibatches from the filled server.
 
 Each figure is the median over ``repeats`` windows of ``seconds`` after a warm-up (the first
@@ -57,10 +59,10 @@ def _push_forever(endpoint: str, nbytes: int) -> None:
         sock.send(payload, copy=False)
 
 
-def _add_forever(endpoint: str, t: int) -> None:
+def _add_forever(endpoint: str, t: int, actor_id: int = 0) -> None:
     from replay.client import ReplayAdder
 
-    adder = ReplayAdder(endpoint, actor_id=0, timeout=60)
+    adder = ReplayAdder(endpoint, actor_id=actor_id, timeout=60)
     batch = make_batch(t)
     while True:
         adder.add(batch)
@@ -145,16 +147,29 @@ def _server_process(capacity: int) -> tuple[mp.Process, str, str]:
     return process, ingest, sample
 
 
-def replay_ingest(seconds: float, repeats: int, t: int, sample_endpoint: str, ingest_endpoint: str) -> list[float]:
-    """Transition rates into the replay server (transitions/s), one per window, read from its stats."""
+def replay_ingest(seconds: float, repeats: int, t: int, sample_endpoint: str, ingest_endpoint: str,
+                  senders: int = 1) -> dict:
+    """Transition rates into the replay server (transitions/s, one per window, from its stats), and the
+    server's CPU per byte over the windows (its ``busy_s``): what it could take with a core to itself."""
     from replay.client import RemoteReplay
 
-    sender = _child(_add_forever, ingest_endpoint, t)
+    children = [_child(_add_forever, ingest_endpoint, t, actor_id) for actor_id in range(senders)]
+    seen: list[dict] = []
+
+    def inserted() -> int:
+        seen.append(remote.stats())
+        return seen[-1]["inserted"]
+
     try:
         with RemoteReplay(sample_endpoint, timeout=30) as remote:
-            return _windows(lambda: remote.stats()["inserted"], seconds, repeats, warmup=max(1.0, seconds))
+            rates = _windows(inserted, seconds, repeats, warmup=max(1.0, seconds))
     finally:
-        _stop(sender)
+        for child in children:
+            _stop(child)
+    first, last = seen[-2 * repeats], seen[-1]  # the stats read at the start of the first window, at the end
+    busy = last["busy_s"] - first["busy_s"]
+    return {"rates": rates, "bytes_per_cpu_s": (last["bytes_in"] - first["bytes_in"]) / busy if busy > 0 else None,
+            "busy_share": busy / (last["uptime_s"] - first["uptime_s"])}
 
 
 def replay_sample(sample_endpoint: str, seconds: float, repeats: int, batch_size: int) -> tuple[list[float], float]:
@@ -177,7 +192,7 @@ def replay_sample(sample_endpoint: str, seconds: float, repeats: int, batch_size
 
 
 def ingest_benchmark(seconds: float = 2.0, message_kb: float = 64, repeats: int = 3, capacity: int = 50_000,
-                     sample_batch: int = 32) -> dict:
+                     sample_batch: int = 32, senders: int = 1) -> dict:
     """Replay ingest (transitions/s, MB/s) and sampling beside raw ZeroMQ PUSH/PULL, medians of ``repeats``."""
     nbytes = int(message_kb * 1024)
     t = transitions_per_message(message_kb)
@@ -185,7 +200,8 @@ def ingest_benchmark(seconds: float = 2.0, message_kb: float = 64, repeats: int 
     zmq_rates = raw_zmq(seconds, repeats, nbytes)
     server, ingest, sample = _server_process(capacity)
     try:
-        ingest_rates = replay_ingest(seconds, repeats, t, sample, ingest)
+        ingest = replay_ingest(seconds, repeats, t, sample, ingest, senders)
+        ingest_rates = ingest["rates"]
         sample_rates, wait_share = replay_sample(sample, seconds, repeats, sample_batch)
         from replay.client import RemoteReplay
 
@@ -197,10 +213,12 @@ def ingest_benchmark(seconds: float = 2.0, message_kb: float = 64, repeats: int 
     ingest_t_s = statistics.median(ingest_rates)
     ingest_mb_s = ingest_t_s / t * batch_bytes / 1e6
     return {
-        "message_kb": message_kb, "transitions_per_message": t, "batch_bytes": batch_bytes,
+        "message_kb": message_kb, "transitions_per_message": t, "senders": senders, "batch_bytes": batch_bytes,
         "zmq_push_pull_mb_s": zmq_mb_s, "zmq_push_pull_msgs_s": statistics.median(zmq_rates),
         "replay_ingest_transitions_s": ingest_t_s, "replay_ingest_batches_s": ingest_t_s / t,
         "replay_ingest_mb_s": ingest_mb_s, "replay_share_of_zmq": ingest_mb_s / zmq_mb_s,
+        "replay_server_busy_share": ingest["busy_share"],
+        "replay_server_capacity_mb_s": (ingest["bytes_per_cpu_s"] or 0.0) / 1e6,
         "sample_batch": sample_batch, "sample_minibatches_s": statistics.median(sample_rates),
         "sample_transitions_s": statistics.median(sample_rates) * sample_batch,
         "sample_wait_share": wait_share,
@@ -217,5 +235,6 @@ if __name__ == "__main__":
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--message-kb", type=float, default=64)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--senders", type=int, default=1, help="actor processes sending at once")
     args = parser.parse_args()
-    print(json.dumps(ingest_benchmark(args.seconds, args.message_kb, args.repeats), indent=2))
+    print(json.dumps(ingest_benchmark(args.seconds, args.message_kb, args.repeats, senders=args.senders), indent=2))

@@ -48,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--snapshot-every", type=float, default=_float_or_none(env_default("BICNET_REPLAY_SNAPSHOT_EVERY",
                                                                                       None)),
                    help="seconds between snapshots (env BICNET_REPLAY_SNAPSHOT_EVERY; default: only at shutdown)")
-    p.add_argument("--credit", type=int, default=16, help="batches an actor may have unacknowledged (default: 16)")
+    p.add_argument("--credit", type=int, default=32, help="batches an actor may have unacknowledged (default: 32)")
     p.add_argument("--max-message-mb", type=float, default=64.0,
                    help="larger messages are refused (default: %(default)s MB)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling (default: %(default)s)")

@@ -62,8 +62,10 @@ class ReplayAdder:
 
     def add(self, batch: Batch) -> None:
         """Send ``batch`` (the 7 transition fields, leading axis T) as the next sequence number."""
-        frames = encode(TransitionBatch(actor_id=self.actor_id, seq=self.seq, batch=batch, session=self.session))
-        frames = [bytes(f) for f in frames]  # owned copies: the caller may reuse its arrays; kept for resends
+        # packed: one data frame (cheaper to send than seven), and a copy of its own, so the caller may
+        # reuse its arrays at once while this one waits for its Ack (and perhaps a resend)
+        frames = encode(TransitionBatch(actor_id=self.actor_id, seq=self.seq, batch=batch, session=self.session),
+                        packed=True)
         self._wait(lambda: len(self._unacked) < self.credit, "a place in the send window")
         self.link.send(frames)
         self._unacked[self.seq] = frames

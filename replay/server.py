@@ -63,7 +63,7 @@ class ReplayServer:
                  sample_endpoint: str = "tcp://*:5556", *, prioritized: bool = False, alpha: float = 0.6,
                  beta: float = 0.4, samples_per_insert: float | None = None, min_size_to_sample: int = 1,
                  spi_tolerance: float | None = None, snapshot_path: str | Path | None = None,
-                 snapshot_every: float | None = None, credit: int = 16, max_message_bytes: int = 64 << 20,
+                 snapshot_every: float | None = None, credit: int = 32, max_message_bytes: int = 64 << 20,
                  seed: int = 0, context: zmq.Context | None = None):
         if not isinstance(credit, int) or credit < 1:
             raise ValueError(f"credit must be a positive integer, got {credit!r}")
@@ -86,6 +86,7 @@ class ReplayServer:
             self.restore(self.snapshot_path)
         self._pending_inserts: deque = deque()  # (identity, TransitionBatch) held by the rate limiter
         self._pending_samples: deque = deque()  # (identity, SampleRequest)
+        self.busy_s = 0.0  # CPU seconds spent handling messages: bytes_in / busy_s is what this server can take
         self._acks: dict = {}  # identity -> the highest seq stored for it and not yet acknowledged
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -123,12 +124,14 @@ class ReplayServer:
         try:
             while not self._stop.is_set():
                 events = dict(poller.poll(50))  # short: stop() and the snapshot clock are checked between
+                busy_from = time.thread_time()  # this thread's CPU: what the work costs, not time preempted
                 if self.ingest in events:
                     self._drain(self.ingest, self._on_ingest)
                 if self.sample_socket in events:
                     self._drain(self.sample_socket, self._on_sample)
                 self._serve_pending()
                 self._send_acks()
+                self.busy_s += time.thread_time() - busy_from
                 if time.monotonic() >= next_snapshot:
                     self._snapshot_in_background()
                     next_snapshot = time.monotonic() + self.snapshot_every
@@ -281,7 +284,7 @@ class ReplayServer:
             pending_inserts=len(self._pending_inserts), pending_samples=len(self._pending_samples),
             stale_priority_updates=self.table.stale_updates, credit=self.credit,
             prioritized=int(isinstance(self.table, PrioritizedReplay)),
-            uptime_s=time.monotonic() - self._started, server_id=self.server_id,
+            uptime_s=time.monotonic() - self._started, server_id=self.server_id, busy_s=self.busy_s,
         )
         return values
 

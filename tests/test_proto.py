@@ -92,6 +92,34 @@ def test_every_message_round_trips_as_frames_and_as_one_buffer(msg):
     assert decode(encode(msg), expect=type(msg)).KIND == msg.KIND
 
 
+@pytest.mark.parametrize("msg", every_message(), ids=lambda m: m.KIND)
+def test_every_message_round_trips_packed_in_one_data_frame(msg):
+    frames = encode(msg, packed=True)
+    assert len(frames) == min(2, len(encode(msg)))  # the header, and one data frame if there are arrays
+    same(decode([bytes(f) for f in frames]), msg)
+    same(decode(encode_bytes(msg)), msg)
+
+
+def test_packed_arrays_are_aligned_and_a_damaged_data_frame_is_refused():
+    frames = encode(TransitionBatch(actor_id=0, seq=0, batch=transitions()), packed=True)
+    assert len(frames) == 2
+    for array in decode(frames).batch.values():
+        assert array.ctypes.data % 16 == 0 or array.nbytes == 0
+    with pytest.raises(ProtocolError, match=r"array 'batch/next_alive': .* of a \d+-byte data frame \(truncated\?\)"):
+        decode([frames[0], bytes(frames[1])[:-1]])
+    with pytest.raises(ProtocolError, match="the data frame has .* bytes, its arrays fill"):
+        decode([frames[0], bytes(frames[1]) + b"\0"])
+    header = msgpack.unpackb(frames[0])
+    header[4][1][3] += 16
+    with pytest.raises(ProtocolError, match="'batch/action': packed at offset"):
+        decode([msgpack.packb(header), frames[1]])
+    header[4][1] = header[4][1][:3]
+    with pytest.raises(ProtocolError, match=r"expected \[name, dtype, shape, offset\]"):
+        decode([msgpack.packb(header), frames[1]])
+    with pytest.raises(ProtocolError, match="packed in one frame but 2 data frame"):
+        decode([frames[0], frames[1], b""])
+
+
 def test_every_message_kind_of_the_contract_is_defined():
     assert set(proto.MESSAGES) >= {"TransitionBatch", "Ack", "SampleRequest", "SampleBatch", "PriorityUpdate",
                                    "StatsRequest", "Stats", "Weights", "EpisodeResult", "Heartbeat", "RunMetadata"}
