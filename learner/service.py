@@ -168,7 +168,8 @@ class LearnerService:
             return False
         try:
             updated = self._update()
-            self.replay_backoff.succeeded()
+            if updated:  # a minibatch came: the server is there
+                self.replay_backoff.succeeded()
             return updated
         except TimeoutError as err:  # the replay server is away or holds minibatches back: wait it out
             self.replay_backoff.failed(err)
@@ -246,9 +247,13 @@ class LearnerService:
         recent = self.episodes[-TRAIN_WINDOW:]
         return float(np.mean([e["won"] for e in recent])) if recent else None
 
-    def status(self) -> dict:
+    def actor_numbers(self) -> dict:
+        """actors_alive (unexpired heartbeats) and weights_lag (mean versions behind the latest)."""
         actors = self.coord.actors()
         lags = [self.version - b.weights_version for b in actors.values()]
+        return {"actors_alive": len(actors), "weights_lag": float(np.mean(lags)) if lags else None}
+
+    def status(self) -> dict:
         rates = self._window.rates(self.env_steps, self.learner.updates)
         return {
             "state": "finished" if self.finished else "stopped" if self.stopping else "running", "run_id": self.run_id,
@@ -257,8 +262,7 @@ class LearnerService:
             "updates_s": rates["updates_s"], "env_steps_s": rates["env_steps_s"], "replay_size": self.replay_size(),
             "train_win_rate": self.train_win_rate(),
             "eval_win_rate": self.evaluations[-1]["win_rate"] if self.evaluations else None,
-            "weights_version": self.version, "actors_alive": len(actors),
-            "weights_lag": float(np.mean(lags)) if lags else None,
+            "weights_version": self.version, **self.actor_numbers(),
             "nonfinite_refused": self.nonfinite_refused, "time": time.time(),
         }
 
@@ -278,10 +282,7 @@ class LearnerService:
             "nonfinite_refused": self.nonfinite_refused,
         })
         try:
-            actors = self.coord.actors()
-            metrics["actors_alive"] = len(actors)
-            if actors:
-                metrics["weights_lag"] = float(np.mean([self.version - b.weights_version for b in actors.values()]))
+            metrics.update(self.actor_numbers())
         except co.REDIS_ERRORS:
             pass  # the outage is logged by the status path
         self.tracker.log_metrics(metrics, step=self.env_steps)

@@ -8,17 +8,25 @@ store: ``http://host:5000`` (a server, as ``bicnet up`` starts), ``sqlite:///pat
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import time
 from pathlib import Path
 from typing import Any
 
+from bicnet.coordination import Backoff
+
+log = logging.getLogger("bicnet.tracking")
+
 EXPERIMENT = "bicnet"
 
 # MLflow's usage telemetry would try to reach MLflow's servers from every training process (and
 # flush at exit, which holds a stopping service up); a user who wants it sets the variable to false.
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+# An MLflow server that is down would otherwise hold every call up for minutes of HTTP retries.
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
 
 
 def default_uri(run_dir: str | os.PathLike) -> str:
@@ -44,6 +52,7 @@ class Tracker:
         self.client = MlflowClient(tracking_uri=uri)
         self.experiment = experiment
         self.run_id: str | None = None
+        self.backoff = Backoff(f"MLflow at {uri}", max_delay=30.0, logger=log)
 
     def _experiment_id(self) -> str:
         found = self.client.get_experiment_by_name(self.experiment)
@@ -75,10 +84,21 @@ class Tracker:
         items = [Metric(k, float(v), now, int(step)) for k, v in metrics.items()
                  if v is not None and math.isfinite(float(v))]
         if items:
-            self.client.log_batch(self.run_id, metrics=items)
+            self._call(self.client.log_batch, self.run_id, metrics=items)
 
     def log_artifact(self, path: str | os.PathLike, artifact_path: str | None = None) -> None:
-        self.client.log_artifact(self.run_id, str(path), artifact_path)
+        self._call(self.client.log_artifact, self.run_id, str(path), artifact_path)
+
+    def _call(self, fn, *args, **kwargs) -> None:
+        """Tracking never stops training: while the store fails, what would be logged is dropped
+        (one log line when it starts failing, one when it works again)."""
+        if not self.backoff.ready():
+            return
+        try:
+            fn(*args, **kwargs)
+            self.backoff.succeeded()
+        except Exception as err:  # MLflow raises its own, HTTP and database errors alike
+            self.backoff.failed(err)
 
     def finish(self, status: str = "FINISHED") -> None:
         if self.run_id is not None:

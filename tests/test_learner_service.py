@@ -207,3 +207,16 @@ def test_learner_trains_from_a_prioritised_replay_server_and_sends_priorities(tm
         adder.close()
         remote.close()
         server.stop()
+
+
+def test_a_failing_tracking_store_never_stops_training(mlflow_uri, caplog):
+    tracker = Tracker(mlflow_uri)
+    run_id = tracker.start(params={"a": 1}, name="x")
+    tracker.run_id = "no-such-run"  # every call now fails in the store
+    tracker.log_metrics({"loss": 1.0}, step=1)
+    tracker.log_artifact(__file__)  # skipped: backing off
+    assert tracker.backoff.down and "MLflow at" in caplog.text and "unreachable" in caplog.text
+    tracker.run_id, tracker.backoff.next_try = run_id, 0.0
+    tracker.log_metrics({"loss": 2.0}, step=2)
+    assert not tracker.backoff.down
+    assert [m.value for m in MlflowClient(mlflow_uri).get_metric_history(run_id, "loss")] == [2.0]
