@@ -158,3 +158,38 @@ def test_bad_flags_are_refused_with_a_clear_message(capsys):
     assert "--publish-every must be at least 1" in capsys.readouterr().err
     assert main(["evaluator", "--every", "0"]) == 2
     assert "--every must be at least 1" in capsys.readouterr().err
+
+
+def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
+    import threading
+
+    from bicnet.supervisor import free_port
+    from replay.client import ReplayAdder
+    from replay.server import ReplayServer
+
+    ingest, sample = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    spec = ReplaySpec(3, 227, 3)
+    server = ReplayServer(spec, 1_000, ingest, sample).start()
+    adder = ReplayAdder(ingest, 0, timeout=0.5)
+    actor = Actor(CFG, 0, adder, stop=threading.Event())
+    try:
+        actor.step()
+        adder.flush(10)
+        server.stop()
+        steps = adder.credit + 10  # past the send window: the adder must block
+        done = threading.Thread(target=lambda: [actor.step() for _ in range(steps)])
+        done.start()
+        deadline = time.monotonic() + 30
+        while not actor.replay_backoff.down and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert actor.replay_backoff.down and done.is_alive()  # blocked, retrying: not dropping
+        server = ReplayServer(spec, 1_000, ingest, sample).start()  # back, empty, same address
+        done.join(60)
+        assert not done.is_alive() and not actor.replay_backoff.down
+        adder.flush(30)
+        assert server.stats()["inserted"] == steps * CFG.num_envs  # every batch sent after the crash arrived
+        assert "replay server unreachable" in caplog.text and "reachable again" in caplog.text
+    finally:
+        actor.stop.set()
+        adder.close()
+        server.stop()
