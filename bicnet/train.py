@@ -250,6 +250,31 @@ def plot_curve(trainer: SerialTrainer, path: Path) -> None:
     plt.close(fig)
 
 
+def plot_runs(run_dirs: list[str], path: str | Path, title: str, baseline: float | None = None) -> None:
+    """The greedy win-rate curves (``evaluations.json``) of several runs in one PNG, labelled by model,
+    with an optional horizontal line (e.g. the built-in AI's own win rate on the combat)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for run in map(Path, run_dirs):
+        evals = json.loads((run / "evaluations.json").read_text())
+        model = cfgmod.load_toml(run / "config.toml").model
+        ax.plot([e["env_steps"] for e in evals], [e["win_rate"] for e in evals], "o-", ms=3, label=model)
+    if baseline is not None:
+        ax.axhline(baseline, color="grey", ls="--", lw=1, label="built-in AI vs built-in AI")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("greedy win rate vs built-in AI")
+    ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def add_arguments(p) -> None:
     p.add_argument("--serial", action="store_true", help="train in this one process (the only mode until the "
                    "distributed service lands)")
