@@ -74,11 +74,11 @@ class Cluster:
         self.coord = co.Coordinator(redis.url, timeout=2.0)
 
     def start(self):
-        for service in (self.replay, self.learner, self.actors):
-            self.sup.start(service, wait=False)  # they start side by side; each waits for what it needs
-        for name in ("replay", "learner", "actors"):
-            self.sup.wait_ready(name)
-        self.sup.start(self.evaluator)
+        services = (self.replay, self.learner, self.actors, self.evaluator)
+        for service in services:
+            self.sup.start(service, wait=False)  # side by side, in any order: each waits for what it needs
+        for service in services:
+            self.sup.wait_ready(service.name)
         return self
 
     def status(self) -> dict:
