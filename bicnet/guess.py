@@ -113,7 +113,7 @@ class Settings:
 
     batch: int = 128  # rounds per update
     hidden: int = 32
-    actor_lr: float = 1e-4
+    actor_lr: float = 1e-3
     critic_lr: float = 3e-3
     final_lr: float = 0.1  # both learning rates decay linearly to this fraction of their start
     noise_start: float = 0.7  # exploration std, in units of the target's std; geometric decay ...
@@ -144,8 +144,8 @@ class GuessResult:
 
 
 def default_updates(n_agents: int) -> int:
-    """Training budget: 2,000 updates for 5 agents (about 45 s here), 5,000 for more."""
-    return 2000 if n_agents <= 5 else 5000
+    """Training budget: 1,500 updates for 5 agents (well within a minute here), 5,000 for more."""
+    return 1500 if n_agents <= 5 else 5000
 
 
 def target_std(n_agents: int) -> float:
@@ -349,7 +349,7 @@ def run_one(model: str, n_agents: int, *, updates: int | None = None, seed: int 
 def add_arguments(p) -> None:
     p.add_argument("--agents", type=int, default=5, help="number of agents (default 5)")
     p.add_argument("--model", default="bicnet", choices=TABLE_MODELS, help="network (default bicnet)")
-    p.add_argument("--updates", type=int, help="training updates (default: 2000 for 5 agents, 5000 for more)")
+    p.add_argument("--updates", type=int, help="training updates (default: 1500 for 5 agents, 5000 for more)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--table", action="store_true", help="reproduce all of Table 2 (3 team sizes x 5 models)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")

@@ -27,16 +27,36 @@ def test_reference_errors_match_the_analytic_ones(references):
         assert own == pytest.approx(analytic["own_number"], rel=0.03)
 
 
-def test_bicnet_learns_far_better_than_a_zero_guess(references):
-    """A short run (~15 s, default settings) beats guessing 0 by a wide margin, and guessing one's
-    own number (the best an agent can do without communication) too: the agents communicate.
-    Measured: 0.29 / 0.31 (seeds 0 / 1) against 2.48 for guessing 0 and 2.03 for one's own number."""
+@pytest.fixture(scope="module")
+def bicnet_3():
+    """A short BiCNet run (~15 s, default settings) on 3 agents."""
+    return guess.train("bicnet", 3, updates=1200, seed=0)
+
+
+def test_bicnet_learns_far_better_than_a_zero_guess(references, bicnet_3):
+    """The short run beats guessing 0 by a wide margin, and guessing one's own number (the best an
+    agent can do without communication) too: the agents communicate. Measured with 1,200 updates:
+    0.044 / 0.20 (seeds 0 / 1) against 2.48 for guessing 0 and 2.03 for one's own number."""
     zero, own = references[3]
-    policy = guess.train("bicnet", 3, updates=1200, seed=0)
-    mean, std = guess.evaluate(policy, 3)
+    mean, std = guess.evaluate(bicnet_3, 3)
     assert np.isfinite([mean, std]).all()
-    assert mean < 0.3 * zero
-    assert mean < 0.5 * own
+    assert mean < 0.15 * zero
+    assert mean < 0.2 * own
+
+
+def test_bicnet_middle_agent_learns_too(references, bicnet_3):
+    """The middle agent's critic must see both halves of the team (the critic's MLP head on the
+    Bi-RNN): its error is as far under the no-communication bound as the end agents'.
+    Measured by position: 0.043, 0.044, 0.044 (seed 0); 0.21, 0.17, 0.22 (seed 1)."""
+    _, own = references[3]
+    env = guess._env(3, guess.TEST_STEPS, guess.TEST_SEED)
+    obs = env.reset()
+    with torch.no_grad():
+        out = bicnet_3(torch.as_tensor(obs), torch.ones(obs.shape[:2], dtype=torch.bool))[..., 0]
+    per_agent = np.abs(out.numpy() - env.targets).mean(0)
+    assert per_agent.shape == (3,)
+    assert per_agent.max() < 0.15 * own
+    assert per_agent[1] < 2 * per_agent[[0, 2]].min()
 
 
 def test_sl_mlp_reaches_its_analytic_optimum(references):
