@@ -46,6 +46,7 @@ DEFAULT_SAMPLE = "tcp://127.0.0.1:5556"
 SHAPE_KEYS = ("scenario", "model", "hidden", "rnn")  # what a checkpoint's networks are tied to
 TRAIN_WINDOW = 100  # episodes in the running training win rate
 SAMPLE_TIMEOUT = 5.0  # seconds a minibatch may take before the learner logs and goes on
+RATE_WINDOW = 5.0  # seconds over which the status hash's rates are measured
 STATS_TIMEOUT = 1.0  # seconds for the replay's counters: the server answers them at once when it is up
 
 
@@ -92,7 +93,9 @@ class LearnerService:
         self._counters_at = -1.0
         self.redis_backoff = co.Backoff("learner: redis", logger=log)
         self.replay_backoff = co.Backoff("learner: replay server", logger=log)
-        self._window = _Window()
+        self._window = _Window()  # between MLflow logs
+        self._status_window = _Window()  # for the live rates in the status hash
+        self._rates: dict = {"env_steps_s": None, "updates_s": None}
         self._next_status = self._next_log = 0.0
         self._next_ckpt = cfg.checkpoint_every
         self.learning = False
@@ -106,6 +109,8 @@ class LearnerService:
             self.mlflow_run_id = self.tracker.start(params=_params(self.cfg, self.settings),
                                                     name=f"{self.cfg.model}-{self.cfg.scenario}-{self.run_id}")
         self._next_ckpt = (self.env_steps // self.cfg.checkpoint_every + 1) * self.cfg.checkpoint_every
+        for window in (self._window, self._status_window):  # rates count from here, not from zero
+            window.env_steps, window.updates = self.env_steps, self.learner.updates
         cfgmod.save(self.cfg, self.run_dir / "config.toml")
         self._talk_to_redis()
 
@@ -254,7 +259,7 @@ class LearnerService:
         return {"actors_alive": len(actors), "weights_lag": float(np.mean(lags)) if lags else None}
 
     def status(self) -> dict:
-        rates = self._window.rates(self.env_steps, self.learner.updates)
+        rates = self._status_rates()
         return {
             "state": "finished" if self.finished else "stopped" if self.stopping else "running", "run_id": self.run_id,
             "mlflow_run_id": self.mlflow_run_id or "", "mlflow_uri": self.tracker.uri,
@@ -265,6 +270,14 @@ class LearnerService:
             "weights_version": self.version, **self.actor_numbers(),
             "nonfinite_refused": self.nonfinite_refused, "time": time.time(),
         }
+
+    def _status_rates(self) -> dict:
+        """env steps/s and updates/s over the last ``RATE_WINDOW`` seconds or more (episode reports
+        come in lumps: a shorter window jumps about)."""
+        window = self._status_window
+        if time.monotonic() - window.t >= RATE_WINDOW:
+            self._rates = window.flush(self.env_steps, self.learner.updates, None)
+        return self._rates
 
     def replay_size(self) -> int | None:
         size = self._replay_counter("size")
