@@ -132,6 +132,12 @@ def add_arguments(p) -> None:
     learner.add_argument("--repeats", type=int, default=50, help="timed rounds (update, inference, sim step)")
     learner.add_argument("--threads", type=int, default=1, help="torch threads (default 1, like the simulator)")
     learner.add_argument("--json", action="store_true")
+    system = sub.add_parser("system", help="the distributed service end to end (real processes): env steps/s with "
+                            "1, 2, 4 actors, learner updates/s and waiting, weight-broadcast latency, replay ingest")
+    system.add_argument("--actors", type=int, action="append", help="actor counts (repeatable; default 1, 2, 4)")
+    system.add_argument("--scenario", default="5m_vs_5m")
+    system.add_argument("--seconds", type=float, default=20.0, help="measurement window per actor count")
+    system.add_argument("--json", action="store_true", help="print JSON instead of a table")
     sim = sub.add_parser("sim", help="simulator speed and memory per scenario and batch size")
     sim.add_argument("--scenario", action="append", help="only these scenarios (repeatable; default all)")
     sim.add_argument("--batch", type=int, action="append", help=f"only these batch sizes (default {BATCHES})")
@@ -140,6 +146,15 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    if args.what == "system":
+        from bicnet import bench_system
+
+        counts = tuple(args.actors or (1, 2, 4))
+        _check_positive(**{f"actors ({n})": n for n in counts})
+        results = bench_system.bench_system(counts, scenario=args.scenario, seconds=args.seconds,
+                                            show_progress=not args.json)
+        print(json.dumps(results, indent=1)) if args.json else bench_system.print_table(results)
+        return 0
     if args.what == "learner":
         import torch
 

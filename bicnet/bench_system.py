@@ -19,7 +19,6 @@ this run (``replay.bench``). Everything shares this machine's cores: compare rat
 
 from __future__ import annotations
 
-import json
 import statistics
 import tempfile
 import time
@@ -160,4 +159,13 @@ def print_table(results: dict, console: Console | None = None) -> None:
                f"({r['versions_measured']} versions)")
         table.add_row(str(r["actors"]), f"{r['env_steps_per_s']:,.0f}", f"{r['updates_per_s']:,.1f}", wait, lat)
     console.print(table)
-    console.print_json(json.dumps(results["replay_ingest"]))
+    r = results["replay_ingest"]
+    ingest = Table(title=f"replay ingest ({r['message_kb']:g} KB messages, {r['transitions_per_message']} transitions "
+                   f"each, {r['senders']} sender)")
+    for column in ("path", "MB/s", "transitions/s", "share of raw ZeroMQ"):
+        ingest.add_column(column, justify="right")
+    ingest.add_row("raw ZeroMQ PUSH/PULL", f"{r['zmq_push_pull_mb_s']:,.0f}", "-", "1.00")
+    ingest.add_row("replay server", f"{r['replay_ingest_mb_s']:,.0f}", f"{r['replay_ingest_transitions_s']:,.0f}",
+                   f"{r['replay_share_of_zmq']:.2f}")
+    ingest.add_row("replay sampling (batch 32)", "-", f"{r['sample_transitions_s']:,.0f}", "-")
+    console.print(ingest)
