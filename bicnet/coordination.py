@@ -175,6 +175,12 @@ class Coordinator:
                 results.append(from_bytes(proto.EpisodeResult, fields[b"m"]))
         return results, after
 
+    def stream_end(self, name: str) -> str:
+        """The id of the newest entry of stream ``name`` ("0-0" if empty): where a new run starts reading,
+        so that a previous run's results in the same namespace are not counted as its own."""
+        newest = self.redis.xrevrange(self.key(name), count=1)
+        return newest[0][0].decode() if newest else "0-0"
+
     # ------------------------------------------------------------------ evaluations
     def report_eval(self, *, version: int, env_steps: int, win_rate: float, episodes: int, gif: str = "") -> None:
         fields = {"version": version, "env_steps": env_steps, "win_rate": win_rate, "episodes": episodes, "gif": gif}

@@ -108,6 +108,10 @@ class LearnerService:
         else:
             self.mlflow_run_id = self.tracker.start(params=_params(self.cfg, self.settings),
                                                     name=f"{self.cfg.model}-{self.cfg.scenario}-{self.run_id}")
+            try:
+                self.cursors = {name: self.coord.stream_end(name) for name in self.cursors}
+            except co.REDIS_ERRORS as err:  # Redis not up yet: then it holds nothing old either
+                self.redis_backoff.failed(err)
         self._next_ckpt = (self.env_steps // self.cfg.checkpoint_every + 1) * self.cfg.checkpoint_every
         for window in (self._window, self._status_window):  # rates count from here, not from zero
             window.env_steps, window.updates = self.env_steps, self.learner.updates

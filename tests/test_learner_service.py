@@ -220,3 +220,19 @@ def test_a_failing_tracking_store_never_stops_training(mlflow_uri, caplog):
     tracker.log_metrics({"loss": 2.0}, step=2)
     assert not tracker.backoff.down
     assert [m.value for m in MlflowClient(mlflow_uri).get_metric_history(run_id, "loss")] == [2.0]
+
+
+def test_a_new_run_does_not_count_a_previous_runs_episodes(tmp_path, redis_server, mlflow_uri):
+    import proto
+
+    coord = co.Coordinator(redis_server.url)
+    old = proto.EpisodeResult(actor_id=0, won=True, return_=1.0, length=50, weights_version=3, env_steps=50)
+    coord.report_episodes([old] * 4)
+    coord.report_eval(version=3, env_steps=200, win_rate=1.0, episodes=10)
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    while actor.episodes == 0:
+        actor.step()
+    service._talk_to_redis()
+    assert service.episodes and service.evaluations == []
+    assert service.env_steps == sum(e["length"] for e in service.episodes) < 200
+    assert all(e["length"] <= cfg.max_steps for e in service.episodes)  # none of the old 50-step ones
