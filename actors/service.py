@@ -133,12 +133,12 @@ class ActorPool:
 
 # ---------------------------------------------------------------------- the command
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--num-actors", type=int, default=int(co.env_default("NUM_ACTORS", 1)),
+    p.add_argument("--num-actors", type=int, default=co.env_default("NUM_ACTORS", 1),
                    help="actor processes to run (env NUM_ACTORS; default: %(default)s)")
     co.add_redis_flag(p)
     p.add_argument("--replay-ingest", default=co.env_default("BICNET_REPLAY_INGEST", DEFAULT_INGEST),
                    help="the replay server's ingest endpoint (env BICNET_REPLAY_INGEST; default: %(default)s)")
-    p.add_argument("--noise-spread", type=float, default=float(co.env_default("BICNET_NOISE_SPREAD", 0.2)),
+    p.add_argument("--noise-spread", type=float, default=co.env_default("BICNET_NOISE_SPREAD", 0.2),
                    help="actor i of N scales the OU sigma by spread^(i/(N-1)) (env BICNET_NOISE_SPREAD; "
                         "default: %(default)s)")
     p.add_argument("--heartbeat-every", type=float, default=1.0, help="seconds between heartbeats (default: 1)")

@@ -331,7 +331,11 @@ class Backoff:
 
 # ---------------------------------------------------------------------- what every service shares
 def env_default(name: str, fallback: Any) -> Any:
-    """The default of a flag: environment variable ``name`` if set, else ``fallback`` (a flag wins over both)."""
+    """The default of a flag: environment variable ``name`` if set, else ``fallback`` (a flag wins over both).
+
+    Give the flag a ``type``: argparse converts a string default with it when that command is parsed,
+    so a malformed variable is reported like a malformed flag, naming the flag.
+    """
     return os.environ.get(name, fallback)
 
 

@@ -128,7 +128,7 @@ class Evaluator:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     co.add_redis_flag(p)
-    p.add_argument("--every", type=int, default=int(co.env_default("BICNET_EVAL_EVERY", 1)),
+    p.add_argument("--every", type=int, default=co.env_default("BICNET_EVAL_EVERY", 1),
                    help="evaluate every this many weights versions, the latest one each time "
                         "(env BICNET_EVAL_EVERY; default: %(default)s)")
     p.add_argument("--episodes", type=int, default=None,

@@ -437,7 +437,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--updates-per-insert", type=float, default=None,
                    help="most updates per transition inserted (default: updates_per_step / num_envs; 0: no limit)")
     p.add_argument("--prefetch", type=int, default=4, help="minibatches the replay client prefetches (default: 4)")
-    p.add_argument("--torch-threads", type=int, default=int(co.env_default("BICNET_TORCH_THREADS", 1)),
+    p.add_argument("--torch-threads", type=int, default=co.env_default("BICNET_TORCH_THREADS", 1),
                    help="CPU threads of torch (env BICNET_TORCH_THREADS; default: %(default)s: the networks are small "
                         "and the cores are shared with actors, where more threads make updates slower, not faster)")
     p.add_argument("--log-every", type=float, default=Settings.log_every,

@@ -193,3 +193,12 @@ def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
         actor.stop.set()
         adder.close()
         server.stop()
+
+
+def test_a_malformed_environment_variable_is_named_like_a_flag(monkeypatch, capsys):
+    from bicnet.cli import main
+
+    monkeypatch.setenv("NUM_ACTORS", "four")
+    with pytest.raises(SystemExit):
+        main(["actors"])
+    assert "--num-actors: invalid int value: 'four'" in capsys.readouterr().err
