@@ -58,24 +58,18 @@ def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float | 
     return float(norm)
 
 
-#: Pre-sigmoid values within ±4 (actions within 1.8 % of the range from a bound) are not penalised.
-SATURATION_MARGIN = 4.0
-
-
-def saturation_penalty(actor: nn.Module, actions: torch.Tensor, alive: torch.Tensor,
-                       margin: float = SATURATION_MARGIN) -> torch.Tensor:
-    """Mean over living agents of ``Σ_k max(|x_k| - margin, 0)² / A``, where ``x`` are the actor's
-    pre-sigmoid values, recovered from its actions in [low, high].
+def saturation_penalty(actor: nn.Module, actions: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+    """Mean square of the living agents' pre-squash values, recovered from actions in [low, high].
 
     The actor's sigmoid flattens out far from 0, where its gradient vanishes and an action pinned
-    at a bound can no longer move; the penalty keeps the policy where the critic's gradient still
-    reaches it. It is zero inside the margin on purpose: a penalty on all of ``x`` would pull the
-    attack entry toward 0.5, the greedy policy's threshold, and leave it undecided. Entries pinned
-    at ``low`` on purpose (dead agents, entries beyond a type's action size) get no gradient.
+    at a bound can no longer move; a small penalty on these logits keeps the policy where the
+    critic's gradient still reaches it. (A penalty only beyond |logit| 4, which would not pull the
+    attack entry toward the greedy threshold 0.5, learned nothing on 3m_vs_1sz in 20,000 steps,
+    where this one wins 0.98 at 16,000: docs/training.md.) Entries pinned at ``low`` on purpose
+    (dead agents, entries beyond a type's action size) sit at the clamp and get no gradient.
     """
     unit = (actions - actor.low) / (actor.high - actor.low)
-    excess = torch.relu(torch.logit(unit, eps=1e-6).abs() - margin)
-    return _masked_mean(excess.pow(2).mean(-1), alive)
+    return _masked_mean(torch.logit(unit, eps=1e-6).pow(2).mean(-1), alive)
 
 
 class Learner:

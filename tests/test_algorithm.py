@@ -341,15 +341,13 @@ def test_grad_clip_caps_each_networks_gradient_norm_and_reports_the_raw_norm():
     assert raw.critic_grad_norm == pytest.approx(metrics.critic_grad_norm, rel=1e-5)
 
 
-def test_saturation_penalty_counts_living_agents_logits_beyond_the_margin():
+def test_saturation_penalty_is_the_mean_squared_logit_of_living_agents():
     learner = make_learner()
-    logits = torch.tensor([[[0.5, -6.0, 1.0, 7.0], [9.0, 9.0, 9.0, 9.0], [-1.0, 0.0, 5.0, 3.9]]])
+    logits = torch.tensor([[[0.5, -2.0, 1.0, 3.0], [4.0, 4.0, 4.0, 4.0], [-1.0, 0.0, 2.0, 0.0]]])
     actions = learner.actor.squash(logits)
     alive = torch.tensor([[True, False, True]])  # agent 1's logits do not count
-    expected = ((2.0**2 + 3.0**2) / 4 + 1.0**2 / 4) / 2  # beyond ±4: 2 and 3 (agent 0), 1 (agent 2)
-    assert saturation_penalty(learner.actor, actions, alive).item() == pytest.approx(expected, rel=1e-3)
-    inside = learner.actor.squash(torch.tensor([[[3.9, -3.9, 0.0, 2.0]]]))
-    assert saturation_penalty(learner.actor, inside, torch.tensor([[True]])).item() == 0.0
+    expected = ((logits[0, [0, 2]] ** 2).mean(-1)).mean()
+    torch.testing.assert_close(saturation_penalty(learner.actor, actions, alive), expected, rtol=1e-4, atol=1e-5)
 
 
 def test_action_reg_pulls_a_saturated_policy_back_from_its_bounds():
@@ -359,7 +357,7 @@ def test_action_reg_pulls_a_saturated_policy_back_from_its_bounds():
     for reg in (0.0, 100.0):  # without the penalty (the control) and with one that outweighs the critic's pull
         learner = make_learner(action_reg=reg, actor_lr=0.05)
         with torch.no_grad():
-            learner.actor.head.copies[0][-1].bias.fill_(9.0)  # every action near its upper bound
+            learner.actor.head.copies[0][-1].bias.fill_(6.0)  # every action near its upper bound
         before = saturation_penalty(learner.actor, learner.actor(obs, alive), alive).item()
         for _ in range(30):
             learner.update(make_batch())
