@@ -86,7 +86,8 @@ class Supervisor:
         with open(log_path, "ab") as log:
             env = {**os.environ, "PYTHONUNBUFFERED": "1", **service.env}
             process = subprocess.Popen(service.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       env=env, start_new_session=True)  # Ctrl-C reaches us only; we stop them
+                                       env=env, start_new_session=True,  # Ctrl-C reaches us only; we stop them
+                                       preexec_fn=_die_with_parent)
         previous = self.running.get(service.name)
         restarts = previous.restarts if previous else 0
         self.running[service.name] = entry = _Running(service, process, log_path, offset, restarts)
@@ -185,6 +186,16 @@ class Supervisor:
         return {name: self.stop(name) for name in reversed(list(self.running))}
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM it when the supervising process dies, even by SIGKILL
+    (Linux's PR_SET_PDEATHSIG), so that no service outlives a killed ``bicnet up``."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 def _signal_group(process: subprocess.Popen, sig: int) -> None:
     try:
         os.killpg(process.pid, sig)  # its own session: the signal reaches its children too
@@ -222,4 +233,7 @@ def mlflow_service(store_dir: Path, port: int | None = None) -> tuple[Service, s
             "--backend-store-uri", f"sqlite:///{(store_dir / 'mlflow.db').resolve()}",
             "--artifacts-destination", str((store_dir / "artifacts").resolve())]
     uri = f"http://127.0.0.1:{port}"
-    return Service("mlflow", argv, probe=lambda: _http_ok(f"{uri}/health"), ready_timeout=180.0), uri
+    # No background job workers (about ten huey processes, for features training does not use)
+    # and no usage telemetry (it would try to reach MLflow's servers).
+    env = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TELEMETRY": "true"}
+    return Service("mlflow", argv, probe=lambda: _http_ok(f"{uri}/health"), env=env, ready_timeout=180.0), uri

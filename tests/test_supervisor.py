@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import subprocess
 import sys
 import textwrap
 import time
@@ -104,6 +106,40 @@ def test_redis_service_is_a_real_private_redis(tmp_path):
         time.sleep(0.1)
     else:
         pytest.fail("redis-server still answers after stop_all")
+
+
+def test_services_die_with_a_killed_supervisor(tmp_path):
+    """A supervisor killed by SIGKILL leaves no service behind (PR_SET_PDEATHSIG on Linux)."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux only")
+    pid_file = tmp_path / "child.pid"
+    child = SERVER.replace('print("worker ready", flush=True)',
+                           f'open({str(pid_file)!r}, "w").write(str(os.getpid())); print("worker ready", flush=True)')
+    child = child.replace("import signal, sys, time", "import os, signal, sys, time")
+    parent_code = (f"from bicnet.supervisor import Service, Supervisor\n"
+                   f"import sys, time\n"
+                   f"sup = Supervisor({str(tmp_path / 'logs')!r})\n"
+                   f"sup.start(Service('worker', {_python(child)!r}, ready_line='worker ready'))\n"
+                   f"print('started', flush=True)\n"
+                   f"time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", parent_code], stdout=subprocess.PIPE, text=True)
+    assert parent.stdout.readline().strip() == "started"
+    worker_pid = int(pid_file.read_text())
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and _running(worker_pid):
+        time.sleep(0.1)
+    assert not _running(worker_pid), "the service outlived its killed supervisor"
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie waiting for init to reap it counts as gone
+        return f.read().split()[2] != "Z"
 
 
 def test_free_port_can_be_bound():

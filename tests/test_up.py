@@ -38,8 +38,13 @@ def _wait_for(path: Path, pattern: str, process: subprocess.Popen, timeout: floa
             pytest.fail(f"bicnet up exited ({process.returncode}) before {pattern!r} appeared in {path}:\n"
                         f"{process.stdout.read()}")
         time.sleep(0.5)
-    process.kill()
-    pytest.fail(f"{pattern!r} did not appear in {path} within {timeout:.0f} s:\n{process.communicate()[0]}")
+    process.send_signal(signal.SIGINT)  # a clean stop: no service left behind
+    try:
+        out = process.communicate(timeout=120)[0]
+    except subprocess.TimeoutExpired:
+        process.kill()
+        out = process.communicate()[0]
+    pytest.fail(f"{pattern!r} did not appear in {path} within {timeout:.0f} s:\n{out}")
 
 
 def _mlflow_run(run_dir: Path):
