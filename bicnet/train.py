@@ -269,7 +269,7 @@ def plot_runs(run_dirs: list[str], path: str | Path, title: str, baseline: float
     ax.set_xlabel("env steps")
     ax.set_ylabel("greedy win rate vs built-in AI")
     ax.set_title(title)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
