@@ -250,19 +250,20 @@ def plot_curve(trainer: SerialTrainer, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_runs(run_dirs: list[str], path: str | Path, title: str, baseline: float | None = None) -> None:
-    """The greedy win-rate curves (``evaluations.json``) of several runs in one PNG, labelled by model,
-    with an optional horizontal line (e.g. the built-in AI's own win rate on the combat)."""
+def plot_runs(run_dirs: list[str], path: str | Path, title: str, baseline: float | None = None,
+              labels: list[str] | None = None) -> None:
+    """The greedy win-rate curves (``evaluations.json``) of several runs in one PNG, labelled by model
+    (or ``labels``), with an optional horizontal line (the built-in AI's own win rate on the combat)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for run in map(Path, run_dirs):
+    for k, run in enumerate(map(Path, run_dirs)):
         evals = json.loads((run / "evaluations.json").read_text())
-        model = cfgmod.load_toml(run / "config.toml").model
-        ax.plot([e["env_steps"] for e in evals], [e["win_rate"] for e in evals], "o-", ms=3, label=model)
+        label = labels[k] if labels else cfgmod.load_toml(run / "config.toml").model
+        ax.plot([e["env_steps"] for e in evals], [e["win_rate"] for e in evals], "o-", ms=3, label=label)
     if baseline is not None:
         ax.axhline(baseline, color="grey", ls="--", lw=1, label="built-in AI vs built-in AI")
     ax.set_ylim(-0.02, 1.02)
