@@ -24,26 +24,31 @@ Defaults (``Settings``), chosen by sweeps on 5 and 10 agents (docs/guessing.md h
 - ``reward``: ``-|a - t| / s``, the paper's metric. A squared reward (tried, raw and with the
   state-only baseline ``t²`` added) made the critic's extrapolation push the actor to the edges
   of its range and diverge.
-- ``critic_lr = 3e-3``, 30 times ``actor_lr = 1e-4`` (two time scales: the actor follows a critic
-  that has caught up), both decayed linearly to ``final_lr = 0.1`` of their value over the run.
-  Equal rates (1e-3; the old default was 2e-3) did not learn in 1,500 updates, an actor at 1e-3
-  under a 3e-3 critic reached ~0.7 on 5 agents and drifted back up; ``actor_lr = 3e-4`` is as
-  good as 1e-4 on 5 agents but diverges on 10.
+- ``critic_lr = 3e-3``, three times ``actor_lr = 1e-3`` (two time scales: the actor follows a
+  critic that has caught up), both decayed linearly to ``final_lr = 0.1`` of their value over the
+  run. With the critics' MLP head (``networks.BiCNetCritic``) the actor can move fast: on 5 agents
+  (2,000 updates) actor rates 1e-4 / 3e-4 / 1e-3 / 3e-3 gave 0.115 / 0.065 / 0.052 / 0.111, on
+  10 agents (5,000) 1e-4 / 1e-3 gave 0.094 / 0.047; a critic at 1e-3 learnt too slowly (0.22).
+  Equal rates of 1e-3 (the old default was 2e-3) did not learn in 1,500 updates. (Before the MLP
+  head the actor had to stay at 1e-4: faster ones drifted and diverged on 10 agents.)
 - exploration noise: Gaussian, std ``0.7 s`` at the start decaying geometrically to ``0.3 s``;
   wide noise is what lets the critic see how Q_i depends on a_i (a constant 0.3 s: 0.63;
-  0.5 s: 0.45; 0.7 -> 0.3 s: 0.41 on 5 agents with 2,500 updates).
+  0.5 s: 0.45; 0.7 -> 0.3 s: 0.41 on 5 agents with 2,500 updates, with the old linear-head
+  critic; with the MLP head 0.5 -> 0.1 s gave 0.144 against 0.115).
 - ``hidden = 32``, ``batch = 128``: hidden 16 is cheaper but learns worse (0.54-1.07); hidden
   48/64 learn a little more per update but cost more per update than they gain in a one-minute
-  budget; batch 64 or 256 did worse per second.
+  budget; batch 64 or 256 did worse per second (swept with the old linear-head critic).
 - best-of-run: every ``validate_every = 100`` updates the greedy actor plays 1,000 fixed
   validation rounds (their own seed; training, validation and test rounds never share a draw)
   and the weights with the best validation reward are the ones returned, so a late collapse
   of the actor-critic (seen on 10 agents) does not decide the result.
-- updates: 2,000 for 5 agents (0.39-0.46 over seeds 0-3, about 45 s on this 2-core machine;
-  2,500 gave 0.36-0.39 in about 55 s, too close to the one-minute budget), 5,000 for 10 and
-  20 agents (3,000: 1.04 and 4.17; 5,000: 0.63-0.73 and 3.06; 8,000 on 20 agents: 3.35). Torch
-  runs on one thread (``threads = 1``): the networks are small and two threads were 4-20 times
-  *slower* on the shared 2-core machine.
+- updates: 1,500 for 5 agents (0.058, about 35-50 s on this 2-core machine; 2,000: 0.052-0.054
+  over seeds 0-1, too close to the one-minute budget when the machine is busy), 5,000 for 10 and
+  20 agents (3,000: 0.105 and 0.70; 5,000: docs/guessing.md). Torch runs on one thread
+  (``threads = 1``): the networks are small and two threads were 4-20 times *slower* on the
+  shared 2-core machine. Table 2 with these defaults: BiCNet 0.06 / 0.05 / 0.80 for 5 / 10 / 20
+  agents (paper 0.52 / 0.97 / 3.12), CommNet 0.13 / 0.03 / 0.63; on 20 agents the old actor rate
+  1e-4 did better for BiCNet (0.18), so a rate that falls with N may be worth a try.
 
 Models. ``sl_mlp``, the paper's supervised baseline, is a per-agent MLP with 10 hidden units
 trained by L1 regression on the target; it sees only its own number, so its best guess is that
@@ -56,17 +61,15 @@ perturbation ``zo_scale · u``, the actor climbs the perturbed Q while the criti
 uses the clean Q (``_GMEZOSwitch``), the round is played by the updated actor with *no* action
 noise, and the zero-order step ``w += zo_lr · (return - baseline) · u`` follows. Its forward-only
 communication bounds its error at the mean over agents of ``sqrt(2/π) σ sqrt(N - 1 - i)``;
-with no action noise its critic sees too little of how Q depends on the actions and it ends near
-guessing 0 (``gmezo_action_noise=True``, the other models' noise, brings it to that bound).
+with no action noise its critic sees too little of how Q depends on the actions and it stays
+well above that bound (2.46 / 3.77 / 9.94 for 5 / 10 / 20 agents; with the old linear-head critic
+and actor 1e-4, ``gmezo_action_noise=True``, the other models' noise, brought 5 agents to it).
 
-A limit of the library's BiCNet critic, which this module cannot change: ``BiCNetCritic`` ends in
-one linear layer on the concatenated forward and backward GRU states, so ``Q_i`` is a sum
-``f(forward_i) + g(backward_i)``. For an agent in the middle neither half sees all the numbers,
-and ``-|a_i - t|`` is no such sum: only agents 0 and N-1 get a critic that can be exact, the
-others learn through their neighbours' actions, more slowly and less stably as N grows. CommNet's
-critic mixes all agents through two tanh layers and fits Q, so here CommNet beats BiCNet; with an
-MLP head on the BiCNet critic (the paper's "Bi-RNN ... followed by a MLP layer") BiCNet reaches
-0.14 on 5 and 0.09 on 10 agents in 3,000 updates (docs/guessing.md).
+History: the BiCNet critic used to end in one linear layer on the concatenated forward and
+backward GRU states, so ``Q_i`` was a sum ``f(forward_i) + g(backward_i)``, which cannot express
+``-|a_i - t|`` for an agent in the middle (neither half sees all the numbers). CommNet beat BiCNet
+then (0.09 against 0.43 on 5 agents); the critic now has an MLP head, as the paper's guessing-game
+network ("Bi-RNN ... followed by a MLP layer"), and every agent position learns alike.
 """
 
 from __future__ import annotations
