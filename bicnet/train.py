@@ -181,8 +181,9 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
                TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
     with Progress(*columns, disable=not progress) as bar:
         task = bar.add_task(f"train {cfg.model} on {cfg.scenario}", total=total, completed=trainer.env_steps, info="")
+        metrics = None
         while trainer.env_steps < total:
-            trainer.step()
+            metrics = trainer.step() or metrics
             if trainer.env_steps >= next_eval or trainer.env_steps >= total:
                 win = evaluate_policy(trainer.learner, cfg, cfg.eval_episodes)
                 trainer.evaluations.append({"env_steps": trainer.env_steps, "win_rate": win})
@@ -199,8 +200,16 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
                 f"{(trainer.env_steps - start_steps) / elapsed:,.0f} steps/s  "
                 f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
                 f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
-                f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}"))
+                f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}  " + _learning_info(metrics)))
     return trainer
+
+
+def _learning_info(metrics: dict | None) -> str:
+    """The last update's mean Q and losses for the progress bar: a critic that stays at its initial
+    output, or a Q that runs away, shows here before the win rate says anything."""
+    if metrics is None:
+        return "learning not started"
+    return f"Q {metrics['mean_q']:+.2f}  critic loss {metrics['critic_loss']:.3g}"
 
 
 _SHAPE_KEYS = ("scenario", "hidden", "rnn", "num_envs", "replay_size")  # what a checkpoint's state is tied to
