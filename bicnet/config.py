@@ -85,7 +85,7 @@ class TrainConfig:
     """factor on every reward before the critic's regression (Eq. 1 rewards are hundredths per step)"""
     grad_clip: float = 0.0
     """cap on each network's gradient norm per update (0: no clipping)"""
-    action_reg: float = 0.01
+    action_reg: float = 0.003
     """weight of the penalty on the actor's squared pre-sigmoid outputs (keeps actions off their bounds)"""
     replay_size: int = 100_000
     """replay capacity in transitions (oldest evicted first)"""

@@ -259,10 +259,10 @@ def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
     losing every game to winning most of them, where random actions and the plain scripts win none
     (random: 0.00 over 306 games; `bicnet eval --table easy`: 0.00). Winning needs kiting.
 
-    Measured (seed 0, evaluations of 100 games every 4,000 steps): 0.00, 0.00, 0.04, 0.23, 1.00;
+    Measured (seed 0, evaluations of 100 games every 4,000 steps): 0.00, 0.16, 0.00, 0.63, 0.88;
     about 75 s on one free core. The assertion is on the best evaluation, >= 0.5: the step at which
     DDPG takes off is sensitive to float rounding (a change that only reordered the actor's backward
-    pass moved 0.98 at 16,000 steps to 0.23), so a platform may reach it one evaluation later.
+    pass moved it by 4,000 steps), so a platform may reach it one evaluation later.
     """
     cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "total_steps": LEARN_STEPS, "eval_every": 4_000,
                             "checkpoint_every": LEARN_STEPS, "eval_episodes": 100, "seed": 0,
