@@ -23,7 +23,7 @@ test: lint
 	$(BIN)/pytest
 
 up: $(STAMP)
-	$(BIN)/bicnet up
+	$(BIN)/bicnet up --scenario 3m_vs_1sz --num-actors 2 --steps 40000 --eval-every 4000 --seed 1
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -117,14 +117,20 @@ class Learner:
             keep = (~b["done"]).float()[:, None] * b["next_alive"].float()
             return self.reward_scale * b["reward"] + self.gamma * keep * next_q
 
-    def update(self, batch: dict[str, np.ndarray]) -> UpdateMetrics:
-        """One critic step, one actor step and the soft target updates on a minibatch."""
+    def update(self, batch: dict[str, np.ndarray], weights: np.ndarray | None = None) -> UpdateMetrics:
+        """One critic step, one actor step and the soft target updates on a minibatch.
+
+        ``weights`` (B,): importance-sampling weights of a prioritised replay (Schaul et al. 2016),
+        which scale each transition's share of the critic's loss; None for uniform sampling."""
         b = self._tensors(batch)
         alive = b["alive"].float()
 
         y = self.critic_targets(b)
         q = self.critic(b["obs"], b["action"], b["alive"])
-        critic_loss = _masked_mean((q - y) ** 2, alive)
+        squared = (q - y) ** 2
+        if weights is not None:
+            squared = squared * torch.as_tensor(weights, dtype=torch.float32, device=self.device)[:, None]
+        critic_loss = _masked_mean(squared, alive)
         critic_norm = _step(self.critic_opt, critic_loss, self.critic.parameters(), self.grad_clip)
 
         # Σ_i Q_i(s, a_θ(s)) over living agents, averaged over the batch: every Q_i reaches every a_j.

@@ -70,6 +70,15 @@ def _bicnet(*argv: str) -> list[str]:
     return [sys.executable, "-m", "bicnet.cli", *argv]
 
 
+def versions_between_evaluations(cfg) -> int:
+    """Weights versions per ``eval_every`` env steps: the learner publishes every ``publish_every``
+    updates and makes ``updates_per_step`` updates per ``num_envs`` env steps (its default limit)."""
+    from learner.service import Settings
+
+    steps_per_version = Settings.publish_every * cfg.num_envs / cfg.updates_per_step
+    return max(1, round(cfg.eval_every / steps_per_version))
+
+
 def services(cfg, *, num_actors: int, redis_url: str, mlflow_uri: str, rate_limit: bool = True,
              actor_flags: tuple[str, ...] = ()) -> dict[str, Service]:
     """The four services of a run, wired to each other by freshly chosen loopback ports.
@@ -92,6 +101,7 @@ def services(cfg, *, num_actors: int, redis_url: str, mlflow_uri: str, rate_limi
         "actors": Service("actors", _bicnet("actors", "--num-actors", str(num_actors), *redis_flag,
                                             "--replay-ingest", ingest, *actor_flags), ready_line="actors ready"),
         "evaluator": Service("evaluator", _bicnet("evaluator", *redis_flag, "--mlflow-uri", mlflow_uri,
+                                                  "--every", str(versions_between_evaluations(cfg)),
                                                   "--out-dir", str(run_dir / "eval")), ready_line="evaluator ready"),
         "learner": Service("learner", _bicnet("learner", "--config", str(run_dir / "config.toml"), *redis_flag,
                                               "--replay-sample", sample, "--mlflow-uri", mlflow_uri),

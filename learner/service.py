@@ -194,8 +194,11 @@ class LearnerService:
         if not self._may_update():
             return False
         batch, indices = self.replay.sample(cfg.batch_size, self.rng)
-        self._window.add(dataclasses.asdict(self.learner.update(batch)))
-        if self._replay_counter("prioritized"):
+        prioritized = self._replay_counter("prioritized")
+        # a prioritised replay's importance weights correct the bias of its sampling (all 1 when uniform)
+        weights = getattr(self.replay, "last_weights", None) if prioritized else None
+        self._window.add(dataclasses.asdict(self.learner.update(batch, weights)))
+        if prioritized:
             self.replay.update_priorities(indices, td_priorities(self.learner, batch))
         if self.learner.updates % self.settings.publish_every == 0 and self.redis_backoff.ready():
             try:

@@ -196,6 +196,24 @@ def test_critic_loss_is_the_masked_td_error_over_living_agents():
                                                     if batch["alive"][m, i]]), rel=1e-5, abs=1e-6)
 
 
+def test_importance_weights_scale_each_transitions_share_of_the_critic_loss():
+    learner = make_learner()
+    perturb(learner.critic_target, 9)
+    batch = make_batch()
+    b = as_tensors(batch)
+    with torch.no_grad():
+        y = learner.critic_targets(b)
+        q = learner.critic(b["obs"], b["action"], b["alive"])
+    weights = np.linspace(0.1, 1.0, M).astype(np.float32)
+    errors = [weights[m] * (q[m, i] - y[m, i]).item() ** 2 for m in range(M) for i in range(N)
+              if batch["alive"][m, i]]
+    metrics = learner.update(batch, weights)
+    assert metrics.critic_loss == pytest.approx(np.mean(errors), rel=1e-5)
+    unweighted = make_learner()
+    perturb(unweighted.critic_target, 9)
+    assert unweighted.update(batch).critic_loss != pytest.approx(metrics.critic_loss, rel=1e-3)
+
+
 # ---------------------------------------------------------------------------- actor gradient (Eq. 7)
 def actor_step_inputs(learner: Learner, batch):
     """Run ``learner.update`` and capture, at the actor's optimiser step, the actor's gradients and
