@@ -18,7 +18,7 @@ import pytest
 
 SCENARIO = "3m_vs_1sz"
 SMALL = ["--hidden", "16", "--num-envs", "4", "--learning-starts", "64", "--eval-episodes", "8",
-         "--checkpoint-every", "100000", "--eval-every", "100000"]
+         "--checkpoint-every", "100000", "--eval-every", "400"]
 
 
 def _up(run_dir: Path, steps: int) -> subprocess.Popen:
