@@ -13,7 +13,8 @@ Sockets (both ROUTER, so every reply goes back to the peer that asked; clients a
 
 Every message is checked (proto, then the scenario's shapes); a bad one is refused with an
 ``Ack(ok=False)`` or ``Error`` naming the problem, counted in ``refused_*``, and the server goes on.
-Sequence numbers are tracked per actor session: a jump counts the missing batches in ``gaps``; a
+Sequence numbers are tracked per actor session: a jump counts the missing batches in ``gaps``
+(until a late resend fills them: the cumulative Ack never passes a missing batch); a
 number seen before (a resend after a reconnect) is acknowledged but not stored (``duplicates``).
 
 One thread does all of it (``serve_forever``), so the table needs no locks; ``start`` runs it in a
@@ -79,8 +80,9 @@ class ReplayServer:
         self.counters = {key: 0 for key in (
             "batches", "sampled", "sample_requests", "gaps", "duplicates", "refused_malformed", "refused_version",
             "refused_oversized", "refused_shape", "refused_priority", "priority_updates", "insert_waits",
-            "sample_waits", "snapshots", "restored", "bytes_in", "internal_errors")}
+            "sample_waits", "snapshots", "restored", "bytes_in", "internal_errors", "late")}
         self.sequences: dict[tuple[int, int], int] = {}  # (actor_id, session) -> last seq
+        self.missing: dict[tuple[int, int], set[int]] = {}  # (actor_id, session) -> skipped seqs a resend may fill
         self.restored_from: Path | None = None
         if self.snapshot_path is not None and self.snapshot_path.exists():
             self.restore(self.snapshot_path)
@@ -212,7 +214,13 @@ class ReplayServer:
                 return
             self.limiter.inserted += len(msg.batch["done"])
             self.counters["batches"] += 1
-        self._acks[identity] = msg.seq
+        self._acks[identity] = self._acknowledged((msg.actor_id, msg.session))
+
+    def _acknowledged(self, key: tuple[int, int]) -> int:
+        """The seq up to which every batch of session ``key`` is stored: an Ack is cumulative, so it
+        must not pass a batch still missing, or its sender would never resend that one."""
+        missing = self.missing.get(key)
+        return min(missing) - 1 if missing else self.sequences[key]
 
     def _send_acks(self) -> None:
         """One cumulative Ack per actor for all its batches stored since the last: "up to seq" (a session's
@@ -222,15 +230,28 @@ class ReplayServer:
         self._acks.clear()
 
     def _track_sequence(self, msg: TransitionBatch) -> bool:
-        """False for a batch seen before (a resend); counts the batches a jump skipped."""
+        """False for a batch seen before (a resend). A jump counts the skipped batches in ``gaps`` until a
+        resend fills them (after a reconnect, batches queued for the old connection can arrive after
+        later ones): a filled one is stored, counted in ``late`` and no longer in ``gaps``."""
         key = (msg.actor_id, msg.session)
         last = self.sequences.get(key)
+        missing = self.missing.setdefault(key, set())
         if last is not None and msg.seq <= last:
+            if msg.seq in missing:
+                missing.discard(msg.seq)
+                self.counters["gaps"] -= 1
+                self.counters["late"] += 1
+                return True
             self.counters["duplicates"] += 1
             return False
         if last is not None and msg.seq > last + 1:
             self.counters["gaps"] += msg.seq - last - 1
+            missing.update(range(max(last + 1, msg.seq - self.credit), msg.seq))
         self.sequences[key] = msg.seq
+        # A sender has at most ``credit`` batches unacknowledged: one missing from further back than that
+        # cannot come any more (it stays counted in gaps) and must not hold the acknowledgements back.
+        for seq in [s for s in missing if s <= msg.seq - self.credit]:
+            missing.discard(seq)
         return True
 
     # ------------------------------------------------------------------------------ sampling

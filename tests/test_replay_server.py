@@ -162,16 +162,45 @@ def test_batches_of_the_wrong_scenario_shape_are_refused_naming_the_field(serve)
     assert info["refused_shape"] == 1 and info["size"] == 3 and info["gaps"] == 0
 
 
+def _send(sock, seq: int, session: int = 77):
+    return ask(sock, encode(TransitionBatch(actor_id=9, seq=seq, batch=make_batch(seq * 2, 2), session=session)))
+
+
 def test_sequence_gaps_are_counted_and_resends_are_not_stored_twice(serve, raw):
     server = serve()
     sock = raw(server.ingest_endpoint)
-    for seq in (0, 1, 4, 1, 5):  # 2 and 3 went missing; 1 comes again
-        reply = ask(sock, encode(TransitionBatch(actor_id=9, seq=seq, batch=make_batch(seq * 2, 2), session=77)))
-        assert reply.ok and reply.seq == seq
-    ask(sock, encode(TransitionBatch(actor_id=9, seq=0, batch=make_batch(0, 2), session=78)))  # a restarted actor
+    # 2 and 3 went missing, 1 comes again: the cumulative Ack stays at 1 (below the first missing batch)
+    for seq, acked in ((0, 0), (1, 1), (4, 1), (1, 1), (5, 1)):
+        reply = _send(sock, seq)
+        assert reply.ok and reply.seq == acked
+    _send(sock, 0, session=78)  # a restarted actor
     counts = stats(sock)
     assert counts["gaps"] == 2 and counts["duplicates"] == 1 and counts["size"] == 10
     assert counts["actors"] == 1 and counts["sessions"] == 2
+
+
+def test_missing_batches_that_arrive_late_are_stored_and_release_the_ack(serve, raw):
+    """After a reconnect, batches queued for the old connection can arrive after later ones."""
+    server = serve()
+    sock = raw(server.ingest_endpoint)
+    for seq in (0, 3, 4):
+        _send(sock, seq)
+    assert _send(sock, 2).seq == 0  # 1 is still missing
+    assert _send(sock, 1).seq == 4  # everything up to 4 is stored now
+    assert _send(sock, 2).seq == 4  # a second copy is a duplicate
+    counts = stats(sock)
+    assert counts["gaps"] == 0 and counts["late"] == 2 and counts["duplicates"] == 1 and counts["size"] == 10
+
+
+def test_a_batch_missing_beyond_the_credit_window_no_longer_holds_the_ack(serve, raw):
+    server = serve()
+    sock = raw(server.ingest_endpoint)
+    _send(sock, 0)
+    credit = _send(sock, 2).credit  # 1 is missing
+    for seq in range(3, credit + 1):
+        assert _send(sock, seq).seq == 0
+    assert _send(sock, credit + 1).seq == credit + 1  # no sender can still hold batch 1: given up on
+    assert stats(sock)["gaps"] == 1
 
 
 def test_back_pressure_blocks_a_fast_sender_and_nothing_is_dropped(serve):
