@@ -181,7 +181,8 @@ def test_critic_target_uses_the_target_networks():
     assert not torch.allclose(y, wrong, atol=1e-3)  # and would fail if the online networks were used
 
 
-def test_critic_loss_is_the_masked_td_error_over_living_agents():
+def _td_inputs():
+    """A learner with a perturbed target critic, a batch, and its Q and critic targets before any update."""
     learner = make_learner()
     perturb(learner.critic_target, 9)
     batch = make_batch()
@@ -189,6 +190,11 @@ def test_critic_loss_is_the_masked_td_error_over_living_agents():
     with torch.no_grad():
         y = learner.critic_targets(b)
         q = learner.critic(b["obs"], b["action"], b["alive"])
+    return learner, batch, q, y
+
+
+def test_critic_loss_is_the_masked_td_error_over_living_agents():
+    learner, batch, q, y = _td_inputs()
     errors = [(q[m, i] - y[m, i]).item() ** 2 for m in range(M) for i in range(N) if batch["alive"][m, i]]
     metrics = learner.update(batch)
     assert metrics.critic_loss == pytest.approx(np.mean(errors), rel=1e-5)
@@ -197,20 +203,13 @@ def test_critic_loss_is_the_masked_td_error_over_living_agents():
 
 
 def test_importance_weights_scale_each_transitions_share_of_the_critic_loss():
-    learner = make_learner()
-    perturb(learner.critic_target, 9)
-    batch = make_batch()
-    b = as_tensors(batch)
-    with torch.no_grad():
-        y = learner.critic_targets(b)
-        q = learner.critic(b["obs"], b["action"], b["alive"])
+    learner, batch, q, y = _td_inputs()
     weights = np.linspace(0.1, 1.0, M).astype(np.float32)
     errors = [weights[m] * (q[m, i] - y[m, i]).item() ** 2 for m in range(M) for i in range(N)
               if batch["alive"][m, i]]
     metrics = learner.update(batch, weights)
     assert metrics.critic_loss == pytest.approx(np.mean(errors), rel=1e-5)
-    unweighted = make_learner()
-    perturb(unweighted.critic_target, 9)
+    unweighted, batch, _, _ = _td_inputs()
     assert unweighted.update(batch).critic_loss != pytest.approx(metrics.critic_loss, rel=1e-3)
 
 
