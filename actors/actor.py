@@ -186,9 +186,17 @@ class Actor:
         return proto.Heartbeat(actor_id=self.actor_id, pid=os.getpid(), env_steps=self.env_steps,
                                weights_version=self.weights_version, time=time.time())
 
-    def close(self) -> None:
+    def close(self, flush_timeout: float = 2.0) -> None:
+        """Stop watching for weights; hand the replay what the adder still holds (up to ``flush_timeout``
+        s: a server that is gone cannot take it), then close it."""
         if self.watcher is not None:
             self.watcher.close()
+        flush = getattr(self.adder, "flush", None)
+        if flush is not None:
+            try:
+                flush(timeout=flush_timeout)
+            except (TimeoutError, ValueError) as err:  # ValueError: the server refused what was held
+                log.warning("actor %d: %s; closing anyway", self.actor_id, err)
         close = getattr(self.adder, "close", None)
         if close is not None:
             close()

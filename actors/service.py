@@ -26,6 +26,7 @@ log = logging.getLogger("bicnet.actors")
 
 DEFAULT_INGEST = "tcp://127.0.0.1:5555"
 ADD_TIMEOUT = 5.0  # seconds an add may wait for the replay server before the actor logs and retries
+DEFAULT_CHUNK_KB = 256  # transitions gathered per message: a few env steps' worth (docs/replay.md, "Throughput")
 
 
 # ---------------------------------------------------------------------- one child
@@ -46,7 +47,8 @@ def actor_main(actor_id: int, num_actors: int, options: dict) -> None:
     from replay.client import ReplayAdder
 
     cfg = cfgmod.from_dict(meta.config)
-    adder = ReplayAdder(options["ingest"], actor_id, timeout=ADD_TIMEOUT)
+    adder = ReplayAdder(options["ingest"], actor_id, timeout=ADD_TIMEOUT, chunk_bytes=int(options["chunk_kb"] * 1024),
+                        max_delay=options["chunk_delay"])
     actor = Actor(cfg, actor_id, adder, coord, num_actors=num_actors, noise_spread=options["noise_spread"],
                   heartbeat_every=options["heartbeat_every"], heartbeat_ttl=options["heartbeat_ttl"], stop=stop)
     log.info("run %s: %s on %s, %d combats, sigma x %.3f, seed %d; waiting for weights", meta.run_id, cfg.model,
@@ -141,6 +143,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-spread", type=float, default=co.env_default("BICNET_NOISE_SPREAD", 0.2),
                    help="actor i of N scales the OU sigma by spread^(i/(N-1)) (env BICNET_NOISE_SPREAD; "
                         "default: %(default)s)")
+    p.add_argument("--chunk-kb", type=float, default=co.env_default("BICNET_ACTOR_CHUNK_KB", DEFAULT_CHUNK_KB),
+                   help="transitions are sent in messages of about this many KB, several env steps each; 0 sends "
+                        "every step alone (env BICNET_ACTOR_CHUNK_KB; default: %(default)s)")
+    p.add_argument("--chunk-delay", type=float, default=0.2,
+                   help="seconds a transition may wait for its message to fill (default: %(default)s)")
     p.add_argument("--heartbeat-every", type=float, default=1.0, help="seconds between heartbeats (default: 1)")
     p.add_argument("--heartbeat-ttl", type=float, default=5.0,
                    help="seconds a heartbeat stays in the registry (default: 5)")
@@ -149,13 +156,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     if not 0 < args.noise_spread <= 1:
         raise ValueError(f"--noise-spread must be in (0, 1], got {args.noise_spread}")
+    if not args.chunk_kb >= 0 or not args.chunk_delay >= 0:
+        raise ValueError(f"--chunk-kb and --chunk-delay must be non-negative, got {args.chunk_kb} and "
+                         f"{args.chunk_delay}")
     if args.heartbeat_ttl <= args.heartbeat_every:
         raise ValueError(f"--heartbeat-ttl ({args.heartbeat_ttl}) must be longer than --heartbeat-every "
                          f"({args.heartbeat_every})")
     co.setup_logging("actors")
     options = {"redis_url": args.redis_url, "namespace": args.namespace, "ingest": args.replay_ingest,
                "noise_spread": args.noise_spread, "heartbeat_every": args.heartbeat_every,
-               "heartbeat_ttl": args.heartbeat_ttl}
+               "heartbeat_ttl": args.heartbeat_ttl, "chunk_kb": args.chunk_kb, "chunk_delay": args.chunk_delay}
     pool = ActorPool(args.num_actors, options)
     stop = co.stop_on_signals()
     pool.start_all()

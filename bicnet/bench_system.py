@@ -165,7 +165,16 @@ def print_table(results: dict, console: Console | None = None) -> None:
     for column in ("path", "MB/s", "transitions/s", "share of raw ZeroMQ"):
         ingest.add_column(column, justify="right")
     ingest.add_row("raw ZeroMQ PUSH/PULL", f"{r['zmq_push_pull_mb_s']:,.0f}", "-", "1.00")
-    ingest.add_row("replay server", f"{r['replay_ingest_mb_s']:,.0f}", f"{r['replay_ingest_transitions_s']:,.0f}",
-                   f"{r['replay_share_of_zmq']:.2f}")
+    ingest.add_row("replay server, one message per batch", f"{r['replay_ingest_mb_s']:,.0f}",
+                   f"{r['replay_ingest_transitions_s']:,.0f}", f"{r['replay_share_of_zmq']:.2f}")
+    if "chunked_ingest_mb_s" in r:
+        chunk = f"{r['chunk_kb']:g} KB"
+        ingest.add_row(f"replay server, {chunk} chunks (as actors send)", f"{r['chunked_ingest_mb_s']:,.0f}",
+                       f"{r['chunked_ingest_transitions_s']:,.0f}", f"{r['chunked_share_of_zmq']:.2f}")
+        ingest.add_row(f"raw ZeroMQ PUSH/PULL, {chunk} messages", f"{r['zmq_push_pull_chunk_mb_s']:,.0f}",
+                       "-", f"{r['zmq_push_pull_chunk_mb_s'] / r['zmq_push_pull_mb_s']:.2f}")
+        ingest.add_row("replay server capacity (bytes per CPU second of its loop), chunks",
+                       f"{r['chunked_server_capacity_mb_s']:,.0f}", "-",
+                       f"{r['chunked_server_capacity_mb_s'] / r['zmq_push_pull_mb_s']:.2f}")
     ingest.add_row("replay sampling (batch 32)", "-", f"{r['sample_transitions_s']:,.0f}", "-")
     console.print(ingest)

@@ -124,11 +124,11 @@ def _split_fields(msg: Message) -> tuple[dict, dict[str, np.ndarray]]:
     return fields, arrays
 
 
-def encode(msg: Message, packed: bool = False) -> list:
+def encode(msg: Message, packed: bool = False, into: np.ndarray | None = None) -> list:
     """The frames of ``msg`` (header first) for ``send_multipart(frames, copy=False)``; checked first.
 
     ``packed``: all arrays copied into one frame instead of one zero-copy frame each (see
-    ``proto.wire.pack``); ``decode`` reads both."""
+    ``proto.wire.pack``, also for ``into``); ``decode`` reads both."""
     if not isinstance(msg, Message):
         raise ProtocolError(f"only proto messages can be encoded, got {type(msg).__name__}")
     fields, arrays = _split_fields(msg)
@@ -136,7 +136,7 @@ def encode(msg: Message, packed: bool = False) -> list:
         if not isinstance(array, np.ndarray):
             raise ProtocolError(f"{msg.KIND}.{name} must be a numpy array, got {type(array).__name__}")
     msg.check()
-    return pack(msg.KIND, fields, arrays, packed)
+    return pack(msg.KIND, fields, arrays, packed, into)
 
 
 def encode_bytes(msg: Message) -> bytes:

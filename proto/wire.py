@@ -29,6 +29,7 @@ DTYPES = {
 MAX_NDIM = 8
 MAX_ARRAYS = 4096
 MAX_HEADER_BYTES = 4 << 20
+MAX_LAYOUTS = 256  # packing plans and checked packed layouts kept (a peer with ever new shapes resets them)
 ALIGN = 16  # packed arrays start at multiples of this, so numpy views of them are aligned
 
 
@@ -66,31 +67,66 @@ def _aligned(offset: int) -> int:
     return -(-offset // ALIGN) * ALIGN
 
 
-def pack(kind: str, fields: dict, arrays: dict[str, np.ndarray], packed: bool = False) -> list:
+def pack(kind: str, fields: dict, arrays: dict[str, np.ndarray], packed: bool = False,
+         into: np.ndarray | None = None) -> list:
     """Frames ``[header, *buffers]`` ready for ``socket.send_multipart(frames, copy=False)``: one frame
     per array (zero-copy views), or with ``packed`` all arrays copied into one frame (each at an
     offset rounded up to ``ALIGN``), which costs a copy but saves the per-frame price of ZeroMQ and
-    pyzmq: the better choice for many small arrays, such as a transition batch."""
-    specs, buffers, offset = [], [], 0
+    pyzmq: the better choice for many small arrays, such as a transition batch.
+
+    ``into``: a uint8 array the packed frame is written to (its first bytes) when it is large
+    enough: a sender that reuses its buffers spares the kernel's page faults on every fresh one."""
+    if packed and arrays:
+        specs, entries, size = _pack_plan(arrays)
+        # not zero-filled (a second pass over a large frame): only the gaps are, below
+        data = into[:size] if into is not None and into.dtype == np.uint8 and into.size >= size \
+            else np.empty(size, np.uint8)
+        end = 0
+        for (_, dtype, count, offset, shape), value in zip(entries, arrays.values(), strict=True):
+            data[end:offset] = 0  # alignment padding: no stale memory goes on the wire
+            # the copy converts byte order and gathers a non-contiguous array on the way
+            data[offset:offset + count * dtype.itemsize].view(dtype).reshape(shape)[...] = value
+            end = offset + count * dtype.itemsize
+        return [_header(kind, fields, specs), data]
+    specs, buffers = [], []
     for name, value in arrays.items():
         spec, array = array_frame(name, value)
-        if packed:
-            offset = _aligned(offset)
-            spec.append(offset)
-            offset += array.nbytes
         specs.append(spec)
         buffers.append(memoryview(array).cast("B") if array.size else b"")
+    return [_header(kind, fields, specs), *buffers]
+
+
+def _header(kind: str, fields: dict, specs: list) -> bytes:
     try:
-        header = msgpack.packb([MAGIC, PROTOCOL_VERSION, kind, fields, specs], use_bin_type=True)
+        return msgpack.packb([MAGIC, PROTOCOL_VERSION, kind, fields, specs], use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as err:
         raise ProtocolError(f"{kind}: a field cannot be encoded with msgpack: {err}") from None
-    if not packed or not specs:
-        return [header, *buffers]
-    data = bytearray(offset)
-    view = memoryview(data)
-    for spec, buf in zip(specs, buffers, strict=True):
-        view[spec[3]:spec[3] + len(buf)] = buf
-    return [header, data]
+
+
+# Packing plans by (name, dtype, shape) of every array: a sender packs the same layout again and again.
+_PLANS: dict[tuple, tuple[list, tuple, int]] = {}
+
+
+def _pack_plan(arrays: dict[str, np.ndarray]) -> tuple[list, tuple, int]:
+    """``(header specs, (name, wire dtype, count, offset, shape) per array, total bytes)`` (cached)."""
+    try:
+        key = tuple((name, value.dtype, value.shape) for name, value in arrays.items())
+    except AttributeError:  # not all numpy arrays: array_frame below names the culprit
+        key = None
+    plan = _PLANS.get(key) if key is not None else None
+    if plan is None:
+        specs, entries, offset = [], [], 0
+        for name, value in arrays.items():
+            spec, array = array_frame(name, value)
+            offset = _aligned(offset)
+            specs.append([*spec, offset])
+            entries.append((name, array.dtype, array.size, offset, array.shape))
+            offset += array.nbytes
+        plan = (specs, tuple(entries), offset)
+        if len(_PLANS) >= MAX_LAYOUTS:
+            _PLANS.clear()
+        _PLANS[key] = plan
+    return plan
 
 
 def _unpack_header(frame) -> list:
@@ -162,21 +198,53 @@ def unpack(frames: Sequence, max_bytes: int | None = None) -> tuple[str, dict, d
     if len(specs) > MAX_ARRAYS or len(frames) - 1 != data_frames:
         raise ProtocolError(f"{kind}: the header describes {len(specs)} array(s){' packed in one frame' * packed} "
                             f"but {len(frames) - 1} data frame(s) came")
+    if packed:
+        return kind, fields, _packed_arrays(kind, specs, frames[1])
     arrays: dict[str, np.ndarray] = {}
-    offset = 0
     for i, spec in enumerate(specs):
-        if packed:
-            offset = _aligned(offset)
-            name, array = _array(spec, frames[1], offset)
-            offset += array.nbytes
-        else:
-            name, array = _array(spec, frames[1 + i])
+        name, array = _array(spec, frames[1 + i])
         if name in arrays:
             raise ProtocolError(f"{kind}: array {name!r} appears twice")
         arrays[name] = array
-    if packed and len(frames[1]) != offset:
-        raise ProtocolError(f"{kind}: the data frame has {len(frames[1])} bytes, its arrays fill {offset}")
     return kind, fields, arrays
+
+
+# Packed layouts already checked, by the exact msgpack bytes of their array list (bytes, not the list:
+# 7 and 7.0 and True compare equal in Python but not on the wire). A sender repeats one layout for
+# every batch, so the per-array checks run once per layout instead of once per message.
+_LAYOUTS: dict[bytes, tuple[int, tuple]] = {}
+
+
+def _packed_arrays(kind: str, specs: list, frame) -> dict[str, np.ndarray]:
+    """The arrays of one packed data ``frame`` described by ``specs``; ProtocolError if they do not fit."""
+    key = msgpack.packb(specs, use_bin_type=True)
+    layout = _LAYOUTS.get(key)
+    if layout is None:
+        layout = _check_layout(kind, specs, frame)
+        if len(_LAYOUTS) >= MAX_LAYOUTS:  # a peer sending ever new shapes must not grow this without bound
+            _LAYOUTS.clear()
+        _LAYOUTS[key] = layout
+    size, entries = layout
+    if len(frame) != size:
+        _check_layout(kind, specs, frame)  # raises, naming the array that does not fit (or the extra bytes)
+    buf = memoryview(frame)
+    return {name: np.frombuffer(buf, dt, count, offset).reshape(shape) for name, dt, count, offset, shape in entries}
+
+
+def _check_layout(kind: str, specs: list, frame) -> tuple[int, tuple]:
+    """``(bytes the arrays fill, (name, dtype, count, offset, shape) per array)``, every spec checked."""
+    entries, names, offset = [], set(), 0
+    for spec in specs:
+        offset = _aligned(offset)
+        name, array = _array(spec, frame, offset)
+        if name in names:
+            raise ProtocolError(f"{kind}: array {name!r} appears twice")
+        names.add(name)
+        entries.append((name, array.dtype, array.size, offset, array.shape))
+        offset += array.nbytes
+    if len(frame) != offset:
+        raise ProtocolError(f"{kind}: the data frame has {len(frame)} bytes, its arrays fill {offset}")
+    return offset, tuple(entries)
 
 
 def join(frames: Sequence) -> bytes:

@@ -8,6 +8,8 @@
   acknowledgements included; the rate is read from the server's stats, and so is the server
   thread's CPU time, whose ratio to the bytes taken in is the server's own capacity (the end-to-end
   rate is bounded by the senders too, and, on a small shared machine, by the scheduler).
+  Twice: one message per batch added, and as actors send (``chunk_kb``: the adder gathers batches
+  into messages of that size), beside raw ZeroMQ in messages of that size too.
 - *replay sample*: a ``RemoteReplay`` (prefetching) here draws minibatches from the filled server.
 
 Each figure is the median over ``repeats`` windows of ``seconds`` after a warm-up (the first
@@ -59,10 +61,10 @@ def _push_forever(endpoint: str, nbytes: int) -> None:
         sock.send(payload, copy=False)
 
 
-def _add_forever(endpoint: str, t: int, actor_id: int = 0) -> None:
+def _add_forever(endpoint: str, t: int, actor_id: int = 0, chunk_bytes: int = 0) -> None:
     from replay.client import ReplayAdder
 
-    adder = ReplayAdder(endpoint, actor_id=actor_id, timeout=60)
+    adder = ReplayAdder(endpoint, actor_id=actor_id, timeout=60, chunk_bytes=chunk_bytes)
     batch = make_batch(t)
     while True:
         adder.add(batch)
@@ -148,12 +150,12 @@ def _server_process(capacity: int) -> tuple[mp.Process, str, str]:
 
 
 def replay_ingest(seconds: float, repeats: int, t: int, sample_endpoint: str, ingest_endpoint: str,
-                  senders: int = 1) -> dict:
+                  senders: int = 1, chunk_bytes: int = 0, first_actor: int = 0) -> dict:
     """Transition rates into the replay server (transitions/s, one per window, from its stats), and the
     server's CPU per byte over the windows (its ``busy_s``): what it could take with a core to itself."""
     from replay.client import RemoteReplay
 
-    children = [_child(_add_forever, ingest_endpoint, t, actor_id) for actor_id in range(senders)]
+    children = [_child(_add_forever, ingest_endpoint, t, first_actor + i, chunk_bytes) for i in range(senders)]
     seen: list[dict] = []
 
     def inserted() -> int:
@@ -168,8 +170,10 @@ def replay_ingest(seconds: float, repeats: int, t: int, sample_endpoint: str, in
             _stop(child)
     first, last = seen[-2 * repeats], seen[-1]  # the stats read at the start of the first window, at the end
     busy = last["busy_s"] - first["busy_s"]
+    batches = last["batches"] - first["batches"]
     return {"rates": rates, "bytes_per_cpu_s": (last["bytes_in"] - first["bytes_in"]) / busy if busy > 0 else None,
-            "busy_share": busy / (last["uptime_s"] - first["uptime_s"])}
+            "busy_share": busy / (last["uptime_s"] - first["uptime_s"]),
+            "transitions_per_message": (last["inserted"] - first["inserted"]) / batches if batches else None}
 
 
 def replay_sample(sample_endpoint: str, seconds: float, repeats: int, batch_size: int) -> tuple[list[float], float]:
@@ -192,16 +196,20 @@ def replay_sample(sample_endpoint: str, seconds: float, repeats: int, batch_size
 
 
 def ingest_benchmark(seconds: float = 2.0, message_kb: float = 64, repeats: int = 3, capacity: int = 50_000,
-                     sample_batch: int = 32, senders: int = 1) -> dict:
-    """Replay ingest (transitions/s, MB/s) and sampling beside raw ZeroMQ PUSH/PULL, medians of ``repeats``."""
-    nbytes = int(message_kb * 1024)
+                     sample_batch: int = 32, senders: int = 1, chunk_kb: float = 256) -> dict:
+    """Replay ingest (transitions/s, MB/s) and sampling beside raw ZeroMQ PUSH/PULL, medians of ``repeats``:
+    one message per ``message_kb`` batch, then (``chunk_kb`` > 0) the same batches gathered into
+    ``chunk_kb`` messages, as ``bicnet actors`` sends them."""
+    nbytes, chunk_bytes = int(message_kb * 1024), int(chunk_kb * 1024)
     t = transitions_per_message(message_kb)
     batch_bytes = sum(v.nbytes for v in make_batch(t).values())
     zmq_rates = raw_zmq(seconds, repeats, nbytes)
+    zmq_chunk_rates = raw_zmq(seconds, repeats, chunk_bytes) if chunk_bytes else []
     server, ingest, sample = _server_process(capacity)
     try:
-        ingest = replay_ingest(seconds, repeats, t, sample, ingest, senders)
-        ingest_rates = ingest["rates"]
+        single = replay_ingest(seconds, repeats, t, sample, ingest, senders)
+        chunked = replay_ingest(seconds, repeats, t, sample, ingest, senders, chunk_bytes, first_actor=senders) \
+            if chunk_bytes else None
         sample_rates, wait_share = replay_sample(sample, seconds, repeats, sample_batch)
         from replay.client import RemoteReplay
 
@@ -209,23 +217,40 @@ def ingest_benchmark(seconds: float = 2.0, message_kb: float = 64, repeats: int 
             counters = remote.stats()
     finally:
         _stop(server)
+    row_bytes = batch_bytes / t  # one transition
     zmq_mb_s = statistics.median(zmq_rates) * nbytes / 1e6
-    ingest_t_s = statistics.median(ingest_rates)
-    ingest_mb_s = ingest_t_s / t * batch_bytes / 1e6
-    return {
+    ingest_t_s = statistics.median(single["rates"])
+    ingest_mb_s = ingest_t_s * row_bytes / 1e6
+    result = {
         "message_kb": message_kb, "transitions_per_message": t, "senders": senders, "batch_bytes": batch_bytes,
         "zmq_push_pull_mb_s": zmq_mb_s, "zmq_push_pull_msgs_s": statistics.median(zmq_rates),
         "replay_ingest_transitions_s": ingest_t_s, "replay_ingest_batches_s": ingest_t_s / t,
         "replay_ingest_mb_s": ingest_mb_s, "replay_share_of_zmq": ingest_mb_s / zmq_mb_s,
-        "replay_server_busy_share": ingest["busy_share"],
-        "replay_server_capacity_mb_s": (ingest["bytes_per_cpu_s"] or 0.0) / 1e6,
+        "replay_server_busy_share": single["busy_share"],
+        "replay_server_capacity_mb_s": (single["bytes_per_cpu_s"] or 0.0) / 1e6,
         "sample_batch": sample_batch, "sample_minibatches_s": statistics.median(sample_rates),
         "sample_transitions_s": statistics.median(sample_rates) * sample_batch,
         "sample_wait_share": wait_share,
-        "runs": {"zmq_msgs_s": zmq_rates, "ingest_transitions_s": ingest_rates, "sample_minibatches_s": sample_rates},
-        "seconds": seconds, "repeats": repeats, "capacity": capacity,
+        "runs": {"zmq_msgs_s": zmq_rates, "ingest_transitions_s": single["rates"],
+                 "sample_minibatches_s": sample_rates},
+        "seconds": seconds, "repeats": repeats, "capacity": capacity, "chunk_kb": chunk_kb,
         "gaps": counters["gaps"], "duplicates": counters["duplicates"], "refused": counters["refused"],
     }
+    if chunked is not None:
+        chunk_mb_s = statistics.median(chunked["rates"]) * row_bytes / 1e6
+        zmq_chunk_mb_s = statistics.median(zmq_chunk_rates) * chunk_bytes / 1e6
+        result.update({
+            "zmq_push_pull_chunk_mb_s": zmq_chunk_mb_s,
+            "chunked_ingest_transitions_s": statistics.median(chunked["rates"]),
+            "chunked_ingest_mb_s": chunk_mb_s,
+            "chunked_transitions_per_message": chunked["transitions_per_message"],
+            "chunked_share_of_zmq": chunk_mb_s / zmq_mb_s,  # against the 64 KB baseline
+            "chunked_share_of_zmq_same_size": chunk_mb_s / zmq_chunk_mb_s,
+            "chunked_server_busy_share": chunked["busy_share"],
+            "chunked_server_capacity_mb_s": (chunked["bytes_per_cpu_s"] or 0.0) / 1e6,
+        })
+        result["runs"].update(zmq_chunk_msgs_s=zmq_chunk_rates, chunked_ingest_transitions_s=chunked["rates"])
+    return result
 
 
 if __name__ == "__main__":
@@ -236,5 +261,7 @@ if __name__ == "__main__":
     parser.add_argument("--message-kb", type=float, default=64)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--senders", type=int, default=1, help="actor processes sending at once")
+    parser.add_argument("--chunk-kb", type=float, default=256, help="message size of the chunked run (0: skip it)")
     args = parser.parse_args()
-    print(json.dumps(ingest_benchmark(args.seconds, args.message_kb, args.repeats, senders=args.senders), indent=2))
+    print(json.dumps(ingest_benchmark(args.seconds, args.message_kb, args.repeats, senders=args.senders,
+                                      chunk_kb=args.chunk_kb), indent=2))

@@ -7,6 +7,12 @@ silent or alive and holding back (its rate limiter). Batches are kept until ackn
 again after a reconnect (see ``replay.connection``), so a server restart loses nothing the client
 still held.
 
+With ``chunk_bytes`` the adder gathers consecutive batches into one message of about that size
+(or whatever it holds after ``max_delay`` seconds, or at ``flush``): each message costs both ends
+a fixed price in Python (encode, decode, checks, acknowledgement), so a few large messages carry
+far more transitions per second than many small ones (docs/replay.md, "Throughput"). A batch
+that raises ``TimeoutError`` was not taken: the caller adds it again.
+
 ``RemoteReplay`` implements ``bicnet.replay_buffer.Replay``: a background thread keeps ``prefetch``
 sample requests in flight, so ``sample`` usually returns a minibatch that is already there;
 ``wait_time`` adds up the seconds it did have to wait.
@@ -15,11 +21,12 @@ sample requests in flight, so ``sample`` usually returns a minibatch that is alr
 from __future__ import annotations
 
 import itertools
+import math
 import queue
 import secrets
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from typing import Any
 
 import numpy as np
@@ -36,6 +43,7 @@ from proto import (
     Stats,
     StatsRequest,
     TransitionBatch,
+    check_transitions,
     encode,
 )
 from replay.connection import Link
@@ -49,35 +57,109 @@ class ReplayAdder:
     """Streams transition batches of actor ``actor_id`` to the server's ingest ``endpoint``."""
 
     def __init__(self, endpoint: str, actor_id: int, *, timeout: float = 60.0, probe_after: float = 2.0,
-                 initial_credit: int = 4, context: zmq.Context | None = None):
+                 initial_credit: int = 4, chunk_bytes: int = 0, max_delay: float = 0.2,
+                 context: zmq.Context | None = None):
         if not isinstance(actor_id, int) or actor_id < 0:
             raise ValueError(f"actor_id must be a non-negative integer, got {actor_id!r}")
+        if not isinstance(chunk_bytes, int) or chunk_bytes < 0:
+            raise ValueError(f"chunk_bytes must be a non-negative integer, got {chunk_bytes!r}")
+        if not max_delay >= 0:
+            raise ValueError(f"max_delay must be a non-negative number of seconds, got {max_delay!r}")
         self.actor_id, self.timeout = actor_id, float(timeout)
+        self.chunk_bytes, self.max_delay = chunk_bytes, float(max_delay)
         self.session = secrets.randbits(63)  # a restarted actor is a new session: its seq 0 is no resend
-        self.seq = 0
+        self.seq = 0  # the sequence number of the next message encoded
         self.credit = initial_credit  # until the server's first Ack says how many it allows
         self._unacked: OrderedDict[int, list[bytes]] = OrderedDict()
+        self._chunk: _Chunk | None = None  # batches being gathered (chunk_bytes > 0)
+        self._ready: deque[tuple] = deque()  # encoded chunks not sent yet (the window was full)
+        self._buffers: list[np.ndarray] = []  # chunk data frames the server has acknowledged, for reuse
         self.acked = 0
         self.link = Link(endpoint, self._resend, probe_after=probe_after, context=context)
 
     def add(self, batch: Batch) -> None:
-        """Send ``batch`` (the 7 transition fields, leading axis T) as the next sequence number."""
+        """Send ``batch`` (the 7 transition fields, leading axis T) as the next sequence number (or, with
+        ``chunk_bytes``, as part of the next message)."""
+        if self.chunk_bytes:
+            self._add_to_chunk(batch)
+            return
         # packed: one data frame (cheaper to send than seven), and a copy of its own, so the caller may
         # reuse its arrays at once while this one waits for its Ack (and perhaps a resend)
+        message = self._encode(batch)
+        try:
+            self._wait(self._window_open, "a place in the send window")
+        except TimeoutError:
+            self.seq -= 1  # not taken: the caller's next add is this one again, under the same number
+            raise
+        self._send(message)
+
+    def _add_to_chunk(self, batch: Batch) -> None:
+        self._send_ready(block=True)  # first what earlier adds finished: until then this batch is not taken
+        if self._chunk is not None and not self._chunk.same_layout(batch):
+            self._finish_chunk()
+            self._chunk = None  # another layout, or no arrays at all
+        if self._chunk is None and _Chunk.usable(batch):
+            # a new layout is checked now (the batches that join it share it), so a bad batch is refused by
+            # its own add, naming the field, and not by a later one when the chunk is encoded
+            check_transitions(TransitionBatch.KIND, batch)
+            self._chunk = _Chunk(batch, self.chunk_bytes)
+        if self._chunk is None:
+            self._ready.append(self._encode(batch))  # not a transition batch: encode refuses it, naming why
+        else:
+            if not self._chunk.has_room(batch):
+                self._finish_chunk()
+            self._chunk.append(batch)
+            if self._chunk.full or self._chunk.age() >= self.max_delay:
+                self._finish_chunk()
+        self._send_ready(block=False)
+
+    def _finish_chunk(self) -> None:
+        if self._chunk is not None and self._chunk.size:
+            # encode copies (the chunk's arrays are reused) into a frame buffer the server has acknowledged
+            into = self._buffers.pop() if self._buffers else np.empty(self._chunk.frame_bytes, np.uint8)
+            self._ready.append(self._encode(self._chunk.batch(), into))
+            self._chunk.clear()
+
+    def _send_ready(self, block: bool, timeout: float | None = None) -> None:
+        while self._ready:
+            if block:
+                self._wait(self._window_open, "a place in the send window", timeout)
+            else:
+                self._take_acks(0.0)
+                if not self._window_open():
+                    return
+            self._send(self._ready.popleft())
+
+    def _encode(self, batch: Batch, into: np.ndarray | None = None) -> tuple[int, list, int]:
+        """``(seq, frames, transitions)`` of the next message; seq only moves once encoding succeeded."""
         frames = encode(TransitionBatch(actor_id=self.actor_id, seq=self.seq, batch=batch, session=self.session),
-                        packed=True)
-        self._wait(lambda: len(self._unacked) < self.credit, "a place in the send window")
-        self.link.send(frames)
-        self._unacked[self.seq] = frames
+                        packed=True, into=into)
         self.seq += 1
+        return self.seq - 1, frames, len(batch["done"])
+
+    def _send(self, message: tuple[int, list, int]) -> None:
+        seq, frames, _ = message
+        self.link.send(frames)
+        self._unacked[seq] = frames
+
+    def _window_open(self) -> bool:
+        return len(self._unacked) < self.credit
 
     def flush(self, timeout: float | None = None) -> None:
-        """Wait until the server has acknowledged every batch sent."""
+        """Send what is gathered and wait until the server has acknowledged every batch."""
+        self._finish_chunk()
+        self._send_ready(block=True, timeout=timeout)
         self._wait(lambda: not self._unacked, "acknowledgement of every batch", timeout)
 
     @property
     def in_flight(self) -> int:
+        """Messages sent and not acknowledged yet."""
         return len(self._unacked)
+
+    @property
+    def held(self) -> int:
+        """Transitions taken by ``add`` and not sent yet (gathered into a chunk, or waiting for the window)."""
+        return (self._chunk.size if self._chunk is not None else 0) + sum(t for _, _, t in self._ready)
 
     def _wait(self, ready, what: str, timeout: float | None = None) -> None:
         self._take_acks(0.0)
@@ -97,7 +179,7 @@ class ReplayAdder:
                 self.credit = max(1, msg.credit)
                 if msg.ok:  # cumulative: every batch up to seq is stored
                     while self._unacked and next(iter(self._unacked)) <= msg.seq:
-                        self._unacked.popitem(last=False)
+                        self._recycle(self._unacked.popitem(last=False)[1])
                         self.acked += 1
                 else:
                     self._unacked.pop(msg.seq, None)
@@ -106,6 +188,13 @@ class ReplayAdder:
             elif isinstance(msg, Error):
                 raise ReplayRefused(f"replay server {self.link.endpoint} could not read a message: {msg.error}")
             msg = self.link.poll(0.0, expecting=bool(self._unacked))
+
+    def _recycle(self, frames: list) -> None:
+        """Keep an acknowledged chunk's data buffer (the server has it all: nothing reads it any more)."""
+        base = getattr(frames[-1], "base", None)
+        if self._chunk is not None and isinstance(base, np.ndarray) and base.nbytes == self._chunk.frame_bytes \
+                and len(self._buffers) < 4:
+            self._buffers.append(base)
 
     def _resend(self) -> None:
         for frames in self._unacked.values():
@@ -123,7 +212,7 @@ class ReplayAdder:
     def close(self, flush_timeout: float = 0.0) -> None:
         """Close the socket, after waiting up to ``flush_timeout`` s for outstanding acknowledgements."""
         try:
-            if flush_timeout > 0 and self._unacked:
+            if flush_timeout > 0 and (self._unacked or self.held):
                 self.flush(flush_timeout)
         finally:
             self.link.close()
@@ -133,6 +222,69 @@ class ReplayAdder:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _Chunk:
+    """Consecutive transition batches of one layout copied into preallocated arrays of about ``nbytes``."""
+
+    def __init__(self, first: Batch, nbytes: int):
+        self.layout = {name: (a.shape[1:], a.dtype) for name, a in first.items()}
+        row = sum(math.prod(shape) * dtype.itemsize for shape, dtype in self.layout.values())
+        self.row_bytes, self.nbytes = max(1, row), nbytes
+        self.capacity = -(-nbytes // self.row_bytes) + len(first["done"])  # the target, plus one more batch
+        self.frame_bytes = self.capacity * self.row_bytes + 16 * len(self.layout)  # room for alignment gaps
+        self.arrays = {name: np.empty((self.capacity, *shape), dtype) for name, (shape, dtype) in self.layout.items()}
+        self.size = 0
+        self.started = time.monotonic()
+
+    @staticmethod
+    def usable(batch: Batch) -> bool:
+        """A dict of numpy arrays with at least one dimension and ``done`` among them (else encode
+        it alone: its checks name what is wrong)."""
+        return type(batch) is dict and "done" in batch and all(
+            type(a) is np.ndarray and a.ndim >= 1 and len(a) == len(batch["done"]) for a in batch.values())
+
+    def same_layout(self, batch: Batch) -> bool:
+        """Arrays of this chunk's fields, dtypes and per-transition shapes, with one T (plain loop: per add)."""
+        if type(batch) is not dict or batch.keys() != self.layout.keys():
+            return False
+        t = len(batch["done"]) if type(batch["done"]) is np.ndarray and batch["done"].ndim else -1
+        for name, a in batch.items():
+            shape, dtype = self.layout[name]
+            if type(a) is not np.ndarray or a.ndim == 0 or len(a) != t or a.shape[1:] != shape or a.dtype != dtype:
+                return False
+        return True
+
+    def has_room(self, batch: Batch) -> bool:
+        return self.size + len(batch["done"]) <= self.capacity
+
+    def append(self, batch: Batch) -> None:
+        if self.size + len(batch["done"]) > self.capacity:  # a batch larger than any before: grow
+            self.capacity = self.size + len(batch["done"])
+            grown = {name: np.empty((self.capacity, *a.shape[1:]), a.dtype) for name, a in self.arrays.items()}
+            for name, a in self.arrays.items():
+                grown[name][:self.size] = a[:self.size]
+            self.arrays = grown
+            self.frame_bytes = self.capacity * self.row_bytes + 16 * len(self.layout)
+        if not self.size:
+            self.started = time.monotonic()
+        t = len(batch["done"])
+        for name, a in batch.items():
+            self.arrays[name][self.size:self.size + t] = a
+        self.size += t
+
+    @property
+    def full(self) -> bool:
+        return self.size * self.row_bytes >= self.nbytes
+
+    def age(self) -> float:
+        return time.monotonic() - self.started
+
+    def batch(self) -> Batch:
+        return {name: a[:self.size] for name, a in self.arrays.items()}
+
+    def clear(self) -> None:
+        self.size = 0
 
 
 class RemoteReplay:

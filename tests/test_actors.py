@@ -154,6 +154,8 @@ def test_bad_flags_are_refused_with_a_clear_message(capsys):
     assert "--num-actors must be at least 1, got 0" in capsys.readouterr().err
     assert main(["actors", "--heartbeat-ttl", "1", "--heartbeat-every", "2"]) == 2
     assert "--heartbeat-ttl (1.0) must be longer than --heartbeat-every (2.0)" in capsys.readouterr().err
+    assert main(["actors", "--chunk-kb", "-1"]) == 2
+    assert "--chunk-kb and --chunk-delay must be non-negative" in capsys.readouterr().err
     assert main(["learner", "--publish-every", "0"]) == 2
     assert "--publish-every must be at least 1" in capsys.readouterr().err
     assert main(["evaluator", "--every", "0"]) == 2
@@ -192,6 +194,30 @@ def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
     finally:
         actor.stop.set()
         adder.close()
+        server.stop()
+
+
+def test_an_actor_sends_chunks_of_several_steps_and_hands_over_the_rest_at_close():
+    from bicnet.supervisor import free_port
+    from replay.client import ReplayAdder
+    from replay.server import ReplayServer
+
+    spec = ReplaySpec(3, 227, 3)
+    server = ReplayServer(spec, 1_000, f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}").start()
+    step_bytes = CFG.num_envs * sum(int(np.prod(shape)) * dtype.itemsize for shape, dtype in spec.fields().values())
+    adder = ReplayAdder(server.ingest_endpoint, 0, timeout=10, chunk_bytes=3 * step_bytes, max_delay=60)
+    actor = Actor(CFG, 0, adder)
+    try:
+        for _ in range(10):
+            actor.step()
+        assert adder.held == CFG.num_envs  # 3 chunks of 3 steps went out, the 10th step waits for company
+        actor.close()  # ... and is handed over here
+        deadline = time.monotonic() + 10
+        while server.stats()["inserted"] < 10 * CFG.num_envs and time.monotonic() < deadline:
+            time.sleep(0.01)
+        info = server.stats()
+        assert info["inserted"] == 10 * CFG.num_envs and info["batches"] == 4
+    finally:
         server.stop()
 
 

@@ -120,6 +120,36 @@ def test_packed_arrays_are_aligned_and_a_damaged_data_frame_is_refused():
         decode([frames[0], frames[1], b""])
 
 
+def test_a_layout_checked_once_still_refuses_a_look_alike_of_other_types():
+    """Decoding remembers packed layouts it has checked; a header whose shape says 4.0 where the
+    checked one said 4 (equal in Python, not on the wire) is checked afresh and refused."""
+    frames = encode(TransitionBatch(actor_id=0, seq=0, batch=transitions()), packed=True)
+    decode(frames)  # the layout is now known
+    header = msgpack.unpackb(frames[0])
+    header[4][0][2][0] = float(header[4][0][2][0])
+    with pytest.raises(ProtocolError, match="bad size 4.0"):
+        decode([msgpack.packb(header), frames[1]])
+    header[4][0][2][0] = 4
+    decode([msgpack.packb(header), frames[1]])  # the same layout again: fine
+    with pytest.raises(ProtocolError, match=r"array 'batch/next_alive': .* \(truncated\?\)"):
+        decode([frames[0], bytes(frames[1])[:-1]])  # a known layout, a short frame: named as before
+
+
+def test_packing_into_a_reused_buffer_gives_the_same_bytes_and_zeroes_the_gaps():
+    msg = TransitionBatch(actor_id=0, seq=0, batch=transitions(t=3))
+    fresh = encode(msg, packed=True)
+    buffer = np.full(1 << 16, 0xAB, np.uint8)  # stale bytes a reused buffer may hold
+    reused = encode(msg, packed=True, into=buffer)
+    assert bytes(reused[1]) == bytes(fresh[1]) and reused[1].base is buffer
+    data, end = bytes(reused[1]), 0
+    for name, dtype, shape, offset in msgpack.unpackb(reused[0])[4]:
+        assert data[end:offset] == bytes(offset - end), f"alignment gap before {name} not zeroed"
+        end = offset + int(np.prod(shape)) * np.dtype(dtype).itemsize
+    same(decode(reused), msg)
+    small = np.zeros(8, np.uint8)
+    assert encode(msg, packed=True, into=small)[1].base is not small  # too small: a fresh buffer
+
+
 def test_every_message_kind_of_the_contract_is_defined():
     assert set(proto.MESSAGES) >= {"TransitionBatch", "Ack", "SampleRequest", "SampleBatch", "PriorityUpdate",
                                    "StatsRequest", "Stats", "Weights", "EpisodeResult", "Heartbeat", "RunMetadata"}

@@ -18,3 +18,7 @@ def test_ingest_benchmark_measures_zmq_ingest_and_sampling_in_one_run():
     assert len(result["runs"]["ingest_transitions_s"]) == 2
     assert result["replay_share_of_zmq"] == result["replay_ingest_mb_s"] / result["zmq_push_pull_mb_s"]
     assert result["gaps"] == 0 and result["refused"] == 0  # nothing lost or refused on the way
+    # the chunked run: the adder gathered several 64 KB batches per message, as actors do
+    assert result["chunked_transitions_per_message"] > result["transitions_per_message"]
+    assert result["chunked_ingest_mb_s"] > 0 and result["zmq_push_pull_chunk_mb_s"] > 0
+    assert result["chunked_share_of_zmq"] == result["chunked_ingest_mb_s"] / result["zmq_push_pull_mb_s"]

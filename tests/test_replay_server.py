@@ -20,6 +20,7 @@ from proto import (
     PROTOCOL_VERSION,
     Error,
     PriorityUpdate,
+    ProtocolError,
     SampleRequest,
     Stats,
     StatsRequest,
@@ -223,6 +224,75 @@ def test_back_pressure_blocks_a_fast_sender_and_nothing_is_dropped(serve):
     info = server.stats()
     assert info["inserted"] == 400 and info["batches"] == 400 and info["gaps"] == 0 and info["duplicates"] == 0
     np.testing.assert_array_equal(server.table.oldest_first()["reward"][:, 0], np.arange(400))  # in order
+
+
+ROW_BYTES = sum(v.nbytes for v in make_batch(0, 1).values())  # one transition of SPEC
+
+
+def test_a_chunking_adder_gathers_batches_into_few_messages_in_order(serve):
+    server = serve()
+    with ReplayAdder(server.ingest_endpoint, actor_id=0, chunk_bytes=8 * ROW_BYTES, max_delay=60) as adder:
+        for i in range(0, 41, 1):
+            adder.add(make_batch(i, 1))
+        assert adder.held == 1  # 5 chunks of 8 went out; the 41st waits for more
+        adder.add(make_batch(41, 3))
+        adder.add(make_batch(44, 20))  # does not fit the chunk's room: it closes the chunk, then one of its own
+        adder.flush(timeout=10)
+        assert adder.held == 0 and adder.in_flight == 0
+    info = server.stats()
+    assert info["inserted"] == 64 and info["batches"] == 7 and info["gaps"] == 0
+    np.testing.assert_array_equal(server.table.oldest_first()["reward"][:, 0], np.arange(64))
+
+
+def test_a_chunk_goes_out_after_max_delay_and_at_close(serve):
+    server = serve()
+    adder = ReplayAdder(server.ingest_endpoint, actor_id=0, chunk_bytes=1 << 20, max_delay=0.05)
+    adder.add(make_batch(0, 2))
+    time.sleep(0.1)
+    adder.add(make_batch(2, 2))  # the chunk is older than max_delay: it goes, with this batch in it
+    assert adder.held == 0
+    adder.add(make_batch(4, 1))
+    adder.close(flush_timeout=10)  # what is gathered is sent before the socket closes
+    deadline = time.monotonic() + 10
+    while server.stats()["inserted"] < 5 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert server.stats()["inserted"] == 5 and server.stats()["batches"] == 2
+
+
+def test_a_chunking_adder_under_back_pressure_takes_no_batch_twice(serve):
+    server = ReplayServer(SPEC, 1000, LOOPBACK, LOOPBACK, credit=1)  # not serving yet: nothing is acknowledged
+    taken = 0
+    try:
+        adder = ReplayAdder(server.ingest_endpoint, actor_id=0, initial_credit=1, timeout=0.3,
+                            chunk_bytes=2 * ROW_BYTES, max_delay=60)
+        with pytest.raises(TimeoutError, match="a place in the send window"):
+            while True:
+                adder.add(make_batch(taken, 1))
+                taken += 1
+        assert taken == 4  # a chunk in flight, a finished one waiting for the window; the 5th is refused
+        server.start()
+        adder.timeout = 10.0
+        for i in range(taken, 50):  # the refused batch again, then more: as an actor retries
+            adder.add(make_batch(i, 1))
+        adder.flush(timeout=10)
+        adder.close()
+    finally:
+        server.stop()
+    info = server.stats()
+    assert info["inserted"] == 50 and info["duplicates"] == 0 and info["gaps"] == 0
+    np.testing.assert_array_equal(server.table.oldest_first()["reward"][:, 0], np.arange(50))
+
+
+def test_a_chunking_adder_still_refuses_a_bad_batch_naming_the_field(serve):
+    server = serve()
+    with ReplayAdder(server.ingest_endpoint, actor_id=0, chunk_bytes=1 << 20) as adder:
+        adder.add(make_batch(0, 2))
+        bad = make_batch(2, 2)
+        bad["reward"] = bad["reward"].astype(np.float64)
+        with pytest.raises(ProtocolError, match="reward must have dtype float32"):
+            adder.add(bad)
+        with pytest.raises(ValueError, match="chunk_bytes must be a non-negative integer"):
+            ReplayAdder(server.ingest_endpoint, actor_id=0, chunk_bytes=-1)
 
 
 def test_sample_requests_wait_until_the_replay_holds_min_size_to_sample(serve):
