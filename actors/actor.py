@@ -30,7 +30,7 @@ import proto
 from bicnet.coordination import REDIS_ERRORS, Backoff, Coordinator, load_weights
 from bicnet.noise import OUNoise, linear_schedule
 from bicnet.replay_buffer import Batch
-from bicnet.train import build_env, build_learner
+from bicnet.train import build_env, build_learner, explore  # noqa: F401 (explore: part of this module's API)
 
 log = logging.getLogger("bicnet.actor")
 
@@ -49,21 +49,6 @@ def noise_scale(actor_id: int, num_actors: int, spread: float) -> float:
     if not 0 < spread <= 1:
         raise ValueError(f"noise spread must be in (0, 1], got {spread}")
     return 1.0 if num_actors == 1 else float(spread ** (actor_id / (num_actors - 1)))
-
-
-def explore(env, act: Callable, noise: OUNoise, obs: np.ndarray, alive: np.ndarray):
-    """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges.
-
-    Returns the ``StepResult`` and the transition batch of the step (the replay buffer's 7 fields).
-    Finished combats get their noise reset. The serial trainer's acting half does the same.
-    """
-    low, high = env.action_space.low, env.action_space.high
-    action = np.clip(act(obs, alive) + noise.sample() * (high - low), low, high).astype(np.float32)
-    r = env.step(action)
-    batch = {"obs": obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
-             "done": r.done & ~r.truncated, "alive": alive, "next_alive": r.next_alive}
-    noise.reset(r.done)
-    return r, batch
 
 
 class Actor:

@@ -72,6 +72,22 @@ def _with(cfg, **changes):
     return replace(cfg, **changes)
 
 
+def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray):
+    """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges, as the serial
+    trainer and every actor process explore.
+
+    Returns the ``StepResult`` and the transition batch of the step (the replay buffer's 7 fields).
+    Finished combats get their noise reset.
+    """
+    low, high = env.action_space.low, env.action_space.high
+    action = np.clip(act(obs, alive) + noise.sample() * (high - low), low, high).astype(np.float32)
+    r = env.step(action)
+    batch = {"obs": obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
+             "done": r.done & ~r.truncated, "alive": alive, "next_alive": r.next_alive}
+    noise.reset(r.done)
+    return r, batch
+
+
 class SerialTrainer:
     """Everything a serial run holds, with ``state_dict`` / ``load_state_dict`` for checkpoints."""
 
@@ -81,7 +97,6 @@ class SerialTrainer:
         self.env = build_env(cfg, cfg.num_envs, seed=cfg.seed, stochastic_attack=cfg.stochastic_attack)
         self.learner = build_learner(cfg, self.env)
         space = self.env.action_space
-        self.low, self.high = space.low, space.high
         self.noise = OUNoise((cfg.num_envs, self.env.n_agents, space.size), theta=cfg.ou_theta, sigma=cfg.ou_sigma,
                              seed=cfg.seed)
         self.replay = UniformReplay(cfg.replay_size, ReplaySpec(self.env.n_agents, self.env.obs_dim, space.size))
@@ -95,15 +110,8 @@ class SerialTrainer:
     def step(self) -> dict | None:
         cfg = self.cfg
         self.noise.sigma = linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, self.env_steps)
-        span = (self.high - self.low)
-        action = np.clip(self.learner.act(self.obs, self.alive) + self.noise.sample() * span,
-                         self.low, self.high).astype(np.float32)
-        r = self.env.step(action)
-        self.replay.insert({
-            "obs": self.obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
-            "done": r.done & ~r.truncated, "alive": self.alive, "next_alive": r.next_alive,
-        })
-        self.noise.reset(r.done)
+        r, batch = explore(self.env, self.learner.act, self.noise, self.obs, self.alive)
+        self.replay.insert(batch)
         for slot in np.flatnonzero(r.done):
             self.episodes.append({"won": bool(r.won[slot]), "return": float(r.episode_return[slot]),
                                   "length": int(r.length[slot]), "env_steps": self.env_steps})
