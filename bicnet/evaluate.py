@@ -130,28 +130,37 @@ def run(args) -> int:
     return 0
 
 
-def _run_checkpoint(args) -> int:
-    """A trained policy's greedy win rate, on its own scenario or another (parameter sharing lets a
-    BiCNet trained on 5 Marines command 15)."""
+def load_policy(checkpoint: str, scenario: str | None = None):
+    """``(learner, cfg)``: the greedy policy of a training checkpoint, on its own scenario or on
+    ``scenario`` (parameter sharing lets a BiCNet trained on 5 Marines command 15); ValueError
+    naming the checkpoint when it cannot."""
     from dataclasses import replace
 
     from bicnet import config as cfgmod
     from bicnet.checkpoint import load_checkpoint
-    from bicnet.train import build_env, build_learner, evaluate_policy
+    from bicnet.train import build_env, build_learner
 
-    payload = load_checkpoint(args.checkpoint)
+    payload = load_checkpoint(checkpoint)
     cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), payload["config"])
     if cfg.model != payload["model"]:
-        raise ValueError(f"checkpoint {args.checkpoint}: its config says model {cfg.model!r} but it holds "
+        raise ValueError(f"checkpoint {checkpoint}: its config says model {cfg.model!r} but it holds "
                          f"{payload['model']!r}")
     trained_on = cfg.scenario
-    cfg = replace(cfg, scenario=args.scenario or cfg.scenario)
+    cfg = replace(cfg, scenario=scenario or cfg.scenario, device="cpu")
     learner = build_learner(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
     try:
         learner.actor.load_state_dict(payload["state"]["learner"]["actor"])
     except RuntimeError as err:  # e.g. fc, whose size is tied to the team it was trained on
-        raise ValueError(f"checkpoint {args.checkpoint} ({cfg.model}, trained on {trained_on}) cannot command "
+        raise ValueError(f"checkpoint {checkpoint} ({cfg.model}, trained on {trained_on}) cannot command "
                          f"{cfg.scenario}: {str(err).splitlines()[0]}") from None
+    return learner, cfg
+
+
+def _run_checkpoint(args) -> int:
+    """A trained policy's greedy win rate, on its own scenario or another."""
+    from bicnet.train import evaluate_policy
+
+    learner, cfg = load_policy(args.checkpoint, args.scenario)
     win = evaluate_policy(learner, cfg, args.episodes, seed=args.seed)
     wins = round(win * args.episodes)
     low, high = wilson_interval(wins, args.episodes)

@@ -1,7 +1,8 @@
-"""``bicnet record``: play one episode of a scenario with a scripted policy and record it as a GIF.
+"""``bicnet record``: play one episode of a scenario, with a scripted policy or a trained checkpoint's
+greedy policy (``--checkpoint``), and record it as a GIF.
 
-``play_and_record`` is the one function that plays and records an episode; ``bicnet record`` and
-``bicnet up`` both call it.
+``play_and_record`` is the one function that plays and records an episode; ``bicnet record``,
+``bicnet up`` and the evaluator (a GIF per evaluated weights version) all call it.
 
 The last frame of the GIF is the combat's terminal state (the frame the last side fell, or the
 step limit): the env runs with ``auto_reset=False``, so after the step that ends the episode the
@@ -11,6 +12,7 @@ combat stays as it ended and is captured and counted directly.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,25 +61,31 @@ def _alive_counts(combat: Combat, index: int = 0) -> tuple[int, int, int, int]:
 
 
 def play_and_record(scenario: str, policy: str, seed: int, out: str | Path, *, max_steps: int | None = None,
-                    png: bool = False, fps: float = 20.0, scale: float = 1.0,
-                    progress: bool = True) -> EpisodeResult:
+                    png: bool = False, fps: float = 20.0, scale: float = 1.0, progress: bool = True,
+                    act: Callable | None = None, frame_skip: int | None = None,
+                    max_frames: int = 300) -> EpisodeResult:
     """Play one episode with our side on scripted ``policy`` against the scenario's enemy; write the GIF.
 
-    The GIF's first frame is the start, its last the terminal state; with ``png`` the last frame is
-    also written beside the GIF (same name, ``.png``). Parent folders of ``out`` are created.
+    ``act``: a learned policy's ``act(obs, alive)`` (greedy) plays instead, and ``policy`` only
+    names it. The GIF's first frame is the start, its last the terminal state; with ``png`` the
+    last frame is also written beside the GIF (same name, ``.png``). Parent folders of ``out`` are
+    created.
     """
-    policies.get(policy)  # an unknown name fails here, before any work, with the known names
-    env = CombatEnv(scenario, 1, seed=seed, max_steps=max_steps, auto_reset=False)
-    recorder = Recorder(scale=scale)
+    if act is None:
+        policies.get(policy)  # an unknown name fails here, before any work, with the known names
+    env = CombatEnv(scenario, 1, seed=seed, frame_skip=frame_skip, max_steps=max_steps, auto_reset=False)
+    recorder = Recorder(scale=scale, max_frames=max_frames)
     recorder.capture(env.combat, 0)
+    obs, alive = env.observe(), env.alive
     with _progress(progress) as bar:
         task = bar.add_task(env.scenario.name, total=env.max_steps)
         while True:
-            result = env.step_policy(policy)
+            result = env.step_policy(policy) if act is None else env.step(act(obs, alive))
             bar.advance(task)
             recorder.capture(env.combat, 0)  # after the last step: the terminal state
             if result.done[0]:
                 break
+            obs, alive = result.obs, result.alive
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     recorder.save_gif(out, fps=fps)
@@ -93,19 +101,14 @@ def _progress(enabled: bool) -> Progress:
                     console=console, transient=True, disable=not (enabled and console.is_terminal))
 
 
-def add_episode_arguments(parser: argparse.ArgumentParser, *, policy: str, out: str) -> None:
-    """The flags that pick and record an episode, shared by ``bicnet record`` and ``bicnet up``."""
-    parser.add_argument("--scenario", default="5m_vs_5m",
-                        help="scenario name or .toml path (default: %(default)s)")
-    parser.add_argument("--policy", default=policy,
-                        help=f"our side's scripted policy: {', '.join(policies.POLICIES)} "
-                             "(default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="episode seed (default: %(default)s)")
-    parser.add_argument("--out", default=out, help="GIF to write (default: %(default)s)")
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_episode_arguments(parser, policy="builtin", out="replay.gif")
+    parser.add_argument("--scenario", default=None,
+                        help="scenario name or .toml path (default: 5m_vs_5m, or the checkpoint's own)")
+    parser.add_argument("--policy", default="builtin",
+                        help=f"our side's scripted policy: {', '.join(policies.POLICIES)} (default: %(default)s)")
+    parser.add_argument("--checkpoint", help="play the greedy policy of this training checkpoint instead of a script")
+    parser.add_argument("--seed", type=int, default=0, help="episode seed (default: %(default)s)")
+    parser.add_argument("--out", default="replay.gif", help="GIF to write (default: %(default)s)")
     parser.add_argument("--png", action="store_true",
                         help="also write the last frame as a PNG beside the GIF")
     parser.add_argument("--max-steps", type=int, default=None,
@@ -115,8 +118,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.max_steps is not None and args.max_steps < 1:
         raise ValueError(f"--max-steps must be at least 1, got {args.max_steps}")
-    result = play_and_record(args.scenario, args.policy, args.seed, args.out,
-                             max_steps=args.max_steps, png=args.png)
+    if args.checkpoint:
+        from bicnet.evaluate import load_policy
+
+        learner, cfg = load_policy(args.checkpoint, args.scenario)
+        result = play_and_record(cfg.scenario, f"{cfg.model} from {args.checkpoint}", args.seed, args.out,
+                                 max_steps=args.max_steps or cfg.max_steps, frame_skip=cfg.frame_skip, png=args.png,
+                                 act=learner.act)
+    else:
+        result = play_and_record(args.scenario or "5m_vs_5m", args.policy, args.seed, args.out,
+                                 max_steps=args.max_steps, png=args.png)
     print(result.summary())
     if result.png is not None:
         print(f"last frame -> {result.png}")

@@ -28,23 +28,10 @@ EVAL_SEED = 1_000_000  # evaluation combats never coincide with an actor's (acto
 
 def record_greedy_episode(policy, cfg, path: str | Path, *, seed: int = EVAL_SEED, scale: float = 0.6) -> Path:
     """Play one greedy episode of ``cfg.scenario`` with ``policy.act`` and write it as a GIF."""
-    from combat.env import CombatEnv
-    from combat.render import Recorder
+    from bicnet.record import play_and_record
 
-    env = CombatEnv(cfg.scenario, 1, seed=seed, frame_skip=cfg.frame_skip, max_steps=cfg.max_steps,
-                    auto_reset=False)
-    recorder = Recorder(scale=scale, max_frames=150)
-    recorder.capture(env.combat, 0)
-    obs, alive = env.observe(), env.alive
-    while True:
-        r = env.step(policy.act(obs, alive))
-        recorder.capture(env.combat, 0)
-        if r.done[0]:
-            break
-        obs, alive = r.obs, r.alive
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return recorder.save_gif(path)
+    return play_and_record(cfg.scenario, cfg.model, seed, path, max_steps=cfg.max_steps, frame_skip=cfg.frame_skip,
+                           scale=scale, max_frames=150, act=policy.act, progress=False).gif
 
 
 class Evaluator:

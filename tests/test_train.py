@@ -229,6 +229,30 @@ def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
     assert result["wins"] in (0, 1, 2) and result["win_rate"] == result["wins"] / 2
 
 
+def test_record_plays_a_checkpoints_greedy_policy_into_a_gif(capsys, cli_run, tmp_path):
+    from PIL import Image
+
+    from bicnet.evaluate import load_policy
+    from combat.env import CombatEnv
+
+    run_dir, code, _ = cli_run
+    assert code == 0
+    out = tmp_path / "learned.gif"
+    code, stdout, err = run_cli(capsys, "record", "--checkpoint", run_dir / "checkpoint.pt", "--out", out,
+                                "--max-steps", "40")
+    assert code == 0, err
+    line = re.search(r"3m_vs_1sz, policy bicnet from \S+, seed 0: (won|lost|ran out of steps) in (\d+) steps", stdout)
+    assert line, stdout
+    learner, cfg = load_policy(run_dir / "checkpoint.pt")  # the same greedy episode, unrecorded
+    env = CombatEnv(cfg.scenario, 1, seed=0, frame_skip=cfg.frame_skip, max_steps=40, auto_reset=False)
+    obs, alive = env.observe(), env.alive
+    while not (r := env.step(learner.act(obs, alive))).done[0]:
+        obs, alive = r.obs, r.alive
+    assert int(r.length[0]) == int(line.group(2))
+    with Image.open(out) as im:
+        assert im.n_frames == int(line.group(2)) + 1
+
+
 @pytest.fixture(scope="module")
 def fc_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("fc")
