@@ -35,6 +35,7 @@ COPY actors actors
 COPY replay replay
 COPY learner learner
 COPY proto proto
+COPY configs configs
 RUN pip install .
 
 # An unprivileged user. The data directories exist in the image, owned by that user, so that the

@@ -163,3 +163,15 @@ def test_apply_overrides_returns_new_config_and_accepts_kebab_keys():
     assert (new.ou_sigma, new.seed) == (0.3, 3)
     assert (cfg.ou_sigma, cfg.seed) == (0.1, 0)
     assert C.from_dict({"hidden": 16}).hidden == 16
+
+
+def test_the_shipped_scenario_configs_load_and_validate():
+    from pathlib import Path
+
+    files = sorted((Path(__file__).parent.parent / "configs").glob("*.toml"))
+    assert files, "configs/ holds the per-scenario settings docs/training.md trains with"
+    for path in files:
+        cfg = C.load_toml(path)
+        C.validate(cfg)
+        assert cfg.scenario == path.stem, f"{path.name} trains {cfg.scenario}"
+    assert C.load_toml(Path(__file__).parent.parent / "configs" / "5m_vs_5m.toml").actor_lr == 0.0005
