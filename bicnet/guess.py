@@ -116,7 +116,7 @@ class Settings:
 
     batch: int = 128  # rounds per update
     hidden: int = 32
-    actor_lr: float = 1e-3
+    actor_lr: float = 1e-3  # up to 5 agents; ``actor_lr_for`` scales it by 5 / N for larger teams
     critic_lr: float = 3e-3
     final_lr: float = 0.1  # both learning rates decay linearly to this fraction of their start
     noise_start: float = 0.7  # exploration std, in units of the target's std; geometric decay ...
@@ -131,6 +131,13 @@ class Settings:
 
 
 DEFAULTS = Settings()
+
+
+def actor_lr_for(n_agents: int, settings: Settings = DEFAULTS) -> float:
+    """The actor's learning rate for a team of ``n_agents``: ``actor_lr`` up to 5, times 5 / N beyond.
+    The actor ascends the sum of N agents' Q values; at 20 agents the 5-agent rate overshot
+    (BiCNet 0.80, CommNet 0.63; at a quarter of it 0.17 and 0.06: docs/guessing.md)."""
+    return settings.actor_lr * min(1.0, 5 / n_agents)
 
 
 @dataclass
@@ -274,7 +281,8 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
     if model not in RL_MODELS:
         raise ValueError(f"unknown guessing-game model {model!r}; known: {', '.join(TABLE_MODELS)}")
     critic = networks.make_critic(model, 1, low, high, n_agents=n_agents, hidden=st.hidden)
-    learner = Learner(actor, critic, actor_lr=st.actor_lr, critic_lr=st.critic_lr, gamma=0.0, tau=0.05)
+    actor_lr = actor_lr_for(n_agents, st)
+    learner = Learner(actor, critic, actor_lr=actor_lr, critic_lr=st.critic_lr, gamma=0.0, tau=0.05)
     gmezo = _GMEZOSwitch(learner.critic) if model == "gmezo" else None
     rs = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
@@ -282,7 +290,7 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
     batch = None
     for k in range(updates):
         frac = k / updates
-        _set_lr(learner.actor_opt, st.actor_lr * (1 - (1 - st.final_lr) * frac))
+        _set_lr(learner.actor_opt, actor_lr * (1 - (1 - st.final_lr) * frac))
         _set_lr(learner.critic_opt, st.critic_lr * (1 - (1 - st.final_lr) * frac))
         std = st.noise_start * (st.noise_end / st.noise_start) ** frac
         if gmezo is not None:

@@ -143,3 +143,9 @@ def test_guess_json_without_a_paper_figure(capsys):
 def test_guess_rejects_bad_arguments(argv, capsys):
     assert main(argv) == 2
     assert "bicnet guess: error" in capsys.readouterr().err
+
+
+def test_the_actor_rate_falls_with_the_team_beyond_five_agents():
+    assert guess.actor_lr_for(3) == guess.actor_lr_for(5) == guess.DEFAULTS.actor_lr
+    assert guess.actor_lr_for(10) == pytest.approx(guess.DEFAULTS.actor_lr / 2)
+    assert guess.actor_lr_for(20) == pytest.approx(guess.DEFAULTS.actor_lr / 4)
