@@ -16,6 +16,7 @@ environments, replay or processes.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from dataclasses import dataclass
 
@@ -126,7 +127,8 @@ class Learner:
         alive = b["alive"].float()
 
         y = self.critic_targets(b)
-        q = self.critic(b["obs"], b["action"], b["alive"])
+        with self._critic_noise(False):  # GMEZO: the regression fits the clean Q
+            q = self.critic(b["obs"], b["action"], b["alive"])
         squared = (q - y) ** 2
         if weights is not None:
             squared = squared * torch.as_tensor(weights, dtype=torch.float32, device=self.device)[:, None]
@@ -139,7 +141,8 @@ class Learner:
         pi = self.actor(b["obs"], b["alive"])
         self.critic.requires_grad_(False)
         try:
-            q_pi = self.critic(b["obs"], pi, b["alive"])
+            with self._critic_noise(True):  # GMEZO: the actor climbs the episode's perturbed Q
+                q_pi = self.critic(b["obs"], pi, b["alive"])
             actor_loss = -((q_pi * alive).sum(1)).mean()
             if self.action_reg:
                 actor_loss = actor_loss + self.action_reg * saturation_penalty(self.actor, pi, alive)
@@ -152,6 +155,11 @@ class Learner:
         self.updates += 1
         return UpdateMetrics(critic_loss.item(), actor_loss.item(), _masked_mean(q.detach(), alive).item(),
                              critic_norm, actor_norm)
+
+    def _critic_noise(self, on: bool):
+        """GMEZO's critic carries episodic noise (``networks.GMEZOCritic.perturbation``); others do not."""
+        perturbation = getattr(self.critic, "perturbation", None)
+        return perturbation(on) if perturbation is not None else contextlib.nullcontext()
 
     # ------------------------------------------------------------------ save / restore
     def state_dict(self) -> dict:
@@ -166,3 +174,51 @@ class Learner:
         for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
             getattr(self, name).load_state_dict(state[name])
         self.updates = int(state["updates"])
+
+
+class ZeroOrderExploration:
+    """GMEZO's episodic zero-order exploration (Usunier et al. 2016) over rounds of episodes.
+
+    The critic's last layer carries a noise ``scale · u`` (u uniform on the unit sphere) for a whole
+    round of ``episodes_per_round`` episodes; the actor climbs that perturbed Q (``Learner.update``
+    applies it in the actor's objective only) and plays without action noise: the exploration is in
+    parameter space. When the round is over its mean return R moves a running baseline
+    ``b ← 0.9 b + 0.1 R`` (``b = R`` at first) and the last layer takes the zero-order step
+    ``w ← w + lr · (R - b) · u``; a new u is drawn. The guessing game runs rounds of one episode,
+    the serial combat trainer rounds of ``num_envs`` episodes (one per parallel combat, on average).
+    """
+
+    def __init__(self, critic, *, scale: float, lr: float, episodes_per_round: int = 1, seed: int = 0):
+        if not hasattr(critic, "perturb"):
+            raise ValueError(f"zero-order exploration needs GMEZO's critic, got {type(critic).__name__}")
+        self.critic, self.scale, self.lr, self.episodes_per_round = critic, scale, lr, episodes_per_round
+        self.generator = torch.Generator().manual_seed(seed)
+        self.baseline: float | None = None
+        self.returns: list[float] = []  # of the episodes of the current round
+        self.directions = critic.perturb(scale, self.generator)
+
+    def episode_finished(self, episode_return: float) -> None:
+        self.returns.append(float(episode_return))
+        if len(self.returns) >= self.episodes_per_round:
+            self._step(float(np.mean(self.returns)))
+
+    def _step(self, ret: float) -> None:
+        self.baseline = ret if self.baseline is None else 0.9 * self.baseline + 0.1 * ret
+        with torch.no_grad():
+            for w, u in zip(self.critic.last_layer_weights(), self.directions, strict=True):
+                w.add_(u, alpha=self.lr * (ret - self.baseline))
+        self.returns = []
+        self.directions = self.critic.perturb(self.scale, self.generator)
+
+    def state_dict(self) -> dict:
+        return {"directions": [u.clone() for u in self.directions], "returns": list(self.returns),
+                "baseline": self.baseline, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.baseline, self.returns = state["baseline"], list(state["returns"])
+        self.directions = [u.clone() for u in state["directions"]]
+        with torch.no_grad():
+            for layer, u in zip(self.critic.noisy_layers(), self.directions, strict=True):
+                layer.noise.copy_(self.scale * u)
+                layer.perturbed = True

@@ -87,6 +87,10 @@ class TrainConfig:
     """cap on each network's gradient norm per update (0: no clipping)"""
     action_reg: float = 0.003
     """weight of the penalty on the actor's squared pre-sigmoid outputs (keeps actions off their bounds)"""
+    zo_scale: float = 0.1
+    """GMEZO: norm of the episodic noise on its critic's last layer (serial trainer; no OU noise then)"""
+    zo_lr: float = 0.01
+    """GMEZO: zero-order step size on its critic's last layer, per round of num_envs episodes"""
     replay_size: int = 100_000
     """replay capacity in transitions (oldest evicted first)"""
 
@@ -225,7 +229,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         need(math.isfinite(value) and value > 0, f"{name} must be a positive number, got {value}")
     need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
     need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
-    for name in ("reward_scale", "grad_clip", "action_reg"):
+    for name in ("reward_scale", "grad_clip", "action_reg", "zo_scale", "zo_lr"):
         value = getattr(cfg, name)
         need(math.isfinite(value) and value >= 0, f"{name} must be a number >= 0, got {value}")
     need(cfg.reward_scale > 0, f"reward_scale must be > 0, got {cfg.reward_scale}")

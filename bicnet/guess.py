@@ -58,7 +58,7 @@ communicating actor-critics. ``gmezo`` is the greedy MDP (agent i sees agents 0.
 previous agent's action) with episodic zero-order exploration as ``networks.GMEZOCritic``
 documents: every round is an episode; at its start the critic's last layer gets a new random
 perturbation ``zo_scale · u``, the actor climbs the perturbed Q while the critic's own regression
-uses the clean Q (``_GMEZOSwitch``), the round is played by the updated actor with *no* action
+uses the clean Q (``Learner.update``), the round is played by the updated actor with *no* action
 noise, and the zero-order step ``w += zo_lr · (return - baseline) · u`` follows. Its forward-only
 communication bounds its error at the mean over agents of ``sqrt(2/π) σ sqrt(N - 1 - i)``;
 with no action noise its critic sees too little of how Q depends on the actions and it stays
@@ -88,7 +88,7 @@ from rich.table import Table
 from torch import nn
 
 from bicnet import networks
-from bicnet.algorithm import Learner
+from bicnet.algorithm import Learner, ZeroOrderExploration
 from combat.guessing import GuessingEnv
 
 SIGMA = 1.8
@@ -211,26 +211,6 @@ class _Validator:
         self.actor.load_state_dict(self.state)
 
 
-class _GMEZOSwitch:
-    """Apply GMEZO's critic perturbation only where ``networks.GMEZOCritic`` says it belongs.
-
-    ``Learner.update`` calls the critic twice: for the regression on the stored actions and for
-    the actor's objective on the actor's own (differentiable) actions. This forward pre-hook turns
-    the perturbation on for the second call only (the actions carry the actor's gradient) and off
-    for the first; the perturbation itself (``perturb``/``clear_perturbation``) stays the critic's.
-    """
-
-    def __init__(self, critic: networks.GMEZOCritic):
-        self.layers = critic.noisy_layers()
-        self.active = False
-        critic.register_forward_pre_hook(self._hook)
-
-    def _hook(self, module, args):
-        on = self.active and args[1].requires_grad
-        for layer in self.layers:
-            layer.perturbed = on
-
-
 def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
     for group in opt.param_groups:
         group["lr"] = lr
@@ -283,10 +263,10 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
     critic = networks.make_critic(model, 1, low, high, n_agents=n_agents, hidden=st.hidden)
     actor_lr = actor_lr_for(n_agents, st)
     learner = Learner(actor, critic, actor_lr=actor_lr, critic_lr=st.critic_lr, gamma=0.0, tau=0.05)
-    gmezo = _GMEZOSwitch(learner.critic) if model == "gmezo" else None
+    # GMEZO: every round is an episode with its own perturbation of the critic's last layer
+    gmezo = ZeroOrderExploration(learner.critic, scale=st.zo_scale, lr=st.zo_lr, seed=seed) \
+        if model == "gmezo" else None
     rs = np.random.default_rng(seed)
-    generator = torch.Generator().manual_seed(seed)
-    baseline = None  # GMEZO: running mean of the rounds' returns
     batch = None
     for k in range(updates):
         frac = k / updates
@@ -294,12 +274,9 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
         _set_lr(learner.critic_opt, st.critic_lr * (1 - (1 - st.final_lr) * frac))
         std = st.noise_start * (st.noise_end / st.noise_start) ** frac
         if gmezo is not None:
-            # A new episode: new perturbation; the actor climbs the perturbed Q on the last rounds.
-            directions = learner.critic.perturb(st.zo_scale, generator)
-            gmezo.active = True
+            # A new episode under a new perturbation: the actor climbs the perturbed Q on the last rounds
             if batch is not None:
                 learner.update(batch)
-            gmezo.active = False
             if not st.gmezo_action_noise:
                 std = 0.0  # parameter-space exploration instead of action noise
         greedy = learner.act(obs / SIGMA, alive)
@@ -310,12 +287,7 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
             "next_obs": step.next_obs / SIGMA, "done": step.done, "alive": alive, "next_alive": alive,
         }
         if gmezo is not None:
-            ret = float(step.reward.mean() / scale)
-            baseline = ret if baseline is None else 0.9 * baseline + 0.1 * ret
-            with torch.no_grad():
-                for w, u in zip(learner.critic.last_layer_weights(), directions, strict=True):
-                    w.add_(u, alpha=st.zo_lr * (ret - baseline))
-            learner.critic.clear_perturbation()
+            gmezo.episode_finished(float(step.reward.mean() / scale))  # the zero-order step, a new perturbation
         else:
             learner.update(batch)
         obs = step.obs

@@ -47,6 +47,7 @@ Models (``MODELS``; build them with ``make_actor`` / ``make_critic``):
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -554,6 +555,20 @@ class GMEZOCritic(Critic):
         for layer in self.noisy_layers():
             layer.noise.zero_()
             layer.perturbed = False
+
+    @contextmanager
+    def perturbation(self, on: bool):
+        """Within the block the drawn noise counts (``on``) or not: ``Learner.update`` runs the TD
+        regression clean and the actor's objective perturbed. Nothing changes if none is drawn."""
+        layers = self.noisy_layers()
+        drawn = [layer.perturbed for layer in layers]
+        for layer, has_noise in zip(layers, drawn, strict=True):
+            layer.perturbed = on and has_noise
+        try:
+            yield
+        finally:
+            for layer, has_noise in zip(layers, drawn, strict=True):
+                layer.perturbed = has_noise
 
 
 # ---------------------------------------------------------------------------- SL-MLP

@@ -22,7 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bicnet import config as cfgmod
 from bicnet import networks
-from bicnet.algorithm import Learner
+from bicnet.algorithm import Learner, ZeroOrderExploration
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.noise import OUNoise, linear_schedule
 from bicnet.replay_buffer import ReplaySpec, UniformReplay
@@ -100,6 +100,10 @@ class SerialTrainer:
         self.noise = OUNoise((cfg.num_envs, self.env.n_agents, space.size), theta=cfg.ou_theta, sigma=cfg.ou_sigma,
                              seed=cfg.seed)
         self.replay = UniformReplay(cfg.replay_size, ReplaySpec(self.env.n_agents, self.env.obs_dim, space.size))
+        # GMEZO explores in parameter space (its critic's episodic noise), not with OU noise
+        self.zero_order = ZeroOrderExploration(self.learner.critic, scale=cfg.zo_scale, lr=cfg.zo_lr,
+                                               episodes_per_round=cfg.num_envs, seed=cfg.seed) \
+            if cfg.model == "gmezo" else None
         self.rng = np.random.default_rng(cfg.seed)
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
@@ -109,12 +113,15 @@ class SerialTrainer:
     # ------------------------------------------------------------------ one iteration
     def step(self) -> dict | None:
         cfg = self.cfg
-        self.noise.sigma = linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, self.env_steps)
+        self.noise.sigma = 0.0 if self.zero_order is not None else \
+            linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, self.env_steps)
         r, batch = explore(self.env, self.learner.act, self.noise, self.obs, self.alive)
         self.replay.insert(batch)
         for slot in np.flatnonzero(r.done):
             self.episodes.append({"won": bool(r.won[slot]), "return": float(r.episode_return[slot]),
                                   "length": int(r.length[slot]), "env_steps": self.env_steps})
+            if self.zero_order is not None:
+                self.zero_order.episode_finished(float(r.episode_return[slot]))
         self.obs, self.alive = r.obs, r.alive
         self.env_steps += cfg.num_envs
         metrics = None
@@ -136,6 +143,7 @@ class SerialTrainer:
             "torch_rng": torch.get_rng_state(), "env_steps": self.env_steps,
             "episodes": self.episodes, "evaluations": self.evaluations,
             "env": _env_state(self.env), "obs": self.obs, "alive": self.alive,
+            "zero_order": self.zero_order.state_dict() if self.zero_order is not None else None,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -148,6 +156,8 @@ class SerialTrainer:
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
         _load_env_state(self.env, state["env"])
         self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
+        if self.zero_order is not None:
+            self.zero_order.load_state_dict(state["zero_order"])
 
 
 _ENV_FIELDS = ("steps", "episode", "finished", "_returns")

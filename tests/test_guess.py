@@ -1,5 +1,6 @@
 """``bicnet guess``: short, bounded training runs on the guessing game and the command's output."""
 
+import copy
 import json
 import math
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from bicnet import guess, networks
-from bicnet.algorithm import Learner
+from bicnet.algorithm import Learner, ZeroOrderExploration
 from bicnet.cli import main
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -96,23 +97,59 @@ def test_validation_returns_the_best_actor_seen():
 
 
 def test_gmezo_perturbs_the_critic_for_the_actor_objective_only():
-    """The perturbation is on where the actions carry the actor's gradient, off for the regression."""
+    """Learner.update regresses the clean Q and lets the actor climb the perturbed one."""
     torch.manual_seed(0)
     low, high = np.array([-4.0], np.float32), np.array([4.0], np.float32)
-    actor = networks.make_actor("gmezo", 1, low, high, n_agents=3, hidden=8)
+
+    def learner():
+        torch.manual_seed(0)
+        return Learner(networks.make_actor("gmezo", 1, low, high, n_agents=3, hidden=8),
+                       networks.make_critic("gmezo", 1, low, high, n_agents=3, hidden=8), gamma=0.0)
+
+    rs = np.random.default_rng(0)
+    batch = {"obs": rs.normal(size=(4, 3, 1)).astype(np.float32), "action": rs.uniform(-4, 4, (4, 3, 1)).astype(
+        np.float32), "reward": rs.normal(size=(4, 3)).astype(np.float32), "done": np.ones(4, bool),
+        "alive": np.ones((4, 3), bool), "next_alive": np.ones((4, 3), bool)}
+    batch["next_obs"] = batch["obs"]
+    clean, noisy = learner(), learner()
+    obs, actions, alive = (torch.as_tensor(batch[k]) for k in ("obs", "action", "alive"))
+    q_clean = noisy.critic(obs, actions, alive)
+    noisy.critic.perturb(1.0, torch.Generator().manual_seed(1))
+    assert not torch.allclose(noisy.critic(obs, actions, alive), q_clean)  # the noise is on...
+    with noisy.critic.perturbation(False):
+        assert torch.equal(noisy.critic(obs, actions, alive), q_clean)  # ... and off where asked
+    a, b = clean.update(batch), noisy.update(batch)
+    assert a.critic_loss == b.critic_loss  # the regression saw the clean Q
+    assert a.actor_loss != b.actor_loss  # the actor's objective the perturbed one
+    assert not torch.allclose(noisy.critic(obs, actions, alive), clean.critic(obs, actions, alive))
+
+
+def test_zero_order_steps_follow_the_rounds_return_and_resume_exactly():
+    low, high = np.array([-4.0], np.float32), np.array([4.0], np.float32)
     critic = networks.make_critic("gmezo", 1, low, high, n_agents=3, hidden=8)
-    learner = Learner(actor, critic, gamma=0.0)
-    switch = guess._GMEZOSwitch(learner.critic)
-    obs, alive = torch.randn(4, 3, 1), torch.ones(4, 3, dtype=torch.bool)
-    actions = torch.rand(4, 3, 1) * 8 - 4
-    clean = learner.critic(obs, actions, alive)
-    learner.critic.perturb(1.0, torch.Generator().manual_seed(1))
-    switch.active = True
-    assert torch.equal(learner.critic(obs, actions, alive), clean)  # the regression: clean Q
-    assert not torch.allclose(learner.critic(obs, actions.clone().requires_grad_(True), alive), clean)
-    switch.active = False
-    assert torch.equal(learner.critic(obs, actions.clone().requires_grad_(True), alive), clean)
-    learner.critic.clear_perturbation()
+    zo = ZeroOrderExploration(critic, scale=0.1, lr=0.5, episodes_per_round=2, seed=0)
+    weights = [w.clone() for w in critic.last_layer_weights()]
+    zo.episode_finished(1.0)
+    assert all(torch.equal(w, v) for w, v in zip(critic.last_layer_weights(), weights, strict=True))  # mid-round
+    first = [u.clone() for u in zo.directions]
+    zo.episode_finished(3.0)  # round mean 2.0 = the first baseline: a zero step, then a new direction
+    assert all(torch.equal(w, v) for w, v in zip(critic.last_layer_weights(), weights, strict=True))
+    assert not torch.equal(zo.directions[0], first[0])
+    saved = copy.deepcopy(zo.state_dict())
+    u = [d.clone() for d in zo.directions]
+    zo.episode_finished(12.0)
+    zo.episode_finished(12.0)  # mean 12 above the baseline 2 -> 3: w moves by 0.5 * 9 along u
+    for w, v, d in zip(critic.last_layer_weights(), weights, u, strict=True):
+        torch.testing.assert_close(w, v + 4.5 * d)
+    after = [w.clone() for w in critic.last_layer_weights()]
+    for w, v in zip(critic.last_layer_weights(), weights, strict=True):
+        w.data.copy_(v)
+    zo.load_state_dict(saved)
+    zo.episode_finished(12.0)
+    zo.episode_finished(12.0)
+    assert all(torch.equal(w, v) for w, v in zip(critic.last_layer_weights(), after, strict=True))
+    with pytest.raises(ValueError, match="needs GMEZO's critic"):
+        ZeroOrderExploration(networks.make_critic("bicnet", 1, low, high, n_agents=3, hidden=8), scale=0.1, lr=0.1)
 
 
 @pytest.mark.parametrize("model", ["gmezo", "ind", "commnet"])

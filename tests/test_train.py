@@ -69,10 +69,11 @@ def run_cli(capsys, *argv):
 
 
 # ---------------------------------------------------------------------------- resume == uninterrupted
-def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path):
-    whole = train(tiny_cfg(tmp_path / "whole"), steps=64, progress=False)
+@pytest.mark.parametrize("model", ["bicnet", "gmezo"])  # gmezo: its zero-order exploration state too
+def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, model):
+    whole = train(tiny_cfg(tmp_path / "whole", model=model), steps=64, progress=False)
 
-    cfg = tiny_cfg(tmp_path / "split")
+    cfg = tiny_cfg(tmp_path / "split", model=model)
     train(cfg, steps=32, progress=False)
     torch.manual_seed(12345)  # whatever the global RNGs hold before the resume must not matter
     np.random.seed(54321)
@@ -89,9 +90,12 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path):
     assert_same(a, b)  # actor, critic, targets, Adam, replay, noise, RNGs, env and combats, episodes
     assert_same_env(whole.env, resumed.env)
     # and the checkpoint the resumed run wrote at its end holds that state
-    saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model="bicnet")["state"]
+    saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model=model)["state"]
     saved.pop("evaluations")
     assert_same(a, saved, "checkpoint")
+    if model == "gmezo":  # rounds of episodes ended, and each moved the critic's last layer and its noise
+        assert whole.zero_order.baseline is not None and len(whole.episodes) >= cfg.num_envs
+        assert whole.noise.sigma == 0.0  # parameter-space exploration: no OU noise
 
 
 def test_resume_mid_fight_before_learning_starts_steps_in_lockstep(tmp_path):
