@@ -116,6 +116,7 @@ class Settings:
 
     batch: int = 128  # rounds per update
     hidden: int = 32
+    rnn: str = "gru"  # BiCNet's and GMEZO's communication layer: "gru" or "lstm"
     actor_lr: float = 1e-3  # up to 5 agents; ``actor_lr_for`` scales it by 5 / N for larger teams
     critic_lr: float = 3e-3
     final_lr: float = 0.1  # both learning rates decay linearly to this fraction of their start
@@ -232,7 +233,7 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
     env = _env(n_agents, st.batch, (seed + 1) * TRAIN_SEED_STRIDE)
     scale = target_std(n_agents)
     low, high = np.array([-ACTION_RANGE], np.float32), np.array([ACTION_RANGE], np.float32)
-    actor = networks.make_actor(model, 1, low, high, n_agents=n_agents, hidden=st.hidden)
+    actor = networks.make_actor(model, 1, low, high, n_agents=n_agents, hidden=st.hidden, rnn=st.rnn)
     alive = np.ones((st.batch, n_agents), bool)
     validator = _Validator(actor, n_agents, st.validation_rounds) if st.validate_every > 0 else None
 
@@ -260,7 +261,7 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
         return GuessPolicy(actor, n_agents)
     if model not in RL_MODELS:
         raise ValueError(f"unknown guessing-game model {model!r}; known: {', '.join(TABLE_MODELS)}")
-    critic = networks.make_critic(model, 1, low, high, n_agents=n_agents, hidden=st.hidden)
+    critic = networks.make_critic(model, 1, low, high, n_agents=n_agents, hidden=st.hidden, rnn=st.rnn)
     actor_lr = actor_lr_for(n_agents, st)
     learner = Learner(actor, critic, actor_lr=actor_lr, critic_lr=st.critic_lr, gamma=0.0, tau=0.05)
     # GMEZO: every round is an episode with its own perturbation of the critic's last layer
