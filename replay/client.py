@@ -74,6 +74,7 @@ class ReplayAdder:
         self._chunk: _Chunk | None = None  # batches being gathered (chunk_bytes > 0)
         self._ready: deque[tuple] = deque()  # encoded chunks not sent yet (the window was full)
         self._buffers: list[np.ndarray] = []  # chunk data frames the server has acknowledged, for reuse
+        self._resent_below = 0  # messages under this seq may have been sent twice: their buffers are not reused
         self.acked = 0
         self.link = Link(endpoint, self._resend, probe_after=probe_after, context=context)
 
@@ -179,7 +180,7 @@ class ReplayAdder:
                 self.credit = max(1, msg.credit)
                 if msg.ok:  # cumulative: every batch up to seq is stored
                     while self._unacked and next(iter(self._unacked)) <= msg.seq:
-                        self._recycle(self._unacked.popitem(last=False)[1])
+                        self._recycle(*self._unacked.popitem(last=False))
                         self.acked += 1
                 else:
                     self._unacked.pop(msg.seq, None)
@@ -189,14 +190,16 @@ class ReplayAdder:
                 raise ReplayRefused(f"replay server {self.link.endpoint} could not read a message: {msg.error}")
             msg = self.link.poll(0.0, expecting=bool(self._unacked))
 
-    def _recycle(self, frames: list) -> None:
-        """Keep an acknowledged chunk's data buffer (the server has it all: nothing reads it any more)."""
+    def _recycle(self, seq: int, frames: list) -> None:
+        """Keep an acknowledged chunk's data buffer: the server has it, nothing reads it any more. Not one
+        sent twice (a resend): a second copy may still wait in a ZeroMQ queue."""
         base = getattr(frames[-1], "base", None)
-        if self._chunk is not None and isinstance(base, np.ndarray) and base.nbytes == self._chunk.frame_bytes \
-                and len(self._buffers) < 4:
+        if seq >= self._resent_below and self._chunk is not None and isinstance(base, np.ndarray) \
+                and base.nbytes == self._chunk.frame_bytes and len(self._buffers) < 4:
             self._buffers.append(base)
 
     def _resend(self) -> None:
+        self._resent_below = self.seq
         for frames in self._unacked.values():
             self.link.send(frames)
 
