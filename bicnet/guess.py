@@ -46,9 +46,10 @@ Defaults (``Settings``), chosen by sweeps on 5 and 10 agents (docs/guessing.md h
   over seeds 0-1, too close to the one-minute budget when the machine is busy), 5,000 for 10 and
   20 agents (3,000: 0.105 and 0.70; 5,000: docs/guessing.md). Torch runs on one thread
   (``threads = 1``): the networks are small and two threads were 4-20 times *slower* on the
-  shared 2-core machine. Table 2 with these defaults: BiCNet 0.06 / 0.05 / 0.80 for 5 / 10 / 20
-  agents (paper 0.52 / 0.97 / 3.12), CommNet 0.13 / 0.03 / 0.63; on 20 agents the old actor rate
-  1e-4 did better for BiCNet (0.18), so a rate that falls with N may be worth a try.
+  shared 2-core machine. Table 2 with these defaults: BiCNet 0.06 / 0.07 / 0.17 for 5 / 10 / 20
+  agents (paper 0.52 / 0.97 / 3.12), CommNet 0.13 / 0.05 / 0.06. The actor's rate falls as 5 / N
+  beyond five agents (``actor_lr_for``): one rate for every size had given BiCNet 0.80 and
+  CommNet 0.63 on 20 agents.
 
 Models. ``sl_mlp``, the paper's supervised baseline, is a per-agent MLP with 10 hidden units
 trained by L1 regression on the target; it sees only its own number, so its best guess is that
