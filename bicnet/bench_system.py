@@ -162,7 +162,8 @@ def print_table(results: dict, console: Console | None = None) -> None:
     r = results["replay_ingest"]
     ingest = Table(title=f"replay ingest ({r['message_kb']:g} KB messages, {r['transitions_per_message']} transitions "
                    f"each, {r['senders']} sender)")
-    for column in ("path", "MB/s", "transitions/s", "share of raw ZeroMQ"):
+    ingest.add_column("path")
+    for column in ("MB/s", "transitions/s", "share of raw ZeroMQ (64 KB)"):
         ingest.add_column(column, justify="right")
     ingest.add_row("raw ZeroMQ PUSH/PULL", f"{r['zmq_push_pull_mb_s']:,.0f}", "-", "1.00")
     ingest.add_row("replay server, one message per batch", f"{r['replay_ingest_mb_s']:,.0f}",
