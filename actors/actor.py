@@ -28,9 +28,9 @@ import numpy as np
 
 import proto
 from bicnet.coordination import REDIS_ERRORS, Backoff, Coordinator, load_weights
-from bicnet.noise import OUNoise, linear_schedule
+from bicnet.noise import OUNoise
 from bicnet.replay_buffer import Batch
-from bicnet.train import build_env, build_learner, explore  # noqa: F401 (explore: part of this module's API)
+from bicnet.train import action_noise_sigma, build_env, build_learner, explore  # noqa: F401 (explore: API)
 
 log = logging.getLogger("bicnet.actor")
 
@@ -116,9 +116,7 @@ class Actor:
     # ------------------------------------------------------------------ acting
     def sigma(self) -> float:
         """The scheduled OU sigma, on this actor's estimate of the run's env steps, times its spread factor."""
-        cfg = self.cfg
-        run_steps = self.env_steps * self.num_actors
-        return self.noise_factor * linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, run_steps)
+        return self.noise_factor * action_noise_sigma(self.cfg, self.env_steps * self.num_actors)
 
     def step(self) -> Batch:
         """One batched env step (see the module docstring); returns the transition batch sent."""

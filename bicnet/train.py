@@ -72,6 +72,23 @@ def _with(cfg, **changes):
     return replace(cfg, **changes)
 
 
+def zero_order_exploration(cfg, learner: Learner) -> ZeroOrderExploration | None:
+    """GMEZO explores in parameter space: episodic noise on its critic's last layer, in rounds of
+    ``num_envs`` finished episodes (the serial trainer's and the distributed learner's alike)."""
+    if cfg.model != "gmezo":
+        return None
+    return ZeroOrderExploration(learner.critic, scale=cfg.zo_scale, lr=cfg.zo_lr, episodes_per_round=cfg.num_envs,
+                                seed=cfg.seed)
+
+
+def action_noise_sigma(cfg, env_steps: int) -> float:
+    """The OU noise's sigma after ``env_steps`` of the run: the linear schedule, or 0 for GMEZO (its
+    exploration is the critic's parameter noise)."""
+    if cfg.model == "gmezo":
+        return 0.0
+    return linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, env_steps)
+
+
 def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray):
     """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges, as the serial
     trainer and every actor process explore.
@@ -100,10 +117,7 @@ class SerialTrainer:
         self.noise = OUNoise((cfg.num_envs, self.env.n_agents, space.size), theta=cfg.ou_theta, sigma=cfg.ou_sigma,
                              seed=cfg.seed)
         self.replay = UniformReplay(cfg.replay_size, ReplaySpec(self.env.n_agents, self.env.obs_dim, space.size))
-        # GMEZO explores in parameter space (its critic's episodic noise), not with OU noise
-        self.zero_order = ZeroOrderExploration(self.learner.critic, scale=cfg.zo_scale, lr=cfg.zo_lr,
-                                               episodes_per_round=cfg.num_envs, seed=cfg.seed) \
-            if cfg.model == "gmezo" else None
+        self.zero_order = zero_order_exploration(cfg, self.learner)
         self.rng = np.random.default_rng(cfg.seed)
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
@@ -113,8 +127,7 @@ class SerialTrainer:
     # ------------------------------------------------------------------ one iteration
     def step(self) -> dict | None:
         cfg = self.cfg
-        self.noise.sigma = 0.0 if self.zero_order is not None else \
-            linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, self.env_steps)
+        self.noise.sigma = action_noise_sigma(cfg, self.env_steps)
         r, batch = explore(self.env, self.learner.act, self.noise, self.obs, self.alive)
         self.replay.insert(batch)
         for slot in np.flatnonzero(r.done):

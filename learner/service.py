@@ -70,12 +70,13 @@ class LearnerService:
     def __init__(self, cfg, coord: co.Coordinator, replay, tracker, settings: Settings | None = None):
         import torch
 
-        from bicnet.train import build_env, build_learner
+        from bicnet.train import build_env, build_learner, zero_order_exploration
 
         self.cfg, self.coord, self.replay, self.tracker = cfg, coord, replay, tracker
         self.settings = settings or Settings()
         torch.manual_seed(cfg.seed)
         self.learner = build_learner(cfg, build_env(cfg, 1, seed=cfg.seed, stochastic_attack=False))
+        self.zero_order = zero_order_exploration(cfg, self.learner)  # GMEZO: rounds of the actors' episodes
         self.rng = np.random.default_rng(cfg.seed)
         self.run_dir = Path(cfg.run_dir)
         self.checkpoint_path = self.run_dir / "checkpoint.pt"
@@ -247,6 +248,8 @@ class LearnerService:
             self.env_steps += r.length
             self.episodes.append({"won": r.won, "return": r.return_, "length": r.length, "env_steps": self.env_steps,
                                   "actor_id": r.actor_id, "weights_version": r.weights_version})
+            if self.zero_order is not None:
+                self.zero_order.episode_finished(r.return_)
         evals, self.cursors["evals"] = self.coord.read_evals(self.cursors["evals"])
         for e in evals:
             self.evaluations.append({"env_steps": e["env_steps"], "win_rate": e["win_rate"], "version": e["version"]})
@@ -315,7 +318,8 @@ class LearnerService:
                 "torch_rng": torch.get_rng_state(), "env_steps": self.env_steps, "version": self.version,
                 "nonfinite_refused": self.nonfinite_refused, "episodes": self.episodes,
                 "evaluations": self.evaluations, "cursors": dict(self.cursors), "run_id": self.run_id,
-                "mlflow_run_id": self.mlflow_run_id}
+                "mlflow_run_id": self.mlflow_run_id,
+                "zero_order": self.zero_order.state_dict() if self.zero_order is not None else None}
 
     def load_state_dict(self, state: dict) -> None:
         import torch
@@ -328,6 +332,8 @@ class LearnerService:
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
         self.cursors = dict(state["cursors"])
         self.run_id, self.mlflow_run_id = state["run_id"], state["mlflow_run_id"]
+        if self.zero_order is not None:
+            self.zero_order.load_state_dict(state["zero_order"])
 
     def checkpoint(self) -> Path:
         """Write the checkpoint atomically, and the curve PNG; both also go to MLflow."""

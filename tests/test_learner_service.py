@@ -236,3 +236,22 @@ def test_a_new_run_does_not_count_a_previous_runs_episodes(tmp_path, redis_serve
     assert service.episodes and service.evaluations == []
     assert service.env_steps == sum(e["length"] for e in service.episodes) < 200
     assert all(e["length"] <= cfg.max_steps for e in service.episodes)  # none of the old 50-step ones
+
+
+def test_a_gmezo_learner_steps_its_zero_order_exploration_on_the_actors_episodes(tmp_path, redis_server,
+                                                                                 mlflow_uri):
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri, model="gmezo")
+    assert actor.sigma() == 0.0  # GMEZO's actors play without OU noise: it explores in parameter space
+    first = [u.clone() for u in service.zero_order.directions]
+    _train(service, actor, 10)
+    service._talk_to_redis()
+    rounds = len(service.episodes) // cfg.num_envs
+    assert rounds >= 1 and service.zero_order.baseline is not None  # rounds of num_envs episodes were scored
+    assert not torch.equal(service.zero_order.directions[0], first[0])  # and each drew a new perturbation
+    service.stop()
+    again = _service(cfg, redis_server, mlflow_uri, buffer)
+    again.start()
+    a, b = again.zero_order.state_dict(), service.zero_order.state_dict()
+    assert a["baseline"] == b["baseline"] and a["returns"] == b["returns"]
+    assert all(torch.equal(x, y) for x, y in zip(a["directions"], b["directions"], strict=True))
+    assert again.learner.critic.noisy_layers()[0].perturbed  # the round's noise is back on the critic
