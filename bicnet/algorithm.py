@@ -92,7 +92,14 @@ class Learner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=critic_lr, foreach=True)
         self.gamma, self.tau = gamma, tau
         self.reward_scale, self.grad_clip, self.action_reg = float(reward_scale), grad_clip, float(action_reg)
+        self.base_lr = {self.actor_opt: float(actor_lr), self.critic_opt: float(critic_lr)}
         self.updates = 0
+
+    def scale_lr(self, fraction: float) -> None:
+        """Both learning rates at ``fraction`` of their start (a decay schedule's current point)."""
+        for opt, lr in self.base_lr.items():
+            for group in opt.param_groups:
+                group["lr"] = lr * fraction
 
     # ------------------------------------------------------------------ acting
     @torch.inference_mode()  # cheaper than no_grad: no version counters or views tracked

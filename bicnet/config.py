@@ -75,6 +75,8 @@ class TrainConfig:
     """Adam learning rate of the actor (paper: 0.002)"""
     critic_lr: float = 0.002
     """Adam learning rate of the critic (paper: 0.002)"""
+    lr_final: float = 1.0
+    """both learning rates decay linearly to this fraction of their start over total_steps (1: constant)"""
     gamma: float = 0.99
     """discount factor (the paper's lambda), in (0, 1)"""
     tau: float = 0.01
@@ -227,6 +229,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for name in ("actor_lr", "critic_lr"):
         value = getattr(cfg, name)
         need(math.isfinite(value) and value > 0, f"{name} must be a positive number, got {value}")
+    need(0 < cfg.lr_final <= 1, f"lr_final must be in (0, 1], got {cfg.lr_final}")
     need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
     need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
     for name in ("reward_scale", "grad_clip", "action_reg", "zo_scale", "zo_lr"):

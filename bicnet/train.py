@@ -81,6 +81,11 @@ def zero_order_exploration(cfg, learner: Learner) -> ZeroOrderExploration | None
                                 seed=cfg.seed)
 
 
+def lr_fraction(cfg, env_steps: int) -> float:
+    """Where the learning rates stand after ``env_steps``: 1 at the start, ``lr_final`` from total_steps on."""
+    return linear_schedule(1.0, cfg.lr_final, cfg.total_steps, env_steps)
+
+
 def action_noise_sigma(cfg, env_steps: int) -> float:
     """The OU noise's sigma after ``env_steps`` of the run: the linear schedule, or 0 for GMEZO (its
     exploration is the critic's parameter noise)."""
@@ -139,6 +144,7 @@ class SerialTrainer:
         self.env_steps += cfg.num_envs
         metrics = None
         if len(self.replay) >= max(cfg.learning_starts, cfg.batch_size):
+            self.learner.scale_lr(lr_fraction(cfg, self.env_steps))
             for _ in range(cfg.updates_per_step):
                 batch, _ = self.replay.sample(cfg.batch_size, self.rng)
                 metrics = asdict(self.learner.update(batch))

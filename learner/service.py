@@ -70,13 +70,14 @@ class LearnerService:
     def __init__(self, cfg, coord: co.Coordinator, replay, tracker, settings: Settings | None = None):
         import torch
 
-        from bicnet.train import build_env, build_learner, zero_order_exploration
+        from bicnet.train import build_env, build_learner, lr_fraction, zero_order_exploration
 
         self.cfg, self.coord, self.replay, self.tracker = cfg, coord, replay, tracker
         self.settings = settings or Settings()
         torch.manual_seed(cfg.seed)
         self.learner = build_learner(cfg, build_env(cfg, 1, seed=cfg.seed, stochastic_attack=False))
         self.zero_order = zero_order_exploration(cfg, self.learner)  # GMEZO: rounds of the actors' episodes
+        self.lr_fraction = lambda env_steps: lr_fraction(cfg, env_steps)  # the learning rates' schedule
         self.rng = np.random.default_rng(cfg.seed)
         self.run_dir = Path(cfg.run_dir)
         self.checkpoint_path = self.run_dir / "checkpoint.pt"
@@ -198,6 +199,7 @@ class LearnerService:
         prioritized = self._replay_counter("prioritized")
         # a prioritised replay's importance weights correct the bias of its sampling (all 1 when uniform)
         weights = getattr(self.replay, "last_weights", None) if prioritized else None
+        self.learner.scale_lr(self.lr_fraction(self.env_steps))
         self._window.add(dataclasses.asdict(self.learner.update(batch, weights)))
         if prioritized:
             self.replay.update_priorities(indices, td_priorities(self.learner, batch))

@@ -301,3 +301,13 @@ def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
     assert [e["env_steps"] for e in trainer.evaluations] == [4_000, 8_000, 12_000, 16_000, 20_000]
     assert untrained == 0.0
     assert max(e["win_rate"] for e in trainer.evaluations) >= 0.5, trainer.evaluations
+
+
+def test_learning_rates_decay_linearly_to_lr_final(tmp_path):
+    cfg = tiny_cfg(tmp_path, lr_final=0.25, total_steps=64)
+    trainer = train(cfg, steps=32, progress=False)  # half-way: 1 - 0.75 / 2 of the start
+    assert trainer.learner.updates > 0
+    assert trainer.learner.actor_opt.param_groups[0]["lr"] == pytest.approx(cfg.actor_lr * 0.625)
+    assert trainer.learner.critic_opt.param_groups[0]["lr"] == pytest.approx(cfg.critic_lr * 0.625)
+    trainer = train(cfg, steps=96, resume=str(tmp_path / "checkpoint.pt"), progress=False)  # past total_steps
+    assert trainer.learner.actor_opt.param_groups[0]["lr"] == pytest.approx(cfg.actor_lr * 0.25)
