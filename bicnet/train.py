@@ -175,7 +175,7 @@ class SerialTrainer:
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
         _load_env_state(self.env, state["env"])
         self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
-        if self.zero_order is not None:
+        if self.zero_order is not None and state.get("zero_order") is not None:  # older checkpoints: a fresh round
             self.zero_order.load_state_dict(state["zero_order"])
 
 

@@ -334,7 +334,7 @@ class LearnerService:
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
         self.cursors = dict(state["cursors"])
         self.run_id, self.mlflow_run_id = state["run_id"], state["mlflow_run_id"]
-        if self.zero_order is not None:
+        if self.zero_order is not None and state.get("zero_order") is not None:  # older checkpoints: a fresh round
             self.zero_order.load_state_dict(state["zero_order"])
 
     def checkpoint(self) -> Path:

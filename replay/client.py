@@ -89,8 +89,8 @@ class ReplayAdder:
         message = self._encode(batch)
         try:
             self._wait(self._window_open, "a place in the send window")
-        except TimeoutError:
-            self.seq -= 1  # not taken: the caller's next add is this one again, under the same number
+        except Exception:  # a timeout, or the server refusing an earlier batch: this one was not taken
+            self.seq -= 1  # so the caller's next add goes under the same number
             raise
         self._send(message)
 
