@@ -272,8 +272,7 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
     batch = None
     for k in range(updates):
         frac = k / updates
-        _set_lr(learner.actor_opt, actor_lr * (1 - (1 - st.final_lr) * frac))
-        _set_lr(learner.critic_opt, st.critic_lr * (1 - (1 - st.final_lr) * frac))
+        learner.scale_lr(1 - (1 - st.final_lr) * frac)
         std = st.noise_start * (st.noise_end / st.noise_start) ** frac
         if gmezo is not None:
             # A new episode under a new perturbation: the actor climbs the perturbed Q on the last rounds
