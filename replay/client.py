@@ -46,6 +46,7 @@ from proto import (
     check_transitions,
     encode,
 )
+from proto.wire import ALIGN
 from replay.connection import Link
 
 
@@ -235,7 +236,6 @@ class _Chunk:
         row = sum(math.prod(shape) * dtype.itemsize for shape, dtype in self.layout.values())
         self.row_bytes, self.nbytes = max(1, row), nbytes
         self.capacity = -(-nbytes // self.row_bytes) + len(first["done"])  # the target, plus one more batch
-        self.frame_bytes = self.capacity * self.row_bytes + 16 * len(self.layout)  # room for alignment gaps
         self.arrays = {name: np.empty((self.capacity, *shape), dtype) for name, (shape, dtype) in self.layout.items()}
         self.size = 0
         self.started = time.monotonic()
@@ -258,6 +258,11 @@ class _Chunk:
                 return False
         return True
 
+    @property
+    def frame_bytes(self) -> int:
+        """The packed data frame of a full chunk, with room for the alignment gaps."""
+        return self.capacity * self.row_bytes + ALIGN * len(self.layout)
+
     def has_room(self, batch: Batch) -> bool:
         return self.size + len(batch["done"]) <= self.capacity
 
@@ -268,7 +273,6 @@ class _Chunk:
             for name, a in self.arrays.items():
                 grown[name][:self.size] = a[:self.size]
             self.arrays = grown
-            self.frame_bytes = self.capacity * self.row_bytes + 16 * len(self.layout)
         if not self.size:
             self.started = time.monotonic()
         t = len(batch["done"])
