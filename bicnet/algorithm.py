@@ -10,6 +10,11 @@ For a minibatch of transitions ``(s, a, r, s', done)`` with per-agent rewards ``
   every agent's parameters through the actor's;
 - targets: soft updates ``θ' ← τ θ + (1 - τ) θ'``; Adam for both networks.
 
+Three stabilisers of TD3 (Fujimoto et al. 2018, "Addressing Function Approximation Error in
+Actor-Critic Methods"), each off by default (the paper's algorithm): a twin critic whose minimum
+forms the target (``critic2``), clipped Gaussian noise on the target policy's actions
+(``target_noise``), and actor and target updates only every ``policy_delay`` critic updates.
+
 ``Learner`` is what the serial trainer and the distributed learner both run; it knows nothing of
 environments, replay or processes.
 """
@@ -78,10 +83,22 @@ class Learner:
 
     def __init__(self, actor: nn.Module, critic: nn.Module, *, actor_lr: float = 0.002, critic_lr: float = 0.002,
                  gamma: float = 0.99, tau: float = 0.01, device: str | torch.device = "cpu",
-                 reward_scale: float = 1.0, grad_clip: float | None = None, action_reg: float = 0.0):
+                 reward_scale: float = 1.0, grad_clip: float | None = None, action_reg: float = 0.0,
+                 critic2: nn.Module | None = None, target_noise: float = 0.0, target_noise_clip: float = 0.25,
+                 policy_delay: int = 1):
         """``reward_scale`` multiplies every reward before the critic sees it (Eq. 1 rewards are
         hundredths per step); ``grad_clip`` caps each network's gradient norm; ``action_reg``
-        weighs ``saturation_penalty`` in the actor's loss. The defaults change nothing."""
+        weighs ``saturation_penalty`` in the actor's loss. TD3's stabilisers: ``critic2``, a second
+        critic of the same kind (initialised apart), makes the target ``min(Q'_1, Q'_2)`` and is
+        regressed alongside (the actor climbs the first); ``target_noise`` is the std of the noise
+        on ``a'(s')`` as a fraction of each entry's range, clipped at ``± target_noise_clip`` of it;
+        ``policy_delay``: critic updates per actor update (and per soft update of the targets).
+        The defaults change nothing."""
+        if policy_delay < 1:
+            raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
+        if not (target_noise >= 0 and target_noise_clip >= 0):
+            raise ValueError(f"target_noise and target_noise_clip must be >= 0, got {target_noise}, "
+                             f"{target_noise_clip}")
         self.device = torch.device(device)
         self.actor = actor.to(self.device)
         self.critic = critic.to(self.device)
@@ -90,10 +107,20 @@ class Learner:
         # foreach: the multi-tensor Adam (PyTorch's default on CUDA only) is 2x cheaper for small nets on CPU too
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=actor_lr, foreach=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=critic_lr, foreach=True)
+        self.critic2 = self.critic2_target = self.critic2_opt = None
+        if critic2 is not None:
+            self.critic2 = critic2.to(self.device)
+            self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
+            self.critic2_opt = torch.optim.Adam(self.critic2.parameters(), lr=critic_lr, foreach=True)
+        self.target_noise, self.target_noise_clip = float(target_noise), float(target_noise_clip)
+        self.policy_delay = int(policy_delay)
         self.gamma, self.tau = gamma, tau
         self.reward_scale, self.grad_clip, self.action_reg = float(reward_scale), grad_clip, float(action_reg)
         self.base_lr = {self.actor_opt: float(actor_lr), self.critic_opt: float(critic_lr)}
+        if self.critic2_opt is not None:
+            self.base_lr[self.critic2_opt] = float(critic_lr)
         self.updates = 0
+        self._last_actor = (0.0, 0.0)  # (loss, grad norm) of the latest actor step, reported between them
 
     def scale_lr(self, fraction: float) -> None:
         """Both learning rates at ``fraction`` of their start (a decay schedule's current point)."""
@@ -117,11 +144,31 @@ class Learner:
             out[key] = torch.as_tensor(value, dtype=dtype, device=self.device)
         return out
 
+    def _critics(self):
+        """``(critic, target, optimiser)`` for the critic and, with TD3's twin, the second one."""
+        yield self.critic, self.critic_target, self.critic_opt
+        if self.critic2 is not None:
+            yield self.critic2, self.critic2_target, self.critic2_opt
+
+    def _smoothed(self, action: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+        """TD3's target smoothing: clipped Gaussian noise on the living agents' target actions.
+        Drawn from torch's CPU generator, which checkpoints hold, so a resumed run draws the same."""
+        span = self.actor_target.high - self.actor_target.low
+        noise = torch.randn(action.shape).to(action.device) * self.target_noise
+        noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip) * span
+        noisy = torch.clamp(action + noise, self.actor_target.low, self.actor_target.high)
+        return torch.where(alive[..., None], noisy, action)
+
     def critic_targets(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``y_i = r_i + λ (1 - done) alive'_i Q'_i(s', a'(s'))`` (B, N)."""
+        """``y_i = r_i + λ (1 - done) alive'_i Q'_i(s', a'(s'))`` (B, N); with a twin critic
+        ``min(Q'_1, Q'_2)`` takes the place of ``Q'_i``."""
         with torch.no_grad():
             next_action = self.actor_target(b["next_obs"], b["next_alive"])
+            if self.target_noise:
+                next_action = self._smoothed(next_action, b["next_alive"])
             next_q = self.critic_target(b["next_obs"], next_action, b["next_alive"])
+            if self.critic2_target is not None:
+                next_q = torch.minimum(next_q, self.critic2_target(b["next_obs"], next_action, b["next_alive"]))
             keep = (~b["done"]).float()[:, None] * b["next_alive"].float()
             return self.reward_scale * b["reward"] + self.gamma * keep * next_q
 
@@ -134,17 +181,33 @@ class Learner:
         alive = b["alive"].float()
 
         y = self.critic_targets(b)
-        with self._critic_noise(False):  # GMEZO: the regression fits the clean Q
-            q = self.critic(b["obs"], b["action"], b["alive"])
-        squared = (q - y) ** 2
-        if weights is not None:
-            squared = squared * torch.as_tensor(weights, dtype=torch.float32, device=self.device)[:, None]
-        critic_loss = _masked_mean(squared, alive)
-        critic_norm = _step(self.critic_opt, critic_loss, self.critic.parameters(), self.grad_clip)
+        for index, (critic, _, opt) in enumerate(self._critics()):
+            with self._critic_noise(False):  # GMEZO: the regression fits the clean Q
+                q_i = critic(b["obs"], b["action"], b["alive"])
+            squared = (q_i - y) ** 2
+            if weights is not None:
+                squared = squared * torch.as_tensor(weights, dtype=torch.float32, device=self.device)[:, None]
+            loss = _masked_mean(squared, alive)
+            norm = _step(opt, loss, critic.parameters(), self.grad_clip)
+            if index == 0:  # the first critic's figures are the ones reported (and its q the priorities')
+                q, critic_loss, critic_norm = q_i, loss, norm
 
-        # Σ_i Q_i(s, a_θ(s)) over living agents, averaged over the batch: every Q_i reaches every a_j.
-        # The critic's weights are frozen for this pass: the gradient goes through it to the actions
-        # only, and the critic's own gradient (kept for inspection) is not overwritten or computed twice.
+        if self.updates % self.policy_delay == 0:
+            self._last_actor = self._actor_step(b, alive)
+            soft_update(self.actor_target, self.actor, self.tau)
+            for critic, target, _ in self._critics():
+                soft_update(target, critic, self.tau)
+        self.updates += 1
+        actor_loss, actor_norm = self._last_actor
+        return UpdateMetrics(critic_loss.item(), actor_loss, _masked_mean(q.detach(), alive).item(),
+                             critic_norm, actor_norm)
+
+    def _actor_step(self, b: dict[str, torch.Tensor], alive: torch.Tensor) -> tuple[float, float]:
+        """Ascend Σ_i Q_i(s, a_θ(s)) (the first critic's) over living agents; ``(loss, grad norm)``.
+
+        Averaged over the batch, every Q_i reaches every a_j. The critic's weights are frozen for
+        this pass: the gradient goes through it to the actions only, and the critic's own gradient
+        (kept for inspection) is not overwritten or computed twice."""
         pi = self.actor(b["obs"], b["alive"])
         self.critic.requires_grad_(False)
         try:
@@ -156,12 +219,7 @@ class Learner:
             actor_norm = _step(self.actor_opt, actor_loss, self.actor.parameters(), self.grad_clip)
         finally:
             self.critic.requires_grad_(True)
-
-        soft_update(self.actor_target, self.actor, self.tau)
-        soft_update(self.critic_target, self.critic, self.tau)
-        self.updates += 1
-        return UpdateMetrics(critic_loss.item(), actor_loss.item(), _masked_mean(q.detach(), alive).item(),
-                             critic_norm, actor_norm)
+        return actor_loss.item(), actor_norm
 
     def _critic_noise(self, on: bool):
         """GMEZO's critic carries episodic noise (``networks.GMEZOCritic.perturbation``); others do not."""
@@ -169,18 +227,28 @@ class Learner:
         return perturbation(on) if perturbation is not None else contextlib.nullcontext()
 
     # ------------------------------------------------------------------ save / restore
+    _TWIN = ("critic2", "critic2_target", "critic2_opt")
+
+    def _parts(self) -> tuple[str, ...]:
+        parts = ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt")
+        return parts + (self._TWIN if self.critic2 is not None else ())
+
     def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-            "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-            "updates": self.updates,
-        }
+        state = {name: getattr(self, name).state_dict() for name in self._parts()}
+        state["updates"] = self.updates
+        state["last_actor"] = list(self._last_actor)
+        return state
 
     def load_state_dict(self, state: dict) -> None:
-        for name in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
+        has_twin = "critic2" in state
+        if has_twin != (self.critic2 is not None):
+            raise ValueError("this state was saved " + ("with" if has_twin else "without") + " a twin critic "
+                             "and this learner is built " + ("without" if has_twin else "with") + " one "
+                             "(config twin_critic)")
+        for name in self._parts():
             getattr(self, name).load_state_dict(state[name])
         self.updates = int(state["updates"])
+        self._last_actor = tuple(float(x) for x in state.get("last_actor", (0.0, 0.0)))
 
 
 class ZeroOrderExploration:

@@ -89,6 +89,14 @@ class TrainConfig:
     """cap on each network's gradient norm per update (0: no clipping)"""
     action_reg: float = 0.003
     """weight of the penalty on the actor's squared pre-sigmoid outputs (keeps actions off their bounds)"""
+    twin_critic: bool = False
+    """TD3: a second critic; the critics' target is the smaller of the two target Q values (off: the paper)"""
+    target_noise: float = 0.0
+    """TD3: std of the clipped Gaussian noise on the target policy's actions, a fraction of each range (0: none)"""
+    target_noise_clip: float = 0.25
+    """TD3: the target policy's noise is clipped to +- this fraction of each action entry's range"""
+    policy_delay: int = 1
+    """TD3: critic updates per actor update and per soft update of the targets (1: the paper)"""
     zo_scale: float = 0.1
     """GMEZO: norm of the episodic noise on its critic's last layer (serial trainer; no OU noise then)"""
     zo_lr: float = 0.01
@@ -220,7 +228,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         if not cond:
             errors.append(message)
 
-    for name in ("max_steps", "frame_skip", "reward_k", "hidden", "batch_size", "updates_per_step",
+    for name in ("max_steps", "frame_skip", "reward_k", "hidden", "batch_size", "updates_per_step", "policy_delay",
                  "replay_size", "num_envs", "total_steps", "ou_decay_steps", "eval_every",
                  "eval_episodes", "checkpoint_every"):
         need(getattr(cfg, name) >= 1, f"{name} must be a positive integer, got {getattr(cfg, name)}")
@@ -232,7 +240,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 < cfg.lr_final <= 1, f"lr_final must be in (0, 1], got {cfg.lr_final}")
     need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
     need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
-    for name in ("reward_scale", "grad_clip", "action_reg", "zo_scale", "zo_lr"):
+    for name in ("reward_scale", "grad_clip", "action_reg", "zo_scale", "zo_lr", "target_noise", "target_noise_clip"):
         value = getattr(cfg, name)
         need(math.isfinite(value) and value >= 0, f"{name} must be a number >= 0, got {value}")
     need(cfg.reward_scale > 0, f"reward_scale must be > 0, got {cfg.reward_scale}")

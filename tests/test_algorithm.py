@@ -26,11 +26,13 @@ GAMMA, TAU = 0.9, 0.1
 
 
 
-def make_learner(model: str = "bicnet", seed: int = 0, **kw) -> Learner:
+def make_learner(model: str = "bicnet", seed: int = 0, twin: bool = False, **kw) -> Learner:
+    """``twin``: with TD3's second critic (built after the first, so initialised apart)."""
     torch.manual_seed(seed)
     actor = make_actor(model, D, LOW, HIGH, n_agents=N, hidden=H)
     critic = make_critic(model, D, LOW, HIGH, n_agents=N, hidden=H)
-    return Learner(actor, critic, gamma=GAMMA, tau=TAU, **kw)
+    critic2 = make_critic(model, D, LOW, HIGH, n_agents=N, hidden=H) if twin else None
+    return Learner(actor, critic, gamma=GAMMA, tau=TAU, critic2=critic2, **kw)
 
 
 def make_batch(seed: int = 1) -> dict[str, np.ndarray]:
@@ -307,7 +309,8 @@ def scramble_dead(batch, seed: int = 99):
 
 
 @pytest.mark.parametrize("model, options", [("bicnet", {}), ("commnet", {}), ("ind", {}), ("fc", {}),
-                                            ("bicnet", {"reward_scale": 10.0, "action_reg": 0.5, "grad_clip": 0.1})])
+                                            ("bicnet", {"reward_scale": 10.0, "action_reg": 0.5, "grad_clip": 0.1}),
+                                            ("bicnet", {"twin": True, "target_noise": 0.2, "policy_delay": 2})])
 def test_dead_agents_do_not_move_any_loss_or_update(model, options):
     batch = make_batch()
     assert (~batch["alive"]).sum() == 3 and (batch["alive"] & ~batch["next_alive"]).sum() == 1
@@ -315,7 +318,10 @@ def test_dead_agents_do_not_move_any_loss_or_update(model, options):
     assert not np.array_equal(other["obs"], batch["obs"]) and not np.array_equal(other["reward"], batch["reward"])
     first, second = make_learner(model, **options), make_learner(model, **options)
     for _ in range(2):  # two updates: the second also runs through Adam's moments and the moved targets
-        m1, m2 = first.update(batch), second.update(other)
+        torch.manual_seed(7)  # the same target-noise draws for both (TD3's smoothing)
+        m1 = first.update(batch)
+        torch.manual_seed(7)
+        m2 = second.update(other)
         assert m1 == m2
     for name, ps in all_params(first).items():
         for p, q in zip(ps, all_params(second)[name], strict=True):
@@ -380,6 +386,98 @@ def test_action_reg_pulls_a_saturated_policy_back_from_its_bounds():
             learner.update(make_batch())
         penalty[reg] = saturation_penalty(learner.actor, learner.actor(obs, alive), alive).item() / before
     assert penalty[100.0] < 0.2 and penalty[0.0] > 0.5, penalty
+
+
+# ---------------------------------------------------------------------------- TD3's stabilisers
+def constant_critic(critic: nn.Module, value: float) -> None:
+    with torch.no_grad():
+        for p in critic.parameters():
+            p.zero_()
+        critic.head.copies[0][-1].bias.fill_(value)
+
+
+@pytest.mark.parametrize("first, second", [(2.5, 1.0), (1.0, 2.5)])
+def test_a_twin_critics_target_bootstraps_from_the_smaller_target_q(first, second):
+    learner = make_learner(twin=True)
+    constant_critic(learner.critic_target, first)
+    constant_critic(learner.critic2_target, second)
+    batch = make_batch()
+    y = learner.critic_targets(as_tensors(batch)).numpy()
+    assert y[0, 0] == pytest.approx(batch["reward"][0, 0] + GAMMA * min(first, second), abs=1e-6)
+    np.testing.assert_allclose(y[3], batch["reward"][3], atol=1e-6)  # still no bootstrap past a terminal step
+
+
+def test_a_twin_critic_is_regressed_but_the_actor_climbs_the_first_critic_only():
+    batch = make_batch()
+    first, second = make_learner(twin=True), make_learner(twin=True)
+    constant_critic(second.critic2, -50.0)  # the online twin only: targets and critic 1 stay as in `first`
+    before = params(first.critic2)
+    first.update(batch)
+    second.update(batch)
+    assert any(not torch.equal(p, q) for p, q in zip(before, params(first.critic2), strict=True))
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        for p, q in zip(params(getattr(first, name)), params(getattr(second, name)), strict=True):
+            assert torch.equal(p, q), name
+    # the control: the twin's target does move critic 1 (through the minimum in its regression target)
+    third = make_learner(twin=True)
+    constant_critic(third.critic2_target, -50.0)
+    third.update(batch)
+    assert any(not torch.equal(p, q) for p, q in zip(params(first.critic), params(third.critic), strict=True))
+
+
+def test_target_noise_is_clipped_kept_in_range_and_spares_dead_agents():
+    learner = make_learner(target_noise=0.3, target_noise_clip=0.25)
+    span = torch.as_tensor(HIGH - LOW)
+    action = torch.as_tensor(LOW + (HIGH - LOW) * np.random.default_rng(0).random((4000, N, A)), dtype=torch.float32)
+    alive = torch.ones(4000, N, dtype=torch.bool)
+    alive[:, 2] = False
+    noisy = learner._smoothed(action, alive)
+    moved = (noisy - action) / span
+    assert torch.equal(noisy[:, 2], action[:, 2])  # the dead agent's action is left as it is
+    assert moved.abs().max() <= 0.25 + 1e-6  # clipped
+    assert (noisy >= torch.as_tensor(LOW)).all() and (noisy <= torch.as_tensor(HIGH)).all()
+    # mid-range entries are not cut by the bounds: their noise is the clipped Gaussian, std 0.3 -> ~0.19
+    middle = ((action - torch.as_tensor(LOW)) / span - 0.5).abs() < 0.2
+    middle[:, 2] = False
+    assert 0.17 < float(moved[middle].std()) < 0.21
+
+
+def test_target_noise_changes_the_critic_targets_and_zero_noise_does_not():
+    batch = as_tensors(make_batch())
+    plain = make_learner().critic_targets(batch)
+    assert torch.equal(make_learner(target_noise=0.0).critic_targets(batch), plain)
+    assert not torch.equal(make_learner(target_noise=0.2).critic_targets(batch), plain)
+
+
+def test_policy_delay_steps_the_actor_and_the_targets_every_other_update():
+    batch = make_batch()
+    learner = make_learner(policy_delay=2, twin=True)
+    names = ("actor", "critic", "critic2", "actor_target", "critic_target", "critic2_target")
+    seen = [{name: params(getattr(learner, name)) for name in names}]
+    for _ in range(3):
+        learner.update(batch)
+        seen.append({name: params(getattr(learner, name)) for name in names})
+
+    def moved(k: int, name: str) -> bool:
+        return any(not torch.equal(p, q) for p, q in zip(seen[k][name], seen[k + 1][name], strict=True))
+    for k, actor_steps in enumerate((True, False, True)):  # updates 0 and 2 step the actor
+        assert moved(k, "critic") and moved(k, "critic2")  # the critics learn at every update
+        for name in ("actor", "actor_target", "critic_target", "critic2_target"):
+            assert moved(k, name) == actor_steps, (k, name)
+
+
+def test_a_twin_critic_state_is_refused_by_a_learner_without_one():
+    with pytest.raises(ValueError, match="twin critic"):
+        make_learner().load_state_dict(make_learner(twin=True).state_dict())
+    with pytest.raises(ValueError, match="twin critic"):
+        make_learner(twin=True).load_state_dict(make_learner().state_dict())
+
+
+def test_td3_options_are_checked():
+    with pytest.raises(ValueError, match="policy_delay"):
+        make_learner(policy_delay=0)
+    with pytest.raises(ValueError, match="target_noise"):
+        make_learner(target_noise=-0.1)
 
 
 # ---------------------------------------------------------------------------- save / restore

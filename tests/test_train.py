@@ -69,11 +69,16 @@ def run_cli(capsys, *argv):
 
 
 # ---------------------------------------------------------------------------- resume == uninterrupted
-@pytest.mark.parametrize("model", ["bicnet", "gmezo"])  # gmezo: its zero-order exploration state too
-def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, model):
-    whole = train(tiny_cfg(tmp_path / "whole", model=model), steps=64, progress=False)
+TD3 = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2}
 
-    cfg = tiny_cfg(tmp_path / "split", model=model)
+
+# gmezo: its zero-order exploration state too; td3: the twin critic, the target noise's draws, the delay
+@pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", TD3)],
+                         ids=["bicnet", "gmezo", "td3"])
+def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, model, extra):
+    whole = train(tiny_cfg(tmp_path / "whole", model=model, **extra), steps=64, progress=False)
+
+    cfg = tiny_cfg(tmp_path / "split", model=model, **extra)
     train(cfg, steps=32, progress=False)
     torch.manual_seed(12345)  # whatever the global RNGs hold before the resume must not matter
     np.random.seed(54321)
@@ -93,6 +98,8 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
     saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model=model)["state"]
     saved.pop("evaluations")
     assert_same(a, saved, "checkpoint")
+    if extra:  # the twin critic was trained and saved with the rest
+        assert "critic2" in saved["learner"] and whole.learner.critic2 is not None
     if model == "gmezo":  # rounds of episodes ended, and each moved the critic's last layer and its noise
         assert whole.zero_order.baseline is not None and len(whole.episodes) >= cfg.num_envs
         assert whole.noise.sigma == 0.0  # parameter-space exploration: no OU noise
