@@ -14,6 +14,9 @@ Three stabilisers of TD3 (Fujimoto et al. 2018, "Addressing Function Approximati
 Actor-Critic Methods"), each off by default (the paper's algorithm): a twin critic whose minimum
 forms the target (``critic2``), clipped Gaussian noise on the target policy's actions
 (``target_noise``), and actor and target updates only every ``policy_delay`` critic updates.
+And one for the policy a run delivers (``policy_average``): a slow exponential moving average of
+the actor's weights (Polyak averaging; Nikishin et al. 2018, "Improving Stability in Deep
+Reinforcement Learning with Weight Averaging"). Exploration still uses the actor itself.
 
 ``Learner`` is what the serial trainer and the distributed learner both run; it knows nothing of
 environments, replay or processes.
@@ -85,7 +88,7 @@ class Learner:
                  gamma: float = 0.99, tau: float = 0.01, device: str | torch.device = "cpu",
                  reward_scale: float = 1.0, grad_clip: float | None = None, action_reg: float = 0.0,
                  critic2: nn.Module | None = None, target_noise: float = 0.0, target_noise_clip: float = 0.25,
-                 policy_delay: int = 1):
+                 policy_delay: int = 1, policy_average: float = 0.0):
         """``reward_scale`` multiplies every reward before the critic sees it (Eq. 1 rewards are
         hundredths per step); ``grad_clip`` caps each network's gradient norm; ``action_reg``
         weighs ``saturation_penalty`` in the actor's loss. TD3's stabilisers: ``critic2``, a second
@@ -93,7 +96,10 @@ class Learner:
         regressed alongside (the actor climbs the first); ``target_noise`` is the std of the noise
         on ``a'(s')`` as a fraction of each entry's range, clipped at ``± target_noise_clip`` of it;
         ``policy_delay``: critic updates per actor update (and per soft update of the targets).
+        ``policy_average``: the rate of the weight average that ``policy`` returns (0: the actor).
         The defaults change nothing."""
+        if not 0.0 <= policy_average < 1.0:
+            raise ValueError(f"policy_average must be in [0, 1), got {policy_average}")
         if policy_delay < 1:
             raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
         if not (target_noise >= 0 and target_noise_clip >= 0):
@@ -114,6 +120,9 @@ class Learner:
             self.critic2_opt = torch.optim.Adam(self.critic2.parameters(), lr=critic_lr, foreach=True)
         self.target_noise, self.target_noise_clip = float(target_noise), float(target_noise_clip)
         self.policy_delay = int(policy_delay)
+        self.policy_average = float(policy_average)
+        self.actor_average = copy.deepcopy(self.actor).requires_grad_(False) if policy_average else None
+        self.averaged = 0  # actor steps in the average
         self.gamma, self.tau = gamma, tau
         self.reward_scale, self.grad_clip, self.action_reg = float(reward_scale), grad_clip, float(action_reg)
         self.base_lr = {self.actor_opt: float(actor_lr), self.critic_opt: float(critic_lr)}
@@ -129,12 +138,19 @@ class Learner:
                 group["lr"] = lr * fraction
 
     # ------------------------------------------------------------------ acting
+    @property
+    def policy(self) -> nn.Module:
+        """The greedy policy the run delivers (evaluated, recorded): the actor's weight average when
+        ``policy_average`` is on, else the actor."""
+        return self.actor if self.actor_average is None else self.actor_average
+
     @torch.inference_mode()  # cheaper than no_grad: no version counters or views tracked
-    def act(self, obs: np.ndarray, alive: np.ndarray) -> np.ndarray:
-        """Greedy actions (B, N, A) for observations (B, N, D), as numpy."""
+    def act(self, obs: np.ndarray, alive: np.ndarray, *, policy: bool = False) -> np.ndarray:
+        """Greedy actions (B, N, A) for observations (B, N, D), as numpy: the actor's, which
+        exploration adds noise to, or with ``policy`` those of the delivered ``policy``."""
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         m = torch.as_tensor(alive, dtype=torch.bool, device=self.device)
-        return self.actor(o, m).cpu().numpy()
+        return (self.policy if policy else self.actor)(o, m).cpu().numpy()
 
     # ------------------------------------------------------------------ learning
     def _tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -194,6 +210,7 @@ class Learner:
 
         if self.updates % self.policy_delay == 0:
             self._last_actor = self._actor_step(b, alive)
+            self._average_policy()
             soft_update(self.actor_target, self.actor, self.tau)
             for critic, target, _ in self._critics():
                 soft_update(target, critic, self.tau)
@@ -221,33 +238,47 @@ class Learner:
             self.critic.requires_grad_(True)
         return actor_loss.item(), actor_norm
 
+    def _average_policy(self) -> None:
+        """Fold the new actor into the average at ``max(policy_average, 1 / k)`` for its k-th step:
+        the plain mean of the steps so far until there are ``1 / policy_average`` of them (so the
+        untrained start does not linger), an exponential moving average after."""
+        if self.actor_average is None:
+            return
+        self.averaged += 1
+        soft_update(self.actor_average, self.actor, max(self.policy_average, 1.0 / self.averaged))
+
     def _critic_noise(self, on: bool):
         """GMEZO's critic carries episodic noise (``networks.GMEZOCritic.perturbation``); others do not."""
         perturbation = getattr(self.critic, "perturbation", None)
         return perturbation(on) if perturbation is not None else contextlib.nullcontext()
 
     # ------------------------------------------------------------------ save / restore
-    _TWIN = ("critic2", "critic2_target", "critic2_opt")
+    # optional parts: (the first of their state keys, what it is, the config field that turns it on)
+    _OPTIONAL = ((("critic2", "critic2_target", "critic2_opt"), "a twin critic", "twin_critic"),
+                 (("actor_average",), "a policy average", "policy_average"))
 
     def _parts(self) -> tuple[str, ...]:
         parts = ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt")
-        return parts + (self._TWIN if self.critic2 is not None else ())
+        for names, _, _ in self._OPTIONAL:
+            if getattr(self, names[0]) is not None:
+                parts += names
+        return parts
 
     def state_dict(self) -> dict:
         state = {name: getattr(self, name).state_dict() for name in self._parts()}
-        state["updates"] = self.updates
+        state["updates"], state["averaged"] = self.updates, self.averaged
         state["last_actor"] = list(self._last_actor)
         return state
 
     def load_state_dict(self, state: dict) -> None:
-        has_twin = "critic2" in state
-        if has_twin != (self.critic2 is not None):
-            raise ValueError("this state was saved " + ("with" if has_twin else "without") + " a twin critic "
-                             "and this learner is built " + ("without" if has_twin else "with") + " one "
-                             "(config twin_critic)")
+        for names, what, field in self._OPTIONAL:
+            saved, built = names[0] in state, getattr(self, names[0]) is not None
+            if saved != built:
+                raise ValueError(f"this state was saved {'with' if saved else 'without'} {what} and this learner "
+                                 f"is built {'without' if saved else 'with'} one (config {field})")
         for name in self._parts():
             getattr(self, name).load_state_dict(state[name])
-        self.updates = int(state["updates"])
+        self.updates, self.averaged = int(state["updates"]), int(state.get("averaged", 0))
         self._last_actor = tuple(float(x) for x in state.get("last_actor", (0.0, 0.0)))
 
 

@@ -97,6 +97,8 @@ class TrainConfig:
     """TD3: the target policy's noise is clipped to +- this fraction of each action entry's range"""
     policy_delay: int = 1
     """TD3: critic updates per actor update and per soft update of the targets (1: the paper)"""
+    policy_average: float = 0.0
+    """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     zo_scale: float = 0.1
     """GMEZO: norm of the episodic noise on its critic's last layer (serial trainer; no OU noise then)"""
     zo_lr: float = 0.01
@@ -240,6 +242,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 < cfg.lr_final <= 1, f"lr_final must be in (0, 1], got {cfg.lr_final}")
     need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
     need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
+    need(0 <= cfg.policy_average < 1, f"policy_average must be in [0, 1), got {cfg.policy_average}")
     for name in ("reward_scale", "grad_clip", "action_reg", "zo_scale", "zo_lr", "target_noise", "target_noise_clip"):
         value = getattr(cfg, name)
         need(math.isfinite(value) and value >= 0, f"{name} must be a number >= 0, got {value}")

@@ -221,11 +221,21 @@ def _scalar(value: Any) -> str | int | float:
 
 
 # ---------------------------------------------------------------------- weights <-> networks
-def weights_message(module, *, version: int, model: str) -> proto.Weights:
-    """The float32 numpy copy of ``module``'s state dict as a Weights message."""
+AVERAGE_PREFIX = "average."  # a Weights tensor of the policy average (config policy_average), not the actor
+
+
+def weights_message(module, *, version: int, model: str, average=None) -> proto.Weights:
+    """The float32 numpy copy of ``module``'s state dict as a Weights message; with ``average``
+    (the learner's policy average) its tensors ride along, their names prefixed ``average.``."""
     import torch
 
-    tensors = {name: t.detach().to("cpu", torch.float32).numpy().copy() for name, t in module.state_dict().items()}
+    def copy(net, prefix: str) -> dict[str, np.ndarray]:
+        state = net.state_dict().items()
+        return {prefix + name: t.detach().to("cpu", torch.float32).numpy().copy() for name, t in state}
+
+    tensors = copy(module, "")
+    if average is not None:
+        tensors.update(copy(average, AVERAGE_PREFIX))
     return proto.Weights(version=int(version), model=model, tensors=tensors)
 
 
@@ -234,14 +244,19 @@ def nonfinite_tensors(weights: proto.Weights) -> list[str]:
     return [name for name, t in weights.tensors.items() if not np.isfinite(t).all()]
 
 
-def load_weights(module, weights: proto.Weights, *, model: str) -> None:
-    """Copy ``weights`` into ``module``; ValueError naming the problem if they are another model's."""
+def load_weights(module, weights: proto.Weights, *, model: str, delivered: bool = False) -> None:
+    """Copy ``weights`` into ``module``: the actor's tensors (what actors explore with), or with
+    ``delivered`` the policy the run delivers (the policy average where the message has one, which
+    the evaluator plays); ValueError naming the problem if they are another model's."""
     import torch
 
     if weights.model != model:
         raise ValueError(f"weights version {weights.version} are of model {weights.model!r}, "
                          f"this process runs {model!r}")
-    state = {name: torch.from_numpy(np.array(t)) for name, t in weights.tensors.items()}
+    averaged = {name[len(AVERAGE_PREFIX):]: t for name, t in weights.tensors.items() if name.startswith(AVERAGE_PREFIX)}
+    actor = {name: t for name, t in weights.tensors.items() if not name.startswith(AVERAGE_PREFIX)}
+    chosen = averaged if delivered and averaged else actor
+    state = {name: torch.from_numpy(np.array(t)) for name, t in chosen.items()}
     try:
         module.load_state_dict(state)
     except RuntimeError as err:

@@ -146,10 +146,13 @@ def load_policy(checkpoint: str, scenario: str | None = None):
         raise ValueError(f"checkpoint {checkpoint}: its config says model {cfg.model!r} but it holds "
                          f"{payload['model']!r}")
     trained_on = cfg.scenario
-    cfg = replace(cfg, scenario=scenario or cfg.scenario, device="cpu")
+    # the delivered policy (the weight average where the run kept one) becomes this learner's actor
+    saved = payload["state"]["learner"]
+    delivered = saved.get("actor_average", saved["actor"])
+    cfg = replace(cfg, scenario=scenario or cfg.scenario, device="cpu", policy_average=0.0)
     learner = build_learner(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
     try:
-        learner.actor.load_state_dict(payload["state"]["learner"]["actor"])
+        learner.actor.load_state_dict(delivered)
     except RuntimeError as err:  # e.g. fc, whose size is tied to the team it was trained on
         raise ValueError(f"checkpoint {checkpoint} ({cfg.model}, trained on {trained_on}) cannot command "
                          f"{cfg.scenario}: {str(err).splitlines()[0]}") from None

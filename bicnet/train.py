@@ -46,7 +46,8 @@ def build_learner(cfg, env: CombatEnv) -> Learner:
     return Learner(actor, critic, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma, tau=cfg.tau,
                    device=_device(cfg.device), reward_scale=cfg.reward_scale, grad_clip=cfg.grad_clip or None,
                    action_reg=cfg.action_reg, critic2=critic2, target_noise=cfg.target_noise,
-                   target_noise_clip=cfg.target_noise_clip, policy_delay=cfg.policy_delay)
+                   target_noise_clip=cfg.target_noise_clip, policy_delay=cfg.policy_delay,
+                   policy_average=cfg.policy_average)
 
 
 def _device(name: str) -> str:
@@ -61,7 +62,7 @@ def evaluate_policy(learner: Learner, cfg, episodes: int, seed: int = 1_000_000,
     won = np.full(episodes, -1, np.int8)
     while (won < 0).any():
         episode = env.episode.copy()
-        step = env.step(learner.act(obs, alive))
+        step = env.step(learner.act(obs, alive, policy=True))
         for slot in np.flatnonzero(step.done & (episode < episodes)):
             won[episode[slot]] = step.won[slot]
         obs, alive = step.obs, step.alive

@@ -41,7 +41,8 @@ class Evaluator:
                  episodes: int | None = None, tracker=None, gif: bool = True):
         from bicnet.train import build_env, build_learner
 
-        self.cfg = replace(cfg, device="cpu")
+        # the weights it loads are the delivered policy (the average, if any) into a plain actor
+        self.cfg = replace(cfg, device="cpu", policy_average=0.0)
         self.coord, self.out_dir, self.every, self.tracker, self.gif = coord, Path(out_dir), every, tracker, gif
         self.episodes = episodes or cfg.eval_episodes
         self.policy = build_learner(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
@@ -68,7 +69,7 @@ class Evaluator:
         """Play the games, record the GIF, write the result to Redis (and the GIF to MLflow)."""
         from bicnet.train import evaluate_policy
 
-        co.load_weights(self.policy.actor, weights, model=self.cfg.model)
+        co.load_weights(self.policy.actor, weights, model=self.cfg.model, delivered=True)
         win = evaluate_policy(self.policy, self.cfg, self.episodes)
         gif = ""
         if self.gif:

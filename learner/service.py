@@ -140,7 +140,8 @@ class LearnerService:
     # ------------------------------------------------------------------ weights
     def publish(self) -> bool:
         """Publish the actor's weights as the next version; False (and counted) if any is not finite."""
-        weights = co.weights_message(self.learner.actor, version=self.version + 1, model=self.cfg.model)
+        weights = co.weights_message(self.learner.actor, version=self.version + 1, model=self.cfg.model,
+                                     average=self.learner.actor_average)
         bad = co.nonfinite_tensors(weights)
         if bad:
             self.nonfinite_refused += 1

@@ -466,11 +466,48 @@ def test_policy_delay_steps_the_actor_and_the_targets_every_other_update():
             assert moved(k, name) == actor_steps, (k, name)
 
 
-def test_a_twin_critic_state_is_refused_by_a_learner_without_one():
-    with pytest.raises(ValueError, match="twin critic"):
-        make_learner().load_state_dict(make_learner(twin=True).state_dict())
-    with pytest.raises(ValueError, match="twin critic"):
-        make_learner(twin=True).load_state_dict(make_learner().state_dict())
+@pytest.mark.parametrize("option, what", [({"twin": True}, "twin critic"), ({"policy_average": 0.1}, "policy average")])
+def test_a_state_with_an_optional_part_is_refused_by_a_learner_without_it(option, what):
+    with pytest.raises(ValueError, match=what):
+        make_learner().load_state_dict(make_learner(**option).state_dict())
+    with pytest.raises(ValueError, match=what):
+        make_learner(**option).load_state_dict(make_learner().state_dict())
+
+
+# ---------------------------------------------------------------------------- the policy average
+def test_the_policy_average_is_the_mean_of_the_actors_then_a_moving_average():
+    batch = make_batch()
+    learner = make_learner(policy_average=0.25)
+    assert learner.policy is learner.actor_average
+    snapshots, expected = [], None
+    for k in range(1, 7):
+        learner.update(batch)
+        snapshots.append(params(learner.actor))
+        if k <= 4:  # 1 / k >= 0.25: the plain mean of the actors so far
+            expected = [torch.stack(ps).mean(0) for ps in zip(*snapshots, strict=True)]
+        else:  # then the exponential moving average at 0.25
+            expected = [0.75 * e + 0.25 * a for e, a in zip(expected, snapshots[-1], strict=True)]
+        for got, want in zip(params(learner.actor_average), expected, strict=True):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    assert learner.averaged == 6
+    obs, alive = make_batch()["obs"], make_batch()["alive"]
+    assert not np.array_equal(learner.act(obs, alive), learner.act(obs, alive, policy=True))
+    with torch.no_grad():
+        np.testing.assert_array_equal(learner.act(obs, alive, policy=True),
+                                      learner.actor_average(torch.as_tensor(obs), torch.as_tensor(alive)).numpy())
+
+
+def test_the_policy_average_leaves_training_as_it_was():
+    batch = make_batch()
+    plain, averaging = make_learner(), make_learner(policy_average=0.01, policy_delay=2)
+    plain.policy_delay = 2
+    for _ in range(4):
+        assert plain.update(batch) == averaging.update(batch)
+    assert averaging.averaged == 2  # one average step per actor step
+    for name, ps in all_params(plain).items():
+        for p, q in zip(ps, all_params(averaging)[name], strict=True):
+            assert torch.equal(p, q), name
+    assert plain.policy is plain.actor
 
 
 def test_td3_options_are_checked():
@@ -478,6 +515,8 @@ def test_td3_options_are_checked():
         make_learner(policy_delay=0)
     with pytest.raises(ValueError, match="target_noise"):
         make_learner(target_noise=-0.1)
+    with pytest.raises(ValueError, match="policy_average"):
+        make_learner(policy_average=1.0)
 
 
 # ---------------------------------------------------------------------------- save / restore

@@ -140,6 +140,25 @@ def test_weights_of_a_network_round_trip_and_refusals():
     assert co.nonfinite_tensors(msg) == ["1.bias"]
 
 
+def test_weights_carry_the_policy_average_which_only_the_delivered_load_takes():
+    def net(fill: float):
+        module = torch.nn.Linear(3, 2)
+        with torch.no_grad():
+            for p in module.parameters():
+                p.fill_(fill)
+        return module
+    msg = proto.decode(proto.encode_bytes(co.weights_message(net(1.0), version=1, model="bicnet", average=net(2.0))),
+                       expect=proto.Weights)
+    assert set(msg.tensors) == {"weight", "bias", "average.weight", "average.bias"}
+    explorer, evaluator = net(0.0), net(0.0)
+    co.load_weights(explorer, msg, model="bicnet")  # actors explore with the actor itself
+    co.load_weights(evaluator, msg, model="bicnet", delivered=True)  # the evaluator plays the average
+    assert float(explorer.weight.detach()[0, 0]) == 1.0 and float(evaluator.weight.detach()[0, 0]) == 2.0
+    plain = co.weights_message(net(1.0), version=2, model="bicnet")
+    co.load_weights(evaluator, plain, model="bicnet", delivered=True)  # no average: the actor is the policy
+    assert float(evaluator.weight.detach()[0, 0]) == 1.0
+
+
 def test_backoff_doubles_up_to_the_cap_and_logs_each_outage_once(caplog):
     now = [0.0]
     backoff = co.Backoff("thing", initial=0.5, max_delay=2.0, clock=lambda: now[0])

@@ -69,12 +69,13 @@ def run_cli(capsys, *argv):
 
 
 # ---------------------------------------------------------------------------- resume == uninterrupted
-TD3 = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2}
+STABILISERS = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2, "policy_average": 0.01}
 
 
-# gmezo: its zero-order exploration state too; td3: the twin critic, the target noise's draws, the delay
-@pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", TD3)],
-                         ids=["bicnet", "gmezo", "td3"])
+# gmezo: its zero-order exploration state too; stabilisers: the twin critic, the target noise's draws, the
+# policy delay and the policy average
+@pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", STABILISERS)],
+                         ids=["bicnet", "gmezo", "stabilisers"])
 def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, model, extra):
     whole = train(tiny_cfg(tmp_path / "whole", model=model, **extra), steps=64, progress=False)
 
@@ -98,8 +99,9 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
     saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model=model)["state"]
     saved.pop("evaluations")
     assert_same(a, saved, "checkpoint")
-    if extra:  # the twin critic was trained and saved with the rest
-        assert "critic2" in saved["learner"] and whole.learner.critic2 is not None
+    if extra:  # the twin critic and the policy average were trained and saved with the rest
+        assert "critic2" in saved["learner"] and "actor_average" in saved["learner"]
+        assert whole.learner.averaged == 25  # 50 updates, an actor step every other one
     if model == "gmezo":  # rounds of episodes ended, and each moved the critic's last layer and its noise
         assert whole.zero_order.baseline is not None and len(whole.episodes) >= cfg.num_envs
         assert whole.noise.sigma == 0.0  # parameter-space exploration: no OU noise
@@ -262,6 +264,26 @@ def test_record_plays_a_checkpoints_greedy_policy_into_a_gif(capsys, cli_run, tm
     assert int(r.length[0]) == int(line.group(2))
     with Image.open(out) as im:
         assert im.n_frames == int(line.group(2)) + 1
+
+
+def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
+    """eval and record play the run's policy average, not the last actor; the serial trainer's
+    evaluations played it too."""
+    from bicnet.evaluate import load_policy
+
+    trainer = train(tiny_cfg(tmp_path, policy_average=0.05), steps=64, progress=False)
+    learner, cfg = load_policy(tmp_path / "checkpoint.pt")
+    assert cfg.policy_average == 0.0 and learner.actor_average is None  # a plain actor, holding the average
+    delivered = params_of(learner.actor)
+    assert all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor_average), strict=True))
+    assert not all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor), strict=True))
+    env = trainer.env
+    np.testing.assert_array_equal(learner.act(env.observe(), env.alive),
+                                  trainer.learner.act(env.observe(), env.alive, policy=True))
+
+
+def params_of(module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
 
 
 @pytest.fixture(scope="module")
