@@ -255,3 +255,22 @@ def test_a_gmezo_learner_steps_its_zero_order_exploration_on_the_actors_episodes
     assert a["baseline"] == b["baseline"] and a["returns"] == b["returns"]
     assert all(torch.equal(x, y) for x, y in zip(a["directions"], b["directions"], strict=True))
     assert again.learner.critic.noisy_layers()[0].perturbed  # the round's noise is back on the critic
+
+
+def test_with_a_policy_average_actors_explore_with_the_actor_and_the_evaluator_plays_the_average(
+        tmp_path, redis_server, mlflow_uri):
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri, policy_average=0.05)
+    _train(service, actor, 12)
+    assert service.learner.averaged == 12
+    assert service.publish()
+    while not actor.refresh_weights():
+        pass
+    coord = co.Coordinator(redis_server.url)
+    evaluator = Evaluator(cfg, coord, tmp_path / "eval", gif=False)
+    assert evaluator.poll(coord.watch_weights())["version"] == service.version
+
+    def same(a, b) -> bool:
+        return all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
+    assert same(actor.policy.actor, service.learner.actor)
+    assert same(evaluator.policy.actor, service.learner.actor_average)
+    assert not same(service.learner.actor, service.learner.actor_average)
