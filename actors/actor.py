@@ -122,7 +122,7 @@ class Actor:
         """One batched env step (see the module docstring); returns the transition batch sent."""
         self.refresh_weights()
         self.noise.sigma = self.sigma()
-        r, batch = explore(self.env, self.policy.act, self.noise, self.obs, self.alive)
+        r, batch = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.actor.periodic)
         self.send(batch)
         self.obs, self.alive = r.obs, r.alive
         self.env_steps += self.cfg.num_envs

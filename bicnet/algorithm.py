@@ -76,8 +76,11 @@ def saturation_penalty(actor: nn.Module, actions: torch.Tensor, alive: torch.Ten
     attack entry toward the greedy threshold 0.5, learned nothing on 3m_vs_1sz in 20,000 steps,
     where this one wins 0.98 at 16,000: docs/training.md.) Entries pinned at ``low`` on purpose
     (dead agents, entries beyond a type's action size) sit at the clamp and get no gradient.
+    Circular entries (``actor.periodic``) wrap around and have no saturated end: they are left out.
     """
     unit = (actions - actor.low) / (actor.high - actor.low)
+    if actor.periodic is not None:
+        unit = unit[..., ~actor.periodic_mask]
     return _masked_mean(torch.logit(unit, eps=1e-6).pow(2).mean(-1), alive)
 
 
@@ -169,11 +172,13 @@ class Learner:
     def _smoothed(self, action: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
         """TD3's target smoothing: clipped Gaussian noise on the living agents' target actions.
         Drawn from torch's CPU generator, which checkpoints hold, so a resumed run draws the same."""
-        span = self.actor_target.high - self.actor_target.low
+        net = self.actor_target
+        span = net.high - net.low
         noise = torch.randn(action.shape).to(action.device) * self.target_noise
-        noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip) * span
-        noisy = torch.clamp(action + noise, self.actor_target.low, self.actor_target.high)
-        return torch.where(alive[..., None], noisy, action)
+        noisy = action + noise.clamp(-self.target_noise_clip, self.target_noise_clip) * span
+        if net.periodic is not None:  # a circular entry wraps around instead of being clipped
+            noisy = torch.where(net.periodic_mask, net.low + torch.remainder(noisy - net.low, span), noisy)
+        return torch.where(alive[..., None], torch.clamp(noisy, net.low, net.high), action)
 
     def critic_targets(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
         """``y_i = r_i + λ (1 - done) alive'_i Q'_i(s', a'(s'))`` (B, N); with a twin critic

@@ -67,6 +67,8 @@ class TrainConfig:
     """recurrent cell of the bidirectional communication layer"""
     hidden: int = 32
     """hidden units per layer (and per RNN direction)"""
+    circular_angle: bool = False
+    """the actor's angle wraps around (no saturated end at west) and critics see it as (cos, sin)"""
 
     # --- optimisation (Algorithm 1) ---
     batch_size: int = 32

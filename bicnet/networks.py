@@ -11,6 +11,14 @@ Every network works on an explicit agent axis:
 ``action = low + (high - low) * sigmoid(x)`` (clamped to [low, high] against float rounding), so
 the result can go straight to ``CombatEnv.step`` or ``GuessingEnv.step``.
 
+Circular entries. ``periodic`` (length A, optional) marks entries whose range is one turn of a
+circle, such as the combat action's angle. The sigmoid would put the direction at the two ends
+of the range, ±π (for our side, placed west: away from the enemy), where it saturates and its
+gradient vanishes. A periodic entry instead spans two turns and wraps,
+``low + (high - low) · ((2 sigmoid(x) - 1/2) mod 1)``: 0 still means x = 0, and every direction is
+reached with |x| ≤ 1.1. Critics (and GMEZO's recurrence) see it as ``(cos, sin)`` of the angle,
+so the two ends of the range, one direction, are one input.
+
 Dead agents. Before any communication between agents, a dead agent's per-agent features (its
 encoder output; for GMEZO also the action it passes on; for FC its observation and action) are
 set to zero, so nothing a dead agent observes (or, in the critic, is said to do) reaches a
@@ -85,6 +93,7 @@ COMM_STEPS = 2  # CommNet's K
 SL_MLP_HIDDEN = 10  # Table 2's "supervised MLP with 10 hidden nodes"
 
 _IntSeq = Sequence[int] | np.ndarray | torch.Tensor | None
+_BoolSeq = Sequence[bool] | np.ndarray | None
 
 
 # ---------------------------------------------------------------------------- building blocks
@@ -168,6 +177,16 @@ def _check_type_ids(type_ids, n_types: int | None) -> list[int]:
     return ids
 
 
+def _check_periodic(periodic, action_dim: int) -> list[bool]:
+    """``periodic`` as A bools (all False for None), or ValueError naming the problem."""
+    if periodic is None:
+        return [False] * action_dim
+    flags = np.asarray(periodic)
+    if flags.dtype != np.bool_ or flags.shape != (action_dim,):
+        raise ValueError(f"periodic must be {action_dim} bools (one per action entry), got {periodic!r}")
+    return [bool(f) for f in flags]
+
+
 def _check_action_dims(action_dims, action_dim: int) -> list[int]:
     dims = _int_list(action_dims, "action_dims")
     if min(dims) < 1 or max(dims) > action_dim:
@@ -189,7 +208,7 @@ class _TeamNet(nn.Module):
     model = ""  # the name in MODELS
 
     def __init__(self, obs_dim: int, action_low, action_high, *, n_agents: int, hidden: int = 64,
-                 rnn: str = "gru", type_ids: _IntSeq = None, action_dims: _IntSeq = None):
+                 rnn: str = "gru", type_ids: _IntSeq = None, action_dims: _IntSeq = None, periodic: _BoolSeq = None):
         super().__init__()
         _check_common(obs_dim, n_agents, hidden, rnn)
         low, high = _action_range(action_low, action_high)
@@ -197,6 +216,11 @@ class _TeamNet(nn.Module):
         self.n_agents, self.hidden, self.rnn = int(n_agents), int(hidden), rnn
         self.register_buffer("low", low)
         self.register_buffer("high", high)
+        circle = _check_periodic(periodic, self.action_dim)
+        self.periodic = tuple(circle) if any(circle) else None
+        self.register_buffer("periodic_mask", torch.tensor(circle) if self.periodic else None, persistent=False)
+        # what critics and GMEZO's recurrence see of an action: A entries, one more (the sine) per circular one
+        self.action_features = self.action_dim + sum(circle)
 
         ids = None if type_ids is None else _check_type_ids(type_ids, None)
         dims = None if action_dims is None else _check_action_dims(action_dims, self.action_dim)
@@ -241,8 +265,21 @@ class _TeamNet(nn.Module):
         return alive.to(device=obs.device, dtype=torch.bool)
 
     def normalize(self, actions: torch.Tensor) -> torch.Tensor:
-        """Actions in [low, high] mapped to [-1, 1] (what critics and GMEZO's recurrence see)."""
+        """Actions in [low, high] mapped to [-1, 1]."""
         return 2.0 * (actions - self.low) / (self.high - self.low) - 1.0
+
+    def features(self, actions: torch.Tensor, meaningful: torch.Tensor | None = None) -> torch.Tensor:
+        """What critics and GMEZO's recurrence see of actions (..., A): ``normalize``d, circular entries
+        as their angle's cosine in place and its sine appended (..., action_features); entries that
+        mean nothing (``meaningful`` False) are zeros."""
+        a = self.normalize(actions)
+        mask = meaningful
+        if self.periodic is not None:
+            turn = torch.pi * a[..., self.periodic_mask]
+            a = torch.cat([torch.where(self.periodic_mask, torch.cos(torch.pi * a), a), torch.sin(turn)], -1)
+            if mask is not None:
+                mask = torch.cat([mask, mask[..., self.periodic_mask]], -1)
+        return a if mask is None else torch.where(mask, a, torch.zeros((), dtype=a.dtype, device=a.device))
 
 
 class Actor(_TeamNet):
@@ -262,7 +299,10 @@ class Actor(_TeamNet):
         raise NotImplementedError
 
     def squash(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.clamp(self.low + (self.high - self.low) * torch.sigmoid(x), self.low, self.high)
+        unit = torch.sigmoid(x)
+        if self.periodic is not None:  # two turns, wrapped: no direction sits at a saturated end
+            unit = torch.where(self.periodic_mask, torch.remainder(2.0 * unit - 0.5, 1.0), unit)
+        return torch.clamp(self.low + (self.high - self.low) * unit, self.low, self.high)
 
     def finish(self, x: torch.Tensor, alive: torch.Tensor, meaningful: torch.Tensor | None) -> torch.Tensor:
         """Squashed actions, ``low`` for dead agents and for entries beyond an agent's action_dims."""
@@ -273,7 +313,7 @@ class Actor(_TeamNet):
 class Critic(_TeamNet):
     """Multiagent Q network: ``forward(obs (B,N,D), actions (B,N,A), alive (B,N)) -> q (B,N)``.
 
-    Subclasses implement ``q_values`` on the per-agent input ``concat(obs_i, normalize(a_i))``
+    Subclasses implement ``q_values`` on the per-agent input ``concat(obs_i, features(a_i))``
     (meaningless entries zeroed); the base zeroes dead agents' Q.
     """
 
@@ -284,10 +324,7 @@ class Critic(_TeamNet):
             raise ValueError(f"actions must be (batch, agents, {self.action_dim}) = "
                              f"{(*obs.shape[:2], self.action_dim)}, got {tuple(actions.shape)}")
         type_idx, meaningful = self._layout(obs.shape[1], obs.device, type_ids, action_dims)
-        a = self.normalize(actions)
-        if meaningful is not None:
-            a = torch.where(meaningful, a, torch.zeros((), dtype=a.dtype, device=a.device))
-        q = self.q_values(torch.cat([obs, a], -1), alive, type_idx)
+        q = self.q_values(torch.cat([obs, self.features(actions, meaningful)], -1), alive, type_idx)
         return torch.where(alive, q, torch.zeros((), dtype=q.dtype, device=q.device))
 
     def q_values(self, x: torch.Tensor, alive: torch.Tensor, type_idx: torch.Tensor | None) -> torch.Tensor:
@@ -327,7 +364,8 @@ class BiCNetCritic(Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h = self.hidden
-        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_dim, h, h], last_activation=True))
+        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h],
+                                                         last_activation=True))
         self.comm = _recurrent(self.rnn, h, h, bidirectional=True)
         self.head = PerType(self.n_types, lambda: mlp([2 * h, h, 1], last_activation=False))
 
@@ -375,7 +413,8 @@ class CommNetCritic(Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h = self.hidden
-        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_dim, h, h], last_activation=True))
+        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h],
+                                                         last_activation=True))
         self.comm = CommNet(h)
         self.head = PerType(self.n_types, lambda: nn.Linear(h, 1))
 
@@ -405,7 +444,8 @@ class IndCritic(Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h = self.hidden
-        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_dim, h, h], last_activation=True))
+        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h],
+                                                         last_activation=True))
         self.head = PerType(self.n_types, lambda: nn.Linear(h, 1))
 
     def q_values(self, x, alive, type_idx):
@@ -449,7 +489,7 @@ class FCCritic(_FixedTeam, Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         n, h = self.n_agents, self.hidden
-        self.net = mlp([n * (self.obs_dim + self.action_dim), h, h, n], last_activation=False)
+        self.net = mlp([n * (self.obs_dim + self.action_features), h, h, n], last_activation=False)
 
     def q_values(self, x, alive, type_idx):
         b, n, _ = x.shape
@@ -461,7 +501,7 @@ class FCCritic(_FixedTeam, Critic):
 class GMEZOActor(Actor):
     """Greedy MDP: agents decide in the fixed order 0..N-1, agent i after seeing agent i-1's action.
 
-    ``h_i = cell(concat(encoder(obs_i), normalize(a_{i-1})), h_{i-1})``, ``a_i = squash(head(h_i))``,
+    ``h_i = cell(concat(encoder(obs_i), features(a_{i-1})), h_{i-1})``, ``a_i = squash(head(h_i))``,
     with ``a_{-1} = 0`` and a dead agent passing on a zero action. The recurrence is forward only,
     so agent i's action depends on agents 0..i and never on later ones. A Python loop over agents.
     """
@@ -472,7 +512,7 @@ class GMEZOActor(Actor):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h, a = self.hidden, self.action_dim
         self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim, h, h], last_activation=True))
-        self.cell = (nn.GRUCell if self.rnn == "gru" else nn.LSTMCell)(h + a, h)
+        self.cell = (nn.GRUCell if self.rnn == "gru" else nn.LSTMCell)(h + self.action_features, h)
         self.head = PerType(self.n_types, lambda: mlp([h, h, a], last_activation=False))
 
     def forward(self, obs, alive, *, type_ids=None, action_dims=None):
@@ -482,7 +522,7 @@ class GMEZOActor(Actor):
         e = _masked(self.encoder(obs, type_idx), alive)
         state = obs.new_zeros(b, self.hidden)
         cell_state = obs.new_zeros(b, self.hidden)  # LSTM only
-        prev = obs.new_zeros(b, self.action_dim)
+        prev = obs.new_zeros(b, self.action_features)
         actions = []
         for i in range(n):
             x = torch.cat([e[:, i], prev], -1)
@@ -495,7 +535,7 @@ class GMEZOActor(Actor):
             a_i = self.finish(self.head(state[:, None], t_i), alive[:, i : i + 1], m_i)  # (B, 1, A)
             actions.append(a_i)
             keep = alive[:, i : i + 1, None] if m_i is None else alive[:, i : i + 1, None] & m_i
-            prev = torch.where(keep, self.normalize(a_i), torch.zeros((), dtype=obs.dtype, device=obs.device))[:, 0]
+            prev = self.features(a_i, keep.expand(-1, -1, self.action_dim))[:, 0]
         return torch.cat(actions, 1)
 
 
@@ -518,7 +558,8 @@ class GMEZOCritic(Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h = self.hidden
-        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_dim, h, h], last_activation=True))
+        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h],
+                                                         last_activation=True))
         self.comm = _recurrent(self.rnn, h, h, bidirectional=False)
         # an MLP head like BiCNet's critic; only its last layer carries the zero-order noise
         self.head = PerType(self.n_types, lambda: nn.Sequential(nn.Linear(h, h), nn.ReLU(), NoisyLinear(h, 1)))
@@ -599,22 +640,25 @@ def _check_model(model: str) -> None:
 
 
 def make_actor(model: str, obs_dim: int, action_low, action_high, *, n_agents: int, hidden: int = 64,
-               rnn: str = "gru", type_ids: _IntSeq = None, action_dims: _IntSeq = None) -> Actor:
+               rnn: str = "gru", type_ids: _IntSeq = None, action_dims: _IntSeq = None,
+               periodic: _BoolSeq = None) -> Actor:
     """The actor of ``model`` (one of ``MODELS``) for observations of ``obs_dim`` and actions in
     [``action_low``, ``action_high``] (length-A arrays). ``n_agents`` fixes the team size only for
     ``fc`` and for a given ``type_ids``/``action_dims`` layout; ``rnn`` ("gru"/"lstm") is used by
-    ``bicnet`` and ``gmezo``; ``hidden`` is unused by ``sl_mlp`` (10 units)."""
+    ``bicnet`` and ``gmezo``; ``hidden`` is unused by ``sl_mlp`` (10 units); ``periodic`` marks the
+    circular entries (the module docstring)."""
     _check_model(model)
     return _ACTORS[model](obs_dim, action_low, action_high, n_agents=n_agents, hidden=hidden, rnn=rnn,
-                          type_ids=type_ids, action_dims=action_dims)
+                          type_ids=type_ids, action_dims=action_dims, periodic=periodic)
 
 
 def make_critic(model: str, obs_dim: int, action_low, action_high, *, n_agents: int, hidden: int = 64,
-                rnn: str = "gru", type_ids: _IntSeq = None, action_dims: _IntSeq = None) -> Critic:
+                rnn: str = "gru", type_ids: _IntSeq = None, action_dims: _IntSeq = None,
+                periodic: _BoolSeq = None) -> Critic:
     """The critic of ``model`` (same arguments as ``make_actor``); ``sl_mlp`` has none."""
     _check_model(model)
     if model == "sl_mlp":
         raise ValueError("sl_mlp is the guessing game's supervised baseline (regression on the targets): "
                          "it has no critic")
     return _CRITICS[model](obs_dim, action_low, action_high, n_agents=n_agents, hidden=hidden, rnn=rnn,
-                           type_ids=type_ids, action_dims=action_dims)
+                           type_ids=type_ids, action_dims=action_dims, periodic=periodic)

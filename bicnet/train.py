@@ -39,7 +39,7 @@ def build_learner(cfg, env: CombatEnv) -> Learner:
     kinds = env.scenario.ours.unit_names
     type_ids = [sorted(set(kinds)).index(k) for k in kinds] if len(set(kinds)) > 1 else None
     common = dict(n_agents=env.n_agents, hidden=cfg.hidden, rnn=cfg.rnn, type_ids=type_ids,
-                  action_dims=space.dims)
+                  action_dims=space.dims, periodic=space.periodic if cfg.circular_angle else None)
     actor = networks.make_actor(cfg.model, env.obs_dim, space.low, space.high, **common)
     critic = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common)
     critic2 = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common) if cfg.twin_critic else None
@@ -97,15 +97,24 @@ def action_noise_sigma(cfg, env_steps: int) -> float:
     return linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, env_steps)
 
 
-def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray):
+def add_noise(action: np.ndarray, noise: np.ndarray, low, high, periodic=None) -> np.ndarray:
+    """``action + noise · (high - low)`` back in range (float32): clipped, or for the ``periodic``
+    entries wrapped around (a direction pushed past west comes back in from the other end)."""
+    noisy = action + noise * (high - low)
+    if periodic is not None:
+        noisy = np.where(periodic, low + np.mod(noisy - low, high - low), noisy)
+    return np.clip(noisy, low, high).astype(np.float32)
+
+
+def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray, periodic=None):
     """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges, as the serial
-    trainer and every actor process explore.
+    trainer and every actor process explore; entries marked ``periodic`` (the actor's circular
+    angle) wrap around, the others are clipped.
 
     Returns the ``StepResult`` and the transition batch of the step (the replay buffer's 7 fields).
     Finished combats get their noise reset.
     """
-    low, high = env.action_space.low, env.action_space.high
-    action = np.clip(act(obs, alive) + noise.sample() * (high - low), low, high).astype(np.float32)
+    action = add_noise(act(obs, alive), noise.sample(), env.action_space.low, env.action_space.high, periodic)
     r = env.step(action)
     batch = {"obs": obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
              "done": r.done & ~r.truncated, "alive": alive, "next_alive": r.next_alive}
@@ -136,7 +145,7 @@ class SerialTrainer:
     def step(self) -> dict | None:
         cfg = self.cfg
         self.noise.sigma = action_noise_sigma(cfg, self.env_steps)
-        r, batch = explore(self.env, self.learner.act, self.noise, self.obs, self.alive)
+        r, batch = explore(self.env, self.learner.act, self.noise, self.obs, self.alive, self.learner.actor.periodic)
         self.replay.insert(batch)
         for slot in np.flatnonzero(r.done):
             self.episodes.append({"won": bool(r.won[slot]), "return": float(r.episode_return[slot]),
@@ -252,7 +261,7 @@ def _learning_info(metrics: dict | None) -> str:
     return f"Q {metrics['mean_q']:+.2f}  critic loss {metrics['critic_loss']:.3g}"
 
 
-_SHAPE_KEYS = ("scenario", "hidden", "rnn", "num_envs", "replay_size")  # what a checkpoint's state is tied to
+_SHAPE_KEYS = ("scenario", "hidden", "rnn", "circular_angle", "num_envs", "replay_size")  # what a state is tied to
 
 
 def _resume(trainer: SerialTrainer, payload: dict, path: str) -> None:

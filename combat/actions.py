@@ -54,6 +54,11 @@ class ActionSpace:
     def high(self) -> np.ndarray:
         return ACTION_HIGH[: self.size]
 
+    @property
+    def periodic(self) -> np.ndarray:
+        """(A,) bool: the entries that are a direction (``angle``), whose two ends are one direction."""
+        return np.array([name == "angle" for name in ACTION_NAMES[: self.size]])
+
 
 def action_space(combat: Combat, team: int = 0) -> ActionSpace:
     t = combat.table

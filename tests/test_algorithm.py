@@ -532,3 +532,35 @@ def test_learner_state_round_trip_continues_identically():
     for name, ps in all_params(first).items():
         for p, q in zip(ps, all_params(second)[name], strict=True):
             assert torch.equal(p, q), name
+
+
+# ---------------------------------------------------------------------------- circular angle
+ANGLE = np.array([False, True, False, False])
+
+
+def test_the_saturation_penalty_leaves_a_circular_angle_out():
+    torch.manual_seed(0)
+    actor = make_actor("bicnet", D, LOW, HIGH, n_agents=N, hidden=H, periodic=ANGLE)
+    alive = torch.ones(2, N, dtype=torch.bool)
+    actions = torch.full((2, N, A), 0.5) * torch.as_tensor(HIGH - LOW) + torch.as_tensor(LOW)
+    at_west = actions.clone()
+    at_west[..., 1] = 1.0  # an end of the range, where a plain sigmoid would be saturated
+    assert float(saturation_penalty(actor, at_west, alive)) == pytest.approx(float(saturation_penalty(actor, actions,
+                                                                                                      alive)))
+    actions[..., 0] = 0.99  # the others still count
+    assert float(saturation_penalty(actor, actions, alive)) > 1.0
+
+
+def test_target_noise_wraps_a_circular_angle_around():
+    torch.manual_seed(0)
+    actor = make_actor("bicnet", D, LOW, HIGH, n_agents=N, hidden=H, periodic=ANGLE)
+    critic = make_critic("bicnet", D, LOW, HIGH, n_agents=N, hidden=H, periodic=ANGLE)
+    learner = Learner(actor, critic, target_noise=0.2, target_noise_clip=0.25)
+    action = torch.as_tensor(np.broadcast_to(0.5 * (LOW + HIGH), (4000, N, A)).copy(), dtype=torch.float32)
+    action[..., 1] = 0.95  # near west: noise beyond +0.05 must come back in at the other end
+    noisy = learner._smoothed(action, torch.ones(4000, N, dtype=torch.bool))
+    angle = noisy[..., 1]
+    assert (angle < -0.5).float().mean() > 0.2  # wrapped, not clipped at +1
+    assert (angle == 1.0).float().mean() < 0.01
+    turned = torch.remainder(angle - 0.95 + 1.0, 2.0) - 1.0  # the signed change on the circle
+    assert turned.abs().max() <= 0.25 * 2 + 1e-5

@@ -477,3 +477,55 @@ def test_cuda_matches_cpu(model, monkeypatch):
             critic_gpu.perturb(0.1, torch.Generator(device="cuda").manual_seed(0))
             critic_gpu.perturb(0.1, torch.Generator().manual_seed(0))  # a CPU generator works too
             critic_gpu.clear_perturbation()
+
+
+# ---------------------------------------------------------------------------- circular angle
+ANGLE = np.array([False, True, False, False])  # the combat action's periodic entry
+
+
+def test_a_periodic_entry_spans_two_turns_and_wraps_so_west_is_not_at_a_saturated_end():
+    actor = _actor("bicnet", periodic=ANGLE)
+    x = torch.zeros(1, 1, A)
+    for pre, angle in ((0.0, 0.0), (np.log(3.0), 1.0), (-np.log(3.0), -1.0), (np.log(5 / 3), 0.5)):
+        x[..., 1] = pre  # sigmoid 0.5 -> east (0); 0.75 / 0.25 -> west (the range's ends); 5/8 -> south (0.5)
+        got = float(actor.squash(x)[0, 0, 1])
+        assert min(abs(got - angle), 2 - abs(got - angle)) < 1e-5, (pre, got)  # +1 and -1 are one direction
+    x = torch.linspace(-30, 30, 2001)[:, None, None].expand(-1, 1, A).contiguous()
+    out = actor.squash(x)
+    assert (out >= torch.from_numpy(LOW)).all() and (out <= torch.from_numpy(HIGH)).all()
+    torch.testing.assert_close(out[..., [0, 2, 3]], torch.sigmoid(x[..., [0, 2, 3]]))  # the others: unchanged
+    # the gradient at west is that of the sigmoid's steep middle, not of its flat tail
+    west = torch.full((1, 1, A), float(np.log(3.0)), requires_grad=True)
+    (g,) = torch.autograd.grad(actor.squash(west)[0, 0, 1], west)
+    assert float(g[0, 0, 1]) > 0.7  # 2 (high - low) sigmoid'(x) = 4 * 3/16; a plain sigmoid at ±0.999: 0.002
+
+
+@pytest.mark.parametrize("model", CRITIC_MODELS)
+def test_critics_see_a_periodic_entry_as_cos_and_sin_so_both_ends_are_one_input(model):
+    critic = _critic(model, periodic=ANGLE)
+    assert critic.action_features == A + 1
+    obs, actions, alive = _inputs()
+    ends = actions.clone()
+    ends[..., 1] = 1.0
+    other = ends.clone()
+    other[..., 1] = -1.0
+    torch.testing.assert_close(critic(obs, ends, alive), critic(obs, other, alive), rtol=1e-5, atol=1e-5)
+    features = critic.features(actions)
+    torch.testing.assert_close(features[..., 1], torch.cos(torch.pi * actions[..., 1]))
+    torch.testing.assert_close(features[..., A], torch.sin(torch.pi * actions[..., 1]))
+    meaningful = torch.tensor([True, False, True, True])  # the angle means nothing: both its inputs are zero
+    masked = critic.features(actions, meaningful.expand(B, N, A))
+    assert (masked[..., 1] == 0).all() and (masked[..., A] == 0).all()
+
+
+def test_gmezo_passes_on_the_previous_agents_angle_as_cos_and_sin():
+    actor = _actor("gmezo", periodic=ANGLE)
+    obs, _, alive = _inputs()
+    out = actor(obs, alive)
+    assert out.shape == (B, N, A) and actor.cell.input_size == actor.hidden + A + 1
+
+
+def test_periodic_must_be_one_bool_per_action_entry():
+    with pytest.raises(ValueError, match="periodic must be 4 bools"):
+        _actor("bicnet", periodic=[True])
+    assert _actor("bicnet", periodic=np.zeros(A, bool)).periodic is None  # no circular entry: the plain net

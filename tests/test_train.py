@@ -68,14 +68,29 @@ def run_cli(capsys, *argv):
     return code, out, err
 
 
+# ---------------------------------------------------------------------------- exploration noise
+def test_exploration_noise_wraps_the_circular_angle_and_clips_the_rest():
+    from bicnet.train import add_noise
+
+    low, high = np.array([0.0, -1.0, 0.0], np.float32), np.array([1.0, 1.0, 1.0], np.float32)
+    action = np.array([[[0.9, 0.9, 0.9]]], np.float32)
+    noise = np.array([[[0.1, 0.1, 0.2]]], np.float32)  # times the ranges (1, 2, 1): +0.1, +0.2, +0.2
+    plain = add_noise(action, noise, low, high)
+    np.testing.assert_allclose(plain, [[[1.0, 1.0, 1.0]]])
+    wrapped = add_noise(action, noise, low, high, periodic=np.array([False, True, False]))
+    np.testing.assert_allclose(wrapped, [[[1.0, -0.9, 1.0]]], atol=1e-6)  # 0.9 + 0.2 = 1.1 -> -0.9 on the circle
+    assert wrapped.dtype == np.float32
+
+
 # ---------------------------------------------------------------------------- resume == uninterrupted
 STABILISERS = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2, "policy_average": 0.01}
 
 
 # gmezo: its zero-order exploration state too; stabilisers: the twin critic, the target noise's draws, the
 # policy delay and the policy average
-@pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", STABILISERS)],
-                         ids=["bicnet", "gmezo", "stabilisers"])
+@pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", STABILISERS),
+                                          ("bicnet", {"circular_angle": True})],
+                         ids=["bicnet", "gmezo", "stabilisers", "circular"])
 def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, model, extra):
     whole = train(tiny_cfg(tmp_path / "whole", model=model, **extra), steps=64, progress=False)
 
@@ -99,12 +114,14 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
     saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model=model)["state"]
     saved.pop("evaluations")
     assert_same(a, saved, "checkpoint")
-    if extra:  # the twin critic and the policy average were trained and saved with the rest
+    if extra == STABILISERS:  # the twin critic and the policy average were trained and saved with the rest
         assert "critic2" in saved["learner"] and "actor_average" in saved["learner"]
         assert whole.learner.averaged == 25  # 50 updates, an actor step every other one
     if model == "gmezo":  # rounds of episodes ended, and each moved the critic's last layer and its noise
         assert whole.zero_order.baseline is not None and len(whole.episodes) >= cfg.num_envs
         assert whole.noise.sigma == 0.0  # parameter-space exploration: no OU noise
+    if extra.get("circular_angle"):
+        assert whole.learner.actor.periodic == (False, True, False)
 
 
 def test_resume_mid_fight_before_learning_starts_steps_in_lockstep(tmp_path):
