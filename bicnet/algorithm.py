@@ -194,7 +194,8 @@ class Learner:
             return self.reward_scale * b["reward"] + self.gamma * keep * next_q
 
     def update(self, batch: dict[str, np.ndarray], weights: np.ndarray | None = None) -> UpdateMetrics:
-        """One critic step, one actor step and the soft target updates on a minibatch.
+        """One step of each critic, and every ``policy_delay``-th update (each, by default) one actor
+        step and the soft target updates, on a minibatch.
 
         ``weights`` (B,): importance-sampling weights of a prioritised replay (Schaul et al. 2016),
         which scale each transition's share of the critic's loss; None for uniform sampling."""
@@ -210,7 +211,7 @@ class Learner:
                 squared = squared * torch.as_tensor(weights, dtype=torch.float32, device=self.device)[:, None]
             loss = _masked_mean(squared, alive)
             norm = _step(opt, loss, critic.parameters(), self.grad_clip)
-            if index == 0:  # the first critic's figures are the ones reported (and its q the priorities')
+            if index == 0:  # the first critic's figures are reported (PER's priorities use it too)
                 q, critic_loss, critic_norm = q_i, loss, norm
 
         if self.updates % self.policy_delay == 0:
