@@ -327,6 +327,12 @@ class Critic(_TeamNet):
         q = self.q_values(torch.cat([obs, self.features(actions, meaningful)], -1), alive, type_idx)
         return torch.where(alive, q, torch.zeros((), dtype=q.dtype, device=q.device))
 
+    def pair_encoder(self) -> PerType:
+        """The per-agent (per-type) encoder of ``concat(obs_i, features(a_i))`` that BiCNet's, CommNet's,
+        IND's and GMEZO's critics start with: two ReLU layers of ``hidden`` units."""
+        h = self.hidden
+        return PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h], last_activation=True))
+
     def q_values(self, x: torch.Tensor, alive: torch.Tensor, type_idx: torch.Tensor | None) -> torch.Tensor:
         raise NotImplementedError
 
@@ -364,8 +370,7 @@ class BiCNetCritic(Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h = self.hidden
-        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h],
-                                                         last_activation=True))
+        self.encoder = self.pair_encoder()
         self.comm = _recurrent(self.rnn, h, h, bidirectional=True)
         self.head = PerType(self.n_types, lambda: mlp([2 * h, h, 1], last_activation=False))
 
@@ -413,8 +418,7 @@ class CommNetCritic(Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h = self.hidden
-        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h],
-                                                         last_activation=True))
+        self.encoder = self.pair_encoder()
         self.comm = CommNet(h)
         self.head = PerType(self.n_types, lambda: nn.Linear(h, 1))
 
@@ -444,8 +448,7 @@ class IndCritic(Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h = self.hidden
-        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h],
-                                                         last_activation=True))
+        self.encoder = self.pair_encoder()
         self.head = PerType(self.n_types, lambda: nn.Linear(h, 1))
 
     def q_values(self, x, alive, type_idx):
@@ -558,8 +561,7 @@ class GMEZOCritic(Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         h = self.hidden
-        self.encoder = PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h],
-                                                         last_activation=True))
+        self.encoder = self.pair_encoder()
         self.comm = _recurrent(self.rnn, h, h, bidirectional=False)
         # an MLP head like BiCNet's critic; only its last layer carries the zero-order noise
         self.head = PerType(self.n_types, lambda: nn.Sequential(nn.Linear(h, h), nn.ReLU(), NoisyLinear(h, 1)))
