@@ -11,7 +11,9 @@ Loading uses only ``torch.load(path, map_location="cpu", weights_only=True)``, w
 arbitrary pickled objects. So that numpy data still loads that way, ``save_checkpoint`` encodes
 
 * numpy arrays as small tagged dicts holding a tensor (or the raw bytes for dtypes torch lacks),
-  their dtype string and shape; numpy scalars likewise;
+  their dtype string and shape; numpy scalars likewise. Arrays of ``compress.COMPRESS_FROM``
+  bytes (1 MiB) and more, in practice the replay, are stored as a Zstandard frame instead: a
+  5m_vs_5m checkpoint with a full replay went from 826 MB to about 40 MB;
 * ``numpy.random.Generator`` / ``RandomState`` objects as their bit generator's state (a dict of
   Python ints, with numpy arrays for MT19937's key);
 
@@ -33,6 +35,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from bicnet import compress
+
 FORMAT = "bicnet-checkpoint"
 VERSION = 1
 _TAG = "__bicnet__"  # key marking an encoded numpy object; reserved in payload dicts
@@ -53,7 +57,10 @@ def _encode_array(arr: np.ndarray, where: str) -> dict[str, Any]:
     if arr.dtype.hasobject or arr.dtype.fields is not None or arr.dtype.subdtype is not None:
         raise TypeError(f"{where}: numpy arrays of dtype {arr.dtype} cannot be checkpointed")
     arr = np.asarray(arr, order="C")  # not ascontiguousarray, which turns 0-d arrays into 1-d
-    if arr.dtype in _TORCH_NATIVE:
+    if arr.nbytes >= compress.COMPRESS_FROM:
+        data = torch.frombuffer(bytearray(compress.pack(arr)), dtype=torch.uint8)
+        kind = "zstd"
+    elif arr.dtype in _TORCH_NATIVE:
         data = torch.from_numpy(arr.copy())
         kind = "tensor"
     else:  # e.g. uint16/uint32/uint64, big-endian, strings: keep the exact bytes
@@ -107,6 +114,10 @@ def _decode_array(d: dict[str, Any]) -> np.ndarray:
         if arr.dtype != dtype:
             raise ValueError(f"array stored as {arr.dtype}, expected {dtype}")
         return arr.reshape(shape).copy()
+    if d["kind"] == "zstd":
+        return compress.unpack(data.numpy(), dtype, shape)
+    if d["kind"] != "bytes":
+        raise ValueError(f"unknown array encoding {d['kind']!r}")
     return np.frombuffer(data.numpy().tobytes(), dtype=dtype).reshape(shape).copy()
 
 

@@ -4,6 +4,9 @@ previous snapshot intact.
 
 Layout: ``format`` (``FORMAT``), then every entry of the server's state with nested dicts flattened
 to ``a/b`` keys and numbers stored as 0-d arrays (``load`` turns them back into Python numbers).
+Arrays of ``compress.COMPRESS_FROM`` bytes and more (the stored transitions) are one Zstandard
+frame each (``bicnet.compress``): ``a/b`` then holds the frame's bytes (uint8) and ``a/b@dtype``,
+``a/b@shape`` say what it decodes to. Format 1 (before compression) still loads.
 """
 
 from __future__ import annotations
@@ -16,7 +19,11 @@ from typing import Any
 
 import numpy as np
 
-FORMAT = 1
+from bicnet import compress
+
+FORMAT = 2  # 2: large arrays compressed
+READS = (1, 2)
+_DTYPE, _SHAPE = "@dtype", "@shape"  # key suffixes of a compressed entry's description
 
 
 def _flatten(state: dict[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
@@ -28,7 +35,22 @@ def _flatten(state: dict[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
             array = np.asarray(value)
             if array.dtype == object:
                 raise TypeError(f"snapshot entry {prefix}{key} is not numeric")  # a bug here, never user input
+            if _DTYPE in key or _SHAPE in key:
+                raise ValueError(f"snapshot entry {prefix}{key}: '@' names are reserved")  # a bug, never user input
+            if array.nbytes >= compress.COMPRESS_FROM:
+                out[prefix + key + _DTYPE] = np.array(array.dtype.str)
+                out[prefix + key + _SHAPE] = np.array(array.shape, np.int64)
+                array = np.frombuffer(compress.pack(array), np.uint8)
             out[prefix + key] = array
+    return out
+
+
+def _decompress(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``arrays`` with every compressed entry decoded (its ``@dtype`` and ``@shape`` keys gone)."""
+    out = {key: value for key, value in arrays.items() if not key.endswith((_DTYPE, _SHAPE))}
+    for key in out:
+        if key + _DTYPE in arrays:
+            out[key] = compress.unpack(out[key], str(arrays[key + _DTYPE]), tuple(arrays[key + _SHAPE].tolist()))
     return out
 
 
@@ -74,6 +96,11 @@ def load(path: str | os.PathLike) -> dict[str, Any]:
     if "format" not in arrays:
         raise ValueError(f"replay snapshot {path} is not a replay snapshot (no format entry)")
     found = int(arrays.pop("format"))
-    if found != FORMAT:
-        raise ValueError(f"replay snapshot {path} has format {found}, this server reads format {FORMAT}")
+    if found not in READS:
+        raise ValueError(f"replay snapshot {path} has format {found}, this server reads formats "
+                         f"{', '.join(map(str, READS))}")
+    try:
+        arrays = _decompress(arrays)
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"replay snapshot {path} is corrupt ({err})") from None
     return _unflatten(arrays)

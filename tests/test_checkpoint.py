@@ -144,6 +144,57 @@ def test_round_trip_noise_and_replay_states(tmp_path):
         np.testing.assert_array_equal(replay2.oldest_first()[name], value)
 
 
+def _replay_like(rows: int) -> np.ndarray:
+    """Observations shaped like a replay's: a few varying features, most of them constant zeros."""
+    obs = np.zeros((rows, 5, 200), np.float32)
+    obs[..., :20] = np.random.default_rng(1).standard_normal((rows, 5, 20))
+    return obs
+
+
+def test_large_arrays_are_stored_compressed_and_come_back_exactly(tmp_path):
+    obs = _replay_like(2000)  # 8 MB
+    ids = np.arange(300_000, dtype=np.uint64)  # a dtype torch lacks, also over the threshold
+    small = np.arange(10, dtype=np.float32)
+    path = save_checkpoint(tmp_path / "c.pt", {"model": "bicnet", "obs": obs, "ids": ids, "small": small})
+    assert path.stat().st_size < (obs.nbytes + ids.nbytes) / 4  # stored raw it would be larger than both
+    back = load_checkpoint(path)
+    for name, value in (("obs", obs), ("ids", ids), ("small", small)):
+        assert back[name].dtype == value.dtype and back[name].shape == value.shape
+        np.testing.assert_array_equal(back[name], value)
+    back["obs"][0, 0, 0] = 7.0  # a writable copy of its own
+    assert torch.load(path, weights_only=True)["obs"]["kind"] == "zstd"
+    assert torch.load(path, weights_only=True)["small"]["kind"] == "tensor"
+
+
+def _with_array_entry(tmp_path, name: str, entry: dict):
+    path = tmp_path / name
+    torch.save({"format": "bicnet-checkpoint", "version": 1, "model": "bicnet", "obs": entry}, path)
+    return path
+
+
+def test_corrupt_or_mislabelled_compressed_arrays_are_refused(tmp_path):
+    obs = _replay_like(1000)
+    good = torch.load(save_checkpoint(tmp_path / "c.pt", {"model": "bicnet", "obs": obs}), weights_only=True)["obs"]
+    flipped = good["data"].clone()
+    flipped[len(flipped) // 2] ^= 0xFF
+    cases = {
+        "flipped.pt": ({**good, "data": flipped}, "obs|corrupt|checksum"),
+        "cut.pt": ({**good, "data": good["data"][: len(good["data"]) // 2]}, "corrupt|different size"),
+        "shape.pt": ({**good, "shape": [1000, 5, 199]}, r"holds 4000000 bytes, expected 3980000"),
+        "kind.pt": ({**good, "kind": "lz9"}, "unknown array encoding 'lz9'"),
+    }
+    for name, (entry, message) in cases.items():
+        with pytest.raises(CheckpointError, match=rf"{name}.*malformed contents.*({message})"):
+            load_checkpoint(_with_array_entry(tmp_path, name, entry))
+
+
+def test_large_arrays_saved_uncompressed_by_older_versions_still_load(tmp_path):
+    obs = _replay_like(1000)
+    old = {"__bicnet__": "ndarray", "dtype": obs.dtype.str, "shape": list(obs.shape), "kind": "tensor",
+           "data": torch.from_numpy(obs.copy())}
+    np.testing.assert_array_equal(load_checkpoint(_with_array_entry(tmp_path, "old.pt", old))["obs"], obs)
+
+
 def test_config_dataclass_is_stored_as_dict(tmp_path):
     path = save_checkpoint(tmp_path / "c.pt", {"model": "fc", "config": TrainConfig(model="fc")})
     assert load_checkpoint(path)["config"]["model"] == "fc"

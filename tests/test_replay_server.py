@@ -381,6 +381,28 @@ def test_a_corrupt_or_mismatched_snapshot_is_refused_naming_the_file(tmp_path):
         ReplayServer(SPEC, 20, LOOPBACK, LOOPBACK, snapshot_path=good)
 
 
+def test_snapshot_files_compress_large_arrays_and_read_format_1(tmp_path):
+    obs = np.zeros((2000, 5, 200), np.float32)  # 8 MB, mostly constant like real observations
+    obs[..., :20] = np.random.default_rng(0).standard_normal((2000, 5, 20))
+    state = {"table": {"capacity": 2000, "storage": {"obs": obs, "done": np.zeros(2000, bool)}}}
+    size = snapshot.save(tmp_path / "s.npz", state)
+    assert size < obs.nbytes / 4
+    back = snapshot.load(tmp_path / "s.npz")
+    assert back["table"]["capacity"] == 2000 and set(back["table"]["storage"]) == {"obs", "done"}
+    np.testing.assert_array_equal(back["table"]["storage"]["obs"], obs)
+    assert back["table"]["storage"]["obs"].dtype == np.float32
+    old = tmp_path / "old.npz"  # written before compression: format 1, arrays as they are
+    np.savez(old, format=np.int64(1), **{"table/capacity": np.array(2000), "table/storage/obs": obs})
+    np.testing.assert_array_equal(snapshot.load(old)["table"]["storage"]["obs"], obs)
+    with np.load(tmp_path / "s.npz") as data:
+        entries = {key: data[key] for key in data.files}
+    blob = entries["table/storage/obs"].copy()
+    blob[len(blob) // 2] ^= 0xFF
+    np.savez(tmp_path / "bad.npz", **{**entries, "table/storage/obs": blob})
+    with pytest.raises(ValueError, match=r"bad\.npz is corrupt \(compressed array is corrupt"):
+        snapshot.load(tmp_path / "bad.npz")
+
+
 def test_snapshots_are_taken_on_a_schedule(serve, tmp_path):
     server = serve(snapshot_path=tmp_path / "s.npz", snapshot_every=0.05)
     wait_until(lambda: server.stats()["snapshots"] >= 2)
