@@ -1,7 +1,7 @@
 """One actor: a batch of combats stepped with the current policy plus its own OU noise.
 
 ``Actor.step()`` is one batched env step: pick up a newer weights version if one was announced,
-act, send the transitions to the replay (any object with ``.add(batch)``: a ``replay.client.ReplayAdder``
+act, send the transitions (n-step ones with ``n_step > 1``, ``bicnet/nstep.py``) to the replay (any object with ``.add(batch)``: a ``replay.client.ReplayAdder``
 or, serially in one process, an in-process buffer's adder), report finished episodes and, when
 due, a heartbeat. The same class runs inside ``bicnet actors``' child processes and, in tests and
 debugging, directly in one process.
@@ -29,6 +29,7 @@ import numpy as np
 import proto
 from bicnet.coordination import REDIS_ERRORS, Backoff, Coordinator, load_weights
 from bicnet.noise import OUNoise
+from bicnet.nstep import NStepTransitions
 from bicnet.replay_buffer import Batch
 from bicnet.train import action_noise_sigma, build_env, build_learner, explore  # noqa: F401 (explore: API)
 
@@ -70,6 +71,7 @@ class Actor:
         self.policy = build_learner(self.cfg, self.env)  # only its actor network is used
         shape = (self.cfg.num_envs, self.env.n_agents, self.env.action_space.size)
         self.noise = OUNoise(shape, theta=self.cfg.ou_theta, sigma=self.cfg.ou_sigma, seed=self.seed)
+        self.n_step = NStepTransitions(self.cfg.n_step, self.cfg.gamma)
         self.obs, self.alive = self.env.observe(), self.env.alive
         self.weights_version = -1  # -1: the network's random initialisation, never published
         self.env_steps = 0
@@ -119,11 +121,14 @@ class Actor:
         return self.noise_factor * action_noise_sigma(self.cfg, self.env_steps * self.num_actors)
 
     def step(self) -> Batch:
-        """One batched env step (see the module docstring); returns the transition batch sent."""
+        """One batched env step (see the module docstring); returns its one-step transition batch (what
+        is sent: the same, or with ``n_step > 1`` the n-step transitions that became complete)."""
         self.refresh_weights()
         self.noise.sigma = self.sigma()
         r, batch = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.actor.periodic)
-        self.send(batch)
+        ready = self.n_step.push(batch, r.done)
+        if ready is not None:
+            self.send(ready)
         self.obs, self.alive = r.obs, r.alive
         self.env_steps += self.cfg.num_envs
         for slot in np.flatnonzero(r.done):

@@ -83,6 +83,8 @@ class TrainConfig:
     """discount factor (the paper's lambda), in (0, 1)"""
     tau: float = 0.01
     """soft target-network update rate, in (0, 1]"""
+    n_step: int = 1
+    """steps of reward per replay entry: n-step returns, bootstrapped with gamma^n (1: the paper)"""
     updates_per_step: int = 2
     """gradient updates per batched env step once learning has started"""
     reward_scale: float = 10.0
@@ -233,7 +235,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             errors.append(message)
 
     for name in ("max_steps", "frame_skip", "reward_k", "hidden", "batch_size", "updates_per_step", "policy_delay",
-                 "replay_size", "num_envs", "total_steps", "ou_decay_steps", "eval_every",
+                 "replay_size", "n_step", "num_envs", "total_steps", "ou_decay_steps", "eval_every",
                  "eval_episodes", "checkpoint_every"):
         need(getattr(cfg, name) >= 1, f"{name} must be a positive integer, got {getattr(cfg, name)}")
     need(cfg.learning_starts >= 0, f"learning_starts must be >= 0, got {cfg.learning_starts}")

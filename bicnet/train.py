@@ -25,6 +25,7 @@ from bicnet import networks
 from bicnet.algorithm import Learner, ZeroOrderExploration
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.noise import OUNoise, linear_schedule
+from bicnet.nstep import NStepTransitions
 from bicnet.replay_buffer import ReplaySpec, UniformReplay
 from combat.env import CombatEnv
 
@@ -43,7 +44,9 @@ def build_learner(cfg, env: CombatEnv) -> Learner:
     actor = networks.make_actor(cfg.model, env.obs_dim, space.low, space.high, **common)
     critic = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common)
     critic2 = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common) if cfg.twin_critic else None
-    return Learner(actor, critic, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma, tau=cfg.tau,
+    # n-step replay entries already hold n discounted rewards: bootstrap n steps ahead
+    return Learner(actor, critic, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma ** cfg.n_step,
+                   tau=cfg.tau,
                    device=_device(cfg.device), reward_scale=cfg.reward_scale, grad_clip=cfg.grad_clip or None,
                    action_reg=cfg.action_reg, critic2=critic2, target_noise=cfg.target_noise,
                    target_noise_clip=cfg.target_noise_clip, policy_delay=cfg.policy_delay,
@@ -134,6 +137,7 @@ class SerialTrainer:
         self.noise = OUNoise((cfg.num_envs, self.env.n_agents, space.size), theta=cfg.ou_theta, sigma=cfg.ou_sigma,
                              seed=cfg.seed)
         self.replay = UniformReplay(cfg.replay_size, ReplaySpec(self.env.n_agents, self.env.obs_dim, space.size))
+        self.n_step = NStepTransitions(cfg.n_step, cfg.gamma)
         self.zero_order = zero_order_exploration(cfg, self.learner)
         self.rng = np.random.default_rng(cfg.seed)
         self.env_steps = 0
@@ -146,7 +150,9 @@ class SerialTrainer:
         cfg = self.cfg
         self.noise.sigma = action_noise_sigma(cfg, self.env_steps)
         r, batch = explore(self.env, self.learner.act, self.noise, self.obs, self.alive, self.learner.actor.periodic)
-        self.replay.insert(batch)
+        batch = self.n_step.push(batch, r.done)
+        if batch is not None:
+            self.replay.insert(batch)
         for slot in np.flatnonzero(r.done):
             self.episodes.append({"won": bool(r.won[slot]), "return": float(r.episode_return[slot]),
                                   "length": int(r.length[slot]), "env_steps": self.env_steps})
@@ -170,7 +176,7 @@ class SerialTrainer:
     def state_dict(self) -> dict:
         return {
             "learner": self.learner.state_dict(), "noise": self.noise.state_dict(),
-            "replay": self.replay.state_dict(), "rng": self.rng.bit_generator.state,
+            "replay": self.replay.state_dict(), "n_step": self.n_step.state_dict(), "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(), "env_steps": self.env_steps,
             "episodes": self.episodes, "evaluations": self.evaluations,
             "env": _env_state(self.env), "obs": self.obs, "alive": self.alive,
@@ -181,6 +187,8 @@ class SerialTrainer:
         self.learner.load_state_dict(state["learner"])
         self.noise.load_state_dict(state["noise"])
         self.replay.load_state_dict(state["replay"])
+        if "n_step" in state:  # older checkpoints: one-step, nothing waiting
+            self.n_step.load_state_dict(state["n_step"])
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
         self.env_steps = int(state["env_steps"])

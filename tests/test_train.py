@@ -89,8 +89,8 @@ STABILISERS = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2, "pol
 # gmezo: its zero-order exploration state too; stabilisers: the twin critic, the target noise's draws, the
 # policy delay and the policy average
 @pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", STABILISERS),
-                                          ("bicnet", {"circular_angle": True})],
-                         ids=["bicnet", "gmezo", "stabilisers", "circular"])
+                                          ("bicnet", {"circular_angle": True}), ("bicnet", {"n_step": 3})],
+                         ids=["bicnet", "gmezo", "stabilisers", "circular", "nstep"])
 def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, model, extra):
     whole = train(tiny_cfg(tmp_path / "whole", model=model, **extra), steps=64, progress=False)
 
@@ -101,7 +101,9 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
     resumed = train(cfg, steps=64, resume=str(tmp_path / "split" / "checkpoint.pt"), progress=False)
 
     assert whole.env_steps == resumed.env_steps == 64
-    assert whole.learner.updates == resumed.learner.updates == 50  # 25 batched steps, 2 updates each
+    assert whole.learner.updates == resumed.learner.updates
+    if "n_step" not in extra:  # n-step: the replay fills later (the first windows, the truncated ones)
+        assert whole.learner.updates == 50  # 25 batched steps, 2 updates each
     assert len(whole.episodes) > 0  # combats ended and were reset inside the run (max_steps 20)
     a, b = whole.state_dict(), resumed.state_dict()
     # the split run also evaluated at its stop (32 steps); the final evaluation is the same
@@ -122,6 +124,9 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
         assert whole.noise.sigma == 0.0  # parameter-space exploration: no OU noise
     if extra.get("circular_angle"):
         assert whole.learner.actor.periodic == (False, True, False)
+    if extra.get("n_step"):  # the checkpoint held the two steps waiting in the window
+        assert len(saved["n_step"]["window"]) == 2 and whole.learner.gamma == pytest.approx(cfg.gamma ** 3)
+        assert whole.learner.updates > 0 and len(whole.replay) < whole.env_steps
 
 
 def test_resume_mid_fight_before_learning_starts_steps_in_lockstep(tmp_path):
