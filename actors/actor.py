@@ -3,8 +3,8 @@
 ``Actor.step()`` is one batched env step: pick up a newer weights version if one was announced,
 act, send the transitions (n-step ones with ``n_step > 1``: ``bicnet/nstep.py``) to the replay (any
 object with ``.add(batch)``: a ``replay.client.ReplayAdder`` or, serially in one process, an
-in-process buffer's adder), report finished episodes and, when due, a heartbeat. The same class runs inside ``bicnet actors``' child processes and, in tests and
-debugging, directly in one process.
+in-process buffer's adder), report finished episodes and, when due, a heartbeat. The same class
+runs inside ``bicnet actors``' child processes and, in tests and debugging, directly in one process.
 
 Exploration is spread across actors as Ape-X spreads its epsilons: actor i of N scales the run's
 scheduled OU sigma by ``spread ** (i / (N - 1))``, so actor 0 explores with the full sigma and the
