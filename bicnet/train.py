@@ -187,8 +187,7 @@ class SerialTrainer:
         self.learner.load_state_dict(state["learner"])
         self.noise.load_state_dict(state["noise"])
         self.replay.load_state_dict(state["replay"])
-        if "n_step" in state:  # older checkpoints: one-step, nothing waiting
-            self.n_step.load_state_dict(state["n_step"])
+        self.n_step.load_state_dict(state.get("n_step", {"n": 1, "window": []}))  # older checkpoints: one-step
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
         self.env_steps = int(state["env_steps"])
@@ -269,7 +268,8 @@ def _learning_info(metrics: dict | None) -> str:
     return f"Q {metrics['mean_q']:+.2f}  critic loss {metrics['critic_loss']:.3g}"
 
 
-_SHAPE_KEYS = ("scenario", "hidden", "rnn", "circular_angle", "num_envs", "replay_size")  # what a state is tied to
+# what a state is tied to
+_SHAPE_KEYS = ("scenario", "hidden", "rnn", "circular_angle", "num_envs", "replay_size", "n_step")
 
 
 def _resume(trainer: SerialTrainer, payload: dict, path: str) -> None:

@@ -219,6 +219,15 @@ def test_train_resume_refuses_a_checkpoint_of_other_networks(capsys, tmp_path, b
     assert (tmp_path / "run" / "config.toml").read_text() == "# the run's own config\n"  # left alone
 
 
+def test_train_resume_refuses_a_checkpoint_of_another_n_step(capsys, tmp_path):
+    """Its replay holds one-step entries: mixing them with three-step ones would bootstrap them wrongly."""
+    save_checkpoint(tmp_path / "n1.pt", checkpoint_payload(SerialTrainer(tiny_cfg(tmp_path / "n1", hidden=16))))
+    code, out, err = run_cli(capsys, "train", "--serial", *TINY_FLAGS, "--n-step", "3", "--steps", "64",
+                             "--run-dir", tmp_path / "run", "--resume", tmp_path / "n1.pt")
+    assert code == 2
+    assert "does not fit" in err and "n_step 1 (this run: 3)" in err, err
+
+
 # ---------------------------------------------------------------------------- the commands end to end
 @pytest.fixture(scope="module")
 def cli_run(tmp_path_factory):
