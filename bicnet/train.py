@@ -46,9 +46,9 @@ def build_learner(cfg, env: CombatEnv) -> Learner:
     critic2 = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common) if cfg.twin_critic else None
     # n-step replay entries already hold n discounted rewards: bootstrap n steps ahead
     return Learner(actor, critic, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma ** cfg.n_step,
-                   tau=cfg.tau,
-                   device=_device(cfg.device), reward_scale=cfg.reward_scale, grad_clip=cfg.grad_clip or None,
-                   action_reg=cfg.action_reg, critic2=critic2, target_noise=cfg.target_noise,
+                   tau=cfg.tau, device=_device(cfg.device), reward_scale=cfg.reward_scale,
+                   grad_clip=cfg.grad_clip or None, action_reg=cfg.action_reg, critic2=critic2,
+                   target_noise=cfg.target_noise,
                    target_noise_clip=cfg.target_noise_clip, policy_delay=cfg.policy_delay,
                    policy_average=cfg.policy_average)
 
