@@ -13,7 +13,7 @@ arbitrary pickled objects. So that numpy data still loads that way, ``save_check
 * numpy arrays as small tagged dicts holding a tensor (or the raw bytes for dtypes torch lacks),
   their dtype string and shape; numpy scalars likewise. Arrays of ``compress.COMPRESS_FROM``
   bytes (1 MiB) and more, in practice the replay, are stored as a Zstandard frame instead: a
-  5m_vs_5m checkpoint with a full replay went from 826 MB to about 40 MB;
+  5m_vs_5m checkpoint with a full replay went from 918 MB to 50 MB (docs/training.md);
 * ``numpy.random.Generator`` / ``RandomState`` objects as their bit generator's state (a dict of
   Python ints, with numpy arrays for MT19937's key);
 
