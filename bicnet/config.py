@@ -133,6 +133,9 @@ class TrainConfig:
     """env steps between evaluations against the built-in AI"""
     eval_episodes: int = 100
     """episodes per evaluation (paper: 100 independent games)"""
+    keep_best: bool = True
+    """keep the delivered policy of the best evaluation so far (best_policy.pt); at the end, test it and
+    the final one on eval_episodes held-out games (test.json)"""
     checkpoint_every: int = 10_000
     """env steps between checkpoints"""
     seed: int = 0

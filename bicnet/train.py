@@ -5,6 +5,11 @@ every transition goes through the replay interface; the learner updates from min
 ``learning_starts`` transitions are in; the greedy policy is evaluated against the built-in AI on
 a schedule; checkpoints hold everything needed to continue exactly where a run stopped.
 
+The greedy policy swings from one evaluation to the next, so a run also keeps the best one it has
+evaluated (``keep_best``, ``best_policy.pt``). Choosing it on the evaluation games and reporting it
+on the same games would flatter it, so at the end both the best and the final policy play
+``eval_episodes`` held-out test games (``TEST_SEED``), and ``test.json`` gives both.
+
 The distributed service runs the same ``Learner`` with a replay server in place of the in-process
 buffer and actor processes in place of the loop's acting half.
 """
@@ -28,6 +33,9 @@ from bicnet.noise import OUNoise, linear_schedule
 from bicnet.nstep import NStepTransitions
 from bicnet.replay_buffer import ReplaySpec, UniformReplay
 from combat.env import CombatEnv
+
+EVAL_SEED = 1_000_000  # the evaluations' combats (keys 1,000,000 onwards): they choose the best policy
+TEST_SEED = 2_000_000  # held-out test combats: they judge the best and the final policy
 
 
 def build_env(cfg, batch: int, *, seed: int, stochastic_attack: bool) -> CombatEnv:
@@ -57,7 +65,7 @@ def _device(name: str) -> str:
     return ("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name
 
 
-def evaluate_policy(learner: Learner, cfg, episodes: int, seed: int = 1_000_000, scenario: str | None = None) -> float:
+def evaluate_policy(learner: Learner, cfg, episodes: int, seed: int = EVAL_SEED, scenario: str | None = None) -> float:
     """Greedy win rate against the built-in AI over ``episodes`` combats (attack when p > 0.5)."""
     env = build_env(cfg if scenario is None else _with(cfg, scenario=scenario), min(episodes, 100), seed=seed,
                     stochastic_attack=False)
@@ -143,6 +151,8 @@ class SerialTrainer:
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
         self.evaluations: list[dict] = []  # env_steps, win_rate
+        self.best: dict | None = None  # env_steps, win_rate of the best evaluation (its policy: best_policy.pt)
+        self.test: dict | None = None  # the held-out test of the final and the best policy, once the run is done
         self.obs, self.alive = self.env.observe(), self.env.alive
 
     # ------------------------------------------------------------------ one iteration
@@ -178,7 +188,7 @@ class SerialTrainer:
             "learner": self.learner.state_dict(), "noise": self.noise.state_dict(),
             "replay": self.replay.state_dict(), "n_step": self.n_step.state_dict(), "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(), "env_steps": self.env_steps,
-            "episodes": self.episodes, "evaluations": self.evaluations,
+            "episodes": self.episodes, "evaluations": self.evaluations, "best": self.best,
             "env": _env_state(self.env), "obs": self.obs, "alive": self.alive,
             "zero_order": self.zero_order.state_dict() if self.zero_order is not None else None,
         }
@@ -192,6 +202,7 @@ class SerialTrainer:
         torch.set_rng_state(state["torch_rng"])
         self.env_steps = int(state["env_steps"])
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
+        self.best = state.get("best")  # older checkpoints: no best kept yet
         _load_env_state(self.env, state["env"])
         self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
         if self.zero_order is not None and state.get("zero_order") is not None:  # older checkpoints: a fresh round
@@ -224,6 +235,9 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     """Run (or continue) a serial training run to ``cfg.total_steps`` env steps; returns the trainer."""
     run_dir = Path(cfg.run_dir)
     payload = load_checkpoint(resume, expect_model=cfg.model) if resume else None  # refuse a bad file first
+    if payload is not None and payload.get("kind") == "policy":
+        raise CheckpointError(f"checkpoint {resume!r} holds a policy alone (a run's {BEST_POLICY}), which cannot "
+                              f"resume training: resume from the run's checkpoint.pt")
     trainer = SerialTrainer(cfg)
     if payload is not None:
         _resume(trainer, payload, resume)
@@ -243,6 +257,9 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
             if trainer.env_steps >= next_eval or trainer.env_steps >= total:
                 win = evaluate_policy(trainer.learner, cfg, cfg.eval_episodes)
                 trainer.evaluations.append({"env_steps": trainer.env_steps, "win_rate": win})
+                if cfg.keep_best:
+                    trainer.best = keep_if_best(trainer.best, win, trainer.env_steps, cfg, trainer.learner.policy,
+                                                run_dir / BEST_POLICY)
                 next_eval += cfg.eval_every
                 plot_curve(trainer, run_dir / "win_rate.png")
                 (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
@@ -257,7 +274,53 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
                 f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
                 f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
                 f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}  " + _learning_info(metrics)))
+    if cfg.keep_best and trainer.best is not None and trainer.env_steps >= total:
+        trainer.test = held_out_test(cfg, trainer.learner, trainer.evaluations[-1], trainer.best, run_dir)
     return trainer
+
+
+BEST_POLICY = "best_policy.pt"
+TEST_RESULT = "test.json"
+
+
+def keep_if_best(best: dict | None, win_rate: float, env_steps: int, cfg, policy: torch.nn.Module, path: Path,
+                 **extra) -> dict | None:
+    """The best evaluation after one of ``win_rate`` at ``env_steps``: when it is at least the best so
+    far (ties go to the later, longer-trained policy) ``policy`` is saved as ``path`` and the new
+    best ``{env_steps, win_rate}`` returned, else ``best`` itself. The serial trainer and the
+    distributed evaluator both keep their best this way."""
+    if best is not None and win_rate < best["win_rate"]:
+        return best
+    save_checkpoint(path, policy_payload(cfg, policy, env_steps, win_rate, **extra))
+    return {"env_steps": env_steps, "win_rate": win_rate}
+
+
+def policy_payload(cfg, policy: torch.nn.Module, env_steps: int, win_rate: float, **extra) -> dict:
+    """A delivered policy alone: ``bicnet eval --checkpoint`` plays it; it cannot resume a run."""
+    return {"model": cfg.model, "config": cfgmod.to_dict(cfg), "kind": "policy", "env_steps": env_steps,
+            "win_rate": win_rate, **extra, "state": {"learner": {"actor": policy.state_dict()}}}
+
+
+def held_out_test(cfg, final_learner: Learner, final: dict, best: dict, out_dir: Path,
+                  episodes: int | None = None) -> dict:
+    """The final policy (``final_learner``, evaluated as ``final``) and the kept best one (``best``, in
+    ``out_dir/best_policy.pt``) on ``episodes`` (default ``eval_episodes``) held-out test games:
+    the result, also written to ``out_dir/test.json``."""
+    from bicnet.evaluate import load_policy
+
+    episodes = episodes or cfg.eval_episodes
+    final_test = evaluate_policy(final_learner, cfg, episodes, seed=TEST_SEED)
+    if best["env_steps"] == final["env_steps"]:  # the final policy is the best one
+        best_test = final_test
+    else:
+        best_test = evaluate_policy(load_policy(str(out_dir / BEST_POLICY))[0], cfg, episodes, seed=TEST_SEED)
+    result = {"episodes": episodes, "seed": TEST_SEED,
+              "final": {"env_steps": final["env_steps"], "evaluation_win_rate": final["win_rate"],
+                        "test_win_rate": final_test},
+              "best": {"env_steps": best["env_steps"], "evaluation_win_rate": best["win_rate"],
+                       "test_win_rate": best_test}}
+    (out_dir / TEST_RESULT).write_text(json.dumps(result, indent=1))
+    return result
 
 
 def _learning_info(metrics: dict | None) -> str:
@@ -306,6 +369,9 @@ def plot_curve(trainer: SerialTrainer, path: Path) -> None:
     if trainer.evaluations:
         ax.plot([e["env_steps"] for e in trainer.evaluations], [e["win_rate"] for e in trainer.evaluations], "o-",
                 label=f"greedy, {trainer.cfg.eval_episodes} games")
+    if trainer.evaluations and trainer.cfg.keep_best:  # the kept one: the best, the latest of ties
+        best = max(reversed(trainer.evaluations), key=lambda e: e["win_rate"])
+        ax.plot([best["env_steps"]], [best["win_rate"]], "*", ms=12, color="gold", mec="black", label="best kept")
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("env steps")
     ax.set_ylabel("win rate vs built-in AI")
@@ -358,4 +424,9 @@ def run(args) -> int:
     last = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else float("nan")
     print(f"{cfg.model} on {cfg.scenario}: {trainer.env_steps} env steps, {trainer.learner.updates} updates, "
           f"greedy win rate {last:.2f} over {cfg.eval_episodes} games -> {cfg.run_dir}")
+    if trainer.test is not None:
+        final, best = trainer.test["final"], trainer.test["best"]
+        print(f"on {trainer.test['episodes']} held-out test games: final policy {final['test_win_rate']:.2f}, best "
+              f"evaluated policy (at {best['env_steps']} env steps, {best['evaluation_win_rate']:.2f} in its "
+              f"evaluation) {best['test_win_rate']:.2f} -> {Path(cfg.run_dir) / BEST_POLICY}")
     return 0

@@ -7,6 +7,12 @@ plays ``eval_episodes`` greedy games (100 by default, the paper's count) with
 ``bicnet.train.evaluate_policy``, records one more greedy episode as a GIF, and writes the result
 to the Redis ``evals`` stream, from which the learner logs ``eval_win_rate`` to MLflow. The GIF goes
 to MLflow as an artifact of the run (``eval/``) directly from here, when a tracking URI is known.
+
+Like the serial trainer it keeps the best policy it has evaluated (``keep_best``):
+``OUT_DIR/best_policy.pt`` (also to MLflow, ``best/``), which a restarted evaluator of the same run
+picks up again; and once the learner has finished and its last weights are evaluated, it tests the
+final and the best policy on held-out games (``test.json``; MLflow metrics ``test_win_rate_final``
+and ``test_win_rate_best``), as ``bicnet train --serial`` does.
 """
 
 from __future__ import annotations
@@ -20,10 +26,22 @@ from pathlib import Path
 import proto
 from bicnet import config as cfgmod
 from bicnet import coordination as co
+from bicnet.checkpoint import CheckpointError, load_checkpoint
+from bicnet.train import (
+    BEST_POLICY,
+    EVAL_SEED,
+    TEST_RESULT,
+    build_env,
+    build_learner,
+    evaluate_policy,
+    held_out_test,
+    keep_if_best,
+)
+
+# EVAL_SEED: evaluation combats never coincide with an actor's (actor seeds are far below)
 
 log = logging.getLogger("bicnet.evaluator")
 
-EVAL_SEED = 1_000_000  # evaluation combats never coincide with an actor's (actor seeds are far below)
 
 
 def record_greedy_episode(policy, cfg, path: str | Path, *, seed: int = EVAL_SEED, scale: float = 0.6) -> Path:
@@ -38,9 +56,7 @@ class Evaluator:
     """Evaluates weights versions of one run; ``run(stop)`` is the service, ``evaluate`` one evaluation."""
 
     def __init__(self, cfg, coord: co.Coordinator, out_dir: str | Path, *, every: int = 1,
-                 episodes: int | None = None, tracker=None, gif: bool = True):
-        from bicnet.train import build_env, build_learner
-
+                 episodes: int | None = None, tracker=None, gif: bool = True, run_id: str | None = None):
         # the weights it loads are the delivered policy (the average, if any) into a plain actor
         self.cfg = replace(cfg, device="cpu", policy_average=0.0)
         self.coord, self.out_dir, self.every, self.tracker, self.gif = coord, Path(out_dir), every, tracker, gif
@@ -49,6 +65,26 @@ class Evaluator:
         self.mlflow: tuple[str | None, str | None] = (None, None)  # (URI or None: the learner's, run id)
         self.last_version: int | None = None
         self.results: list[dict] = []
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.run_id = run_id
+        self.best = self._saved_best()  # env_steps, win_rate of the best evaluation (its policy: best_policy.pt)
+        self.test: dict | None = None  # the held-out test of the final and the best policy, once the run is done
+
+    def _saved_best(self) -> dict | None:
+        """The best a previous evaluator of this same run kept, so that a restart does not forget it."""
+        path = self.out_dir / BEST_POLICY
+        if self.run_id is None or not path.exists():
+            return None
+        try:
+            saved = load_checkpoint(path)
+        except CheckpointError as err:
+            log.warning("ignoring %s: %s", path, err)
+            return None
+        if saved.get("run_id") != self.run_id:
+            return None
+        log.info("the best policy so far: %s (%d env steps, win rate %.2f)", path, saved["env_steps"],
+                 saved["win_rate"])
+        return {"env_steps": saved["env_steps"], "win_rate": saved["win_rate"]}
 
     def _tracker(self):
         """The learner's MLflow run, opened at the first GIF (the learner's status names its store)."""
@@ -67,8 +103,6 @@ class Evaluator:
 
     def evaluate(self, weights: proto.Weights, env_steps: int) -> dict:
         """Play the games, record the GIF, write the result to Redis (and the GIF to MLflow)."""
-        from bicnet.train import evaluate_policy
-
         co.load_weights(self.policy.actor, weights, model=self.cfg.model, delivered=True)
         win = evaluate_policy(self.policy, self.cfg, self.episodes)
         gif = ""
@@ -78,6 +112,8 @@ class Evaluator:
             tracker = self._tracker()
             if tracker is not None:
                 tracker.log_artifact(path, "eval")
+        if self.cfg.keep_best:
+            self._keep_if_best(win, env_steps, weights.version)
         result = {"version": weights.version, "env_steps": env_steps, "win_rate": win, "episodes": self.episodes,
                   "gif": gif}
         self.coord.report_eval(**result)
@@ -86,6 +122,30 @@ class Evaluator:
         log.info("weights version %d (%d env steps): win rate %.2f over %d greedy games", weights.version,
                  env_steps, win, self.episodes)
         return result
+
+    def _keep_if_best(self, win: float, env_steps: int, version: int) -> None:
+        best = keep_if_best(self.best, win, env_steps, self.cfg, self.policy.actor, self.out_dir / BEST_POLICY,
+                            run_id=self.run_id, weights_version=version)
+        if best is not self.best:
+            tracker = self._tracker()
+            if tracker is not None:
+                tracker.log_artifact(self.out_dir / BEST_POLICY, "best")
+        self.best = best
+
+    def finish(self) -> dict | None:
+        """The held-out test of the last evaluated (final) and the best policy; None without a best."""
+        if not (self.cfg.keep_best and self.best is not None and self.results):
+            return None
+        self.test = held_out_test(self.cfg, self.policy, self.results[-1], self.best, self.out_dir, self.episodes)
+        final, best = self.test["final"], self.test["best"]
+        log.info("held-out test on %d games: final policy %.2f, best policy (%d env steps) %.2f", self.test["episodes"],
+                 final["test_win_rate"], best["env_steps"], best["test_win_rate"])
+        tracker = self._tracker()
+        if tracker is not None:
+            tracker.log_artifact(self.out_dir / TEST_RESULT, "eval")
+            tracker.log_metrics({"test_win_rate_final": final["test_win_rate"],
+                                 "test_win_rate_best": best["test_win_rate"]}, step=final["env_steps"])
+        return self.test
 
     def poll(self, watcher: co.WeightsWatcher) -> dict | None:
         """Evaluate the latest weights if a due version was announced; the result, or None."""
@@ -106,6 +166,7 @@ class Evaluator:
                     self.poll(watcher)
                     if self.coord.learner_state() == "finished" and not self.due(self.coord.weights_version()):
                         log.info("the learner finished the run and its last weights are evaluated")
+                        self.finish()
                         break
                     backoff.succeeded()
                 except co.REDIS_ERRORS as err:
@@ -145,7 +206,7 @@ def run(args) -> int:
         return 0
     cfg = cfgmod.from_dict(meta.config)
     evaluator = Evaluator(cfg, coord, args.out_dir or Path(cfg.run_dir) / "eval", every=args.every,
-                          episodes=args.episodes, gif=not args.no_gif)
+                          episodes=args.episodes, gif=not args.no_gif, run_id=meta.run_id)
     evaluator.mlflow = (args.mlflow_uri, meta.mlflow_run_id)
     co.ready(f"evaluator ready: run {meta.run_id} ({cfg.model} on {cfg.scenario}), {evaluator.episodes} games "
              f"every {args.every} weights version(s), redis {args.redis_url}")

@@ -15,7 +15,7 @@ from mlflow.tracking import MlflowClient
 from actors.actor import Actor
 from bicnet import config as cfgmod
 from bicnet import coordination as co
-from bicnet.checkpoint import CheckpointError
+from bicnet.checkpoint import CheckpointError, load_checkpoint
 from bicnet.replay_buffer import ReplaySpec, UniformReplay
 from learner.evaluator import Evaluator
 from learner.service import LearnerService, Settings
@@ -163,6 +163,49 @@ def test_evaluator_scores_a_version_records_a_gif_and_the_learner_logs_it(tmp_pa
     assert len(client.get_metric_history(service.mlflow_run_id, "eval_win_rate")) == 2
     gifs = [a.path for a in client.list_artifacts(service.mlflow_run_id, "eval")]
     assert gifs == ["eval/eval_v00000.gif", "eval/eval_v00002.gif"]
+
+
+def test_evaluator_keeps_its_best_policy_across_a_restart_and_tests_it_at_the_end(tmp_path, redis_server,
+                                                                                   mlflow_uri):
+    from bicnet.evaluate import load_policy
+    from bicnet.train import TEST_SEED, evaluate_policy
+
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    coord = co.Coordinator(redis_server.url)
+    out = tmp_path / "eval"
+    evaluator = Evaluator(cfg, coord, out, gif=False, run_id="run-a")
+    evaluator.mlflow = (None, service.mlflow_run_id)
+    service._talk_to_redis()
+    watcher = coord.watch_weights()
+    first = evaluator.poll(watcher)
+    assert evaluator.best == {"env_steps": first["env_steps"], "win_rate": first["win_rate"]}
+    kept = load_checkpoint(out / "best_policy.pt")
+    assert (kept["kind"], kept["weights_version"], kept["run_id"]) == ("policy", 0, "run-a")
+    evaluator._keep_if_best(-1.0, 10**6, 99)  # worse than any win rate: the kept policy stays
+    assert load_checkpoint(out / "best_policy.pt")["weights_version"] == 0
+    # a restarted evaluator of the same run remembers its best; one of another run starts afresh
+    assert Evaluator(cfg, coord, out, gif=False, run_id="run-a").best == evaluator.best
+    assert Evaluator(cfg, coord, out, gif=False, run_id="run-b").best is None
+
+    _train(service, actor, 12)
+    service.publish()
+    second = evaluator.poll(watcher)
+    assert second["version"] == service.version > 0
+    best_version = service.version if second["win_rate"] >= first["win_rate"] else 0  # ties: the later one
+    assert load_checkpoint(out / "best_policy.pt")["weights_version"] == best_version
+
+    test = evaluator.finish()
+    assert test["final"]["env_steps"] == second["env_steps"] and test["episodes"] == 4
+    assert test["best"]["evaluation_win_rate"] == max(first["win_rate"], second["win_rate"])
+    best = load_policy(out / "best_policy.pt")[0]
+    assert test["best"]["test_win_rate"] == evaluate_policy(best, cfg, 4, seed=TEST_SEED)
+    assert test["final"]["test_win_rate"] == evaluate_policy(evaluator.policy, cfg, 4, seed=TEST_SEED)
+    client = MlflowClient(mlflow_uri)
+    run = client.get_run(service.mlflow_run_id)
+    assert run.data.metrics["test_win_rate_best"] == test["best"]["test_win_rate"]
+    assert run.data.metrics["test_win_rate_final"] == test["final"]["test_win_rate"]
+    assert [a.path for a in client.list_artifacts(service.mlflow_run_id, "best")] == ["best/best_policy.pt"]
+    assert "eval/test.json" in [a.path for a in client.list_artifacts(service.mlflow_run_id, "eval")]
 
 
 def test_learner_finishes_at_total_steps_with_final_model_and_curve(tmp_path, redis_server, mlflow_uri):

@@ -15,7 +15,16 @@ import torch
 from bicnet import cli
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
-from bicnet.train import SerialTrainer, checkpoint_payload, evaluate_policy, train
+from bicnet.train import (
+    BEST_POLICY,
+    TEST_SEED,
+    SerialTrainer,
+    checkpoint_payload,
+    evaluate_policy,
+    held_out_test,
+    keep_if_best,
+    train,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -106,15 +115,18 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
         assert whole.learner.updates == 50  # 25 batched steps, 2 updates each
     assert len(whole.episodes) > 0  # combats ended and were reset inside the run (max_steps 20)
     a, b = whole.state_dict(), resumed.state_dict()
-    # the split run also evaluated at its stop (32 steps); the final evaluation is the same
+    # the split run also evaluated at its stop (32 steps), which may have become its best; the final
+    # evaluation is the same
     assert [e["env_steps"] for e in b.pop("evaluations")] == [32, 64]
     assert [e["env_steps"] for e in a.pop("evaluations")] == [64]
+    assert a.pop("best")["env_steps"] == 64 and b.pop("best")["env_steps"] in (32, 64)
     assert whole.evaluations[-1] == resumed.evaluations[-1]
     assert_same(a, b)  # actor, critic, targets, Adam, replay, noise, RNGs, env and combats, episodes
     assert_same_env(whole.env, resumed.env)
     # and the checkpoint the resumed run wrote at its end holds that state
     saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model=model)["state"]
     saved.pop("evaluations")
+    saved.pop("best")
     assert_same(a, saved, "checkpoint")
     if extra == STABILISERS:  # the twin critic and the policy average were trained and saved with the rest
         assert "critic2" in saved["learner"] and "actor_average" in saved["learner"]
@@ -247,7 +259,7 @@ def test_train_command_writes_the_run(cli_run):
                         r"-> (\S+)", out)
     assert summary, out
     assert summary.group(2) == str(run_dir)
-    for name in ("checkpoint.pt", "config.toml", "win_rate.png", "evaluations.json"):
+    for name in ("checkpoint.pt", "config.toml", "win_rate.png", "evaluations.json", BEST_POLICY, "test.json"):
         assert (run_dir / name).is_file(), name
     assert (run_dir / "win_rate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     evaluations = json.loads((run_dir / "evaluations.json").read_text())
@@ -311,6 +323,84 @@ def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
     env = trainer.env
     np.testing.assert_array_equal(learner.act(env.observe(), env.alive),
                                   trainer.learner.act(env.observe(), env.alive, policy=True))
+
+
+def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
+    """A worse evaluation leaves best_policy.pt alone, a tie or a better one replaces it; what it
+    holds is the delivered policy (the average) of that moment, which ``bicnet eval`` plays."""
+    from bicnet.evaluate import load_policy
+
+    trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05))
+    path = tmp_path / BEST_POLICY
+
+    def advance(steps):
+        for _ in range(steps):
+            trainer.step()
+        return [p.clone() for p in params_of(trainer.learner.policy)]
+
+    def kept():
+        return params_of(load_policy(path)[0].actor)
+
+    def offer(best, win_rate):
+        return keep_if_best(best, win_rate, trainer.env_steps, trainer.cfg, trainer.learner.policy, path)
+
+    at_first = advance(20)
+    best = offer(None, 0.5)
+    assert best == {"env_steps": 40, "win_rate": 0.5}
+    assert all(torch.equal(p, q) for p, q in zip(kept(), at_first, strict=True))
+    later = advance(5)
+    assert not all(torch.equal(p, q) for p, q in zip(later, at_first, strict=True))  # it learned meanwhile
+    assert offer(best, 0.3) is best  # worse: kept as it was
+    assert all(torch.equal(p, q) for p, q in zip(kept(), at_first, strict=True))
+    best = offer(best, 0.5)  # a tie: the longer-trained policy
+    assert best == {"env_steps": 50, "win_rate": 0.5}
+    assert all(torch.equal(p, q) for p, q in zip(kept(), later, strict=True))
+    saved = load_checkpoint(path)
+    assert (saved["kind"], saved["env_steps"], saved["win_rate"]) == ("policy", 50, 0.5)
+
+
+def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
+    trainer = SerialTrainer(tiny_cfg(tmp_path, eval_episodes=3))
+    for _ in range(20):
+        trainer.step()
+    best = keep_if_best(None, 1.0, trainer.env_steps, trainer.cfg, trainer.learner.policy, tmp_path / BEST_POLICY)
+    for _ in range(10):
+        trainer.step()
+    result = held_out_test(trainer.cfg, trainer.learner, {"env_steps": trainer.env_steps, "win_rate": 0.25}, best,
+                           tmp_path)
+    assert json.loads((tmp_path / "test.json").read_text()) == result
+    assert (result["episodes"], result["seed"]) == (3, TEST_SEED)
+    assert result["final"]["env_steps"] == 60 and result["final"]["evaluation_win_rate"] == 0.25
+    assert result["best"]["env_steps"] == 40 and result["best"]["evaluation_win_rate"] == 1.0
+    cfg = trainer.cfg
+    assert result["final"]["test_win_rate"] == evaluate_policy(trainer.learner, cfg, 3, seed=TEST_SEED)
+    from bicnet.evaluate import load_policy
+
+    best = load_policy(tmp_path / BEST_POLICY)[0]
+    assert result["best"]["test_win_rate"] == evaluate_policy(best, cfg, 3, seed=TEST_SEED)
+
+
+def test_train_reports_the_held_out_test_and_refuses_to_resume_from_a_policy(capsys, cli_run, tmp_path):
+    run_dir, code, out = cli_run
+    assert code == 0
+    test = json.loads((run_dir / "test.json").read_text())
+    line = re.search(r"on 4 held-out test games: final policy (\d\.\d\d), best evaluated policy \(at 64 env steps, "
+                     r"(\d\.\d\d) in its evaluation\) (\d\.\d\d) -> (\S+)", out)
+    assert line, out
+    assert float(line.group(1)) == pytest.approx(test["final"]["test_win_rate"], abs=0.005)
+    assert float(line.group(3)) == pytest.approx(test["best"]["test_win_rate"], abs=0.005)
+    assert line.group(4) == str(run_dir / BEST_POLICY)
+    code, out, err = run_cli(capsys, "train", "--serial", *TINY_FLAGS, "--steps", "96", "--run-dir", tmp_path / "on",
+                             "--resume", run_dir / BEST_POLICY)
+    assert code == 2
+    assert "holds a policy alone" in err and "resume from the run's checkpoint.pt" in err, err
+    assert not (tmp_path / "on").exists()
+
+
+def test_no_keep_best_keeps_and_tests_nothing(tmp_path):
+    trainer = train(tiny_cfg(tmp_path, keep_best=False), steps=32, progress=False)
+    assert trainer.best is None and trainer.test is None and len(trainer.evaluations) == 1
+    assert not (tmp_path / BEST_POLICY).exists() and not (tmp_path / "test.json").exists()
 
 
 def params_of(module) -> list[torch.Tensor]:
