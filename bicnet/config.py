@@ -135,7 +135,9 @@ class TrainConfig:
     """episodes per evaluation (paper: 100 independent games)"""
     keep_best: bool = True
     """keep the delivered policy of the best evaluation so far (best_policy.pt); at the end, test it and
-    the final one on eval_episodes held-out games (test.json)"""
+    the final one on test_episodes held-out games (test.json)"""
+    test_episodes: int = 500
+    """held-out games of that final test (500: a 95 % interval of about +-0.035 at a win rate of 0.8)"""
     checkpoint_every: int = 10_000
     """env steps between checkpoints"""
     seed: int = 0
@@ -239,7 +241,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
 
     for name in ("max_steps", "frame_skip", "reward_k", "hidden", "batch_size", "updates_per_step", "policy_delay",
                  "replay_size", "n_step", "num_envs", "total_steps", "ou_decay_steps", "eval_every",
-                 "eval_episodes", "checkpoint_every"):
+                 "eval_episodes", "test_episodes", "checkpoint_every"):
         need(getattr(cfg, name) >= 1, f"{name} must be a positive integer, got {getattr(cfg, name)}")
     need(cfg.learning_starts >= 0, f"learning_starts must be >= 0, got {cfg.learning_starts}")
     need(cfg.seed >= 0, f"seed must be >= 0, got {cfg.seed}")

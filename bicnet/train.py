@@ -8,7 +8,7 @@ a schedule; checkpoints hold everything needed to continue exactly where a run s
 The greedy policy swings from one evaluation to the next, so a run also keeps the best one it has
 evaluated (``keep_best``, ``best_policy.pt``). Choosing it on the evaluation games and reporting it
 on the same games would flatter it, so at the end both the best and the final policy play
-``eval_episodes`` held-out test games (``TEST_SEED``), and ``test.json`` gives both.
+``test_episodes`` held-out test games (``TEST_SEED``), and ``test.json`` gives both.
 
 The distributed service runs the same ``Learner`` with a replay server in place of the in-process
 buffer and actor processes in place of the loop's acting half.
@@ -304,11 +304,11 @@ def policy_payload(cfg, policy: torch.nn.Module, env_steps: int, win_rate: float
 def held_out_test(cfg, final_learner: Learner, final: dict, best: dict, out_dir: Path,
                   episodes: int | None = None) -> dict:
     """The final policy (``final_learner``, evaluated as ``final``) and the kept best one (``best``, in
-    ``out_dir/best_policy.pt``) on ``episodes`` (default ``eval_episodes``) held-out test games:
+    ``out_dir/best_policy.pt``) on ``episodes`` (default ``test_episodes``) held-out test games:
     the result, also written to ``out_dir/test.json``."""
     from bicnet.evaluate import load_policy
 
-    episodes = episodes or cfg.eval_episodes
+    episodes = episodes or cfg.test_episodes
     final_test = evaluate_policy(final_learner, cfg, episodes, seed=TEST_SEED)
     if best["env_steps"] == final["env_steps"]:  # the final policy is the best one
         best_test = final_test

@@ -136,7 +136,7 @@ class Evaluator:
         """The held-out test of the last evaluated (final) and the best policy; None without a best."""
         if not (self.cfg.keep_best and self.best is not None and self.results):
             return None
-        self.test = held_out_test(self.cfg, self.policy, self.results[-1], self.best, self.out_dir, self.episodes)
+        self.test = held_out_test(self.cfg, self.policy, self.results[-1], self.best, self.out_dir)
         final, best = self.test["final"], self.test["best"]
         log.info("held-out test on %d games: final policy %.2f, best policy (%d env steps) %.2f", self.test["episodes"],
                  final["test_win_rate"], best["env_steps"], best["test_win_rate"])

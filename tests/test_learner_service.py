@@ -24,7 +24,8 @@ from learner.tracking import Tracker
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 BASE = {"scenario": "3m_vs_1sz", "num_envs": 4, "max_steps": 10, "hidden": 16, "batch_size": 16,
-        "learning_starts": 32, "total_steps": 100_000, "checkpoint_every": 100_000, "eval_episodes": 4, "seed": 1}
+        "learning_starts": 32, "total_steps": 100_000, "checkpoint_every": 100_000, "eval_episodes": 4,
+        "test_episodes": 4, "seed": 1}
 
 
 class SharedBuffer:

@@ -27,7 +27,7 @@ WAIT = 120.0  # seconds any one promise may take on a loaded 2-core machine
 
 TRAIN_FLAGS = ["--scenario", "3m_vs_1sz", "--hidden", "16", "--num-envs", "4", "--max-steps", "30",
                "--batch-size", "32", "--learning-starts", "64", "--total-steps", "10000000",
-               "--checkpoint-every", "400", "--eval-episodes", "10", "--seed", "5"]
+               "--checkpoint-every", "400", "--eval-episodes", "10", "--test-episodes", "10", "--seed", "5"]
 
 
 def bicnet(*args: str) -> list[str]:

@@ -29,10 +29,11 @@ from bicnet.train import (
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 TINY = dict(scenario="3m_vs_1sz", num_envs=2, batch_size=8, learning_starts=16, hidden=16, max_steps=20,
-            replay_size=1000, eval_every=10**6, checkpoint_every=10**6, eval_episodes=2, total_steps=64)
+            replay_size=1000, eval_every=10**6, checkpoint_every=10**6, eval_episodes=2, test_episodes=2,
+            total_steps=64)
 TINY_FLAGS = ["--scenario", "3m_vs_1sz", "--num-envs", "2", "--batch-size", "8", "--learning-starts", "16",
               "--hidden", "16", "--max-steps", "30", "--eval-every", "1000000", "--checkpoint-every", "1000000",
-              "--eval-episodes", "4", "--replay-size", "1000"]
+              "--eval-episodes", "4", "--test-episodes", "4", "--replay-size", "1000"]
 
 
 
@@ -443,7 +444,7 @@ def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
     pass moved it by 4,000 steps), so a platform may reach it one evaluation later.
     """
     cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "total_steps": LEARN_STEPS, "eval_every": 4_000,
-                            "checkpoint_every": LEARN_STEPS, "eval_episodes": 100, "seed": 0,
+                            "checkpoint_every": LEARN_STEPS, "eval_episodes": 100, "test_episodes": 100, "seed": 0,
                             "run_dir": str(tmp_path)})
     untrained = evaluate_policy(SerialTrainer(cfg).learner, cfg, 100)
     trainer = train(cfg, progress=False)
@@ -451,6 +452,7 @@ def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
     assert [e["env_steps"] for e in trainer.evaluations] == [4_000, 8_000, 12_000, 16_000, 20_000]
     assert untrained == 0.0
     assert max(e["win_rate"] for e in trainer.evaluations) >= 0.5, trainer.evaluations
+    assert trainer.test["best"]["test_win_rate"] >= 0.4, trainer.test  # and on games it was not chosen on
 
 
 def test_learning_rates_decay_linearly_to_lr_final(tmp_path):

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 SCENARIO = "3m_vs_1sz"
-SMALL = ["--hidden", "16", "--num-envs", "4", "--learning-starts", "64", "--eval-episodes", "8",
+SMALL = ["--hidden", "16", "--num-envs", "4", "--learning-starts", "64", "--eval-episodes", "8", "--test-episodes", "8",
          "--checkpoint-every", "100000", "--eval-every", "400"]
 
 
