@@ -361,7 +361,7 @@ def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
 
 
 def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
-    trainer = SerialTrainer(tiny_cfg(tmp_path, eval_episodes=3))
+    trainer = SerialTrainer(tiny_cfg(tmp_path, test_episodes=3))
     for _ in range(20):
         trainer.step()
     best = keep_if_best(None, 1.0, trainer.env_steps, trainer.cfg, trainer.learner.policy, tmp_path / BEST_POLICY)
