@@ -151,7 +151,7 @@ class SerialTrainer:
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
         self.evaluations: list[dict] = []  # env_steps, win_rate
-        self.best: dict | None = None  # env_steps, win_rate of the best evaluation (its policy: best_policy.pt)
+        self.best = BestPolicy(Path(cfg.run_dir) / BEST_POLICY)  # the policy of the best evaluation so far
         self.test: dict | None = None  # the held-out test of the final and the best policy, once the run is done
         self.obs, self.alive = self.env.observe(), self.env.alive
 
@@ -188,7 +188,8 @@ class SerialTrainer:
             "learner": self.learner.state_dict(), "noise": self.noise.state_dict(),
             "replay": self.replay.state_dict(), "n_step": self.n_step.state_dict(), "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(), "env_steps": self.env_steps,
-            "episodes": self.episodes, "evaluations": self.evaluations, "best": self.best,
+            "episodes": self.episodes, "evaluations": self.evaluations,
+            "best_policy": self.best.state_dict(),
             "env": _env_state(self.env), "obs": self.obs, "alive": self.alive,
             "zero_order": self.zero_order.state_dict() if self.zero_order is not None else None,
         }
@@ -202,7 +203,8 @@ class SerialTrainer:
         torch.set_rng_state(state["torch_rng"])
         self.env_steps = int(state["env_steps"])
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
-        self.best = state.get("best")  # older checkpoints: no best kept yet
+        if state.get("best_policy") is not None:  # older checkpoints: no best kept yet
+            self.best.load_state_dict(state["best_policy"], self.cfg)
         _load_env_state(self.env, state["env"])
         self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
         if self.zero_order is not None and state.get("zero_order") is not None:  # older checkpoints: a fresh round
@@ -258,8 +260,7 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
                 win = evaluate_policy(trainer.learner, cfg, cfg.eval_episodes)
                 trainer.evaluations.append({"env_steps": trainer.env_steps, "win_rate": win})
                 if cfg.keep_best:
-                    trainer.best = keep_if_best(trainer.best, win, trainer.env_steps, cfg, trainer.learner.policy,
-                                                run_dir / BEST_POLICY)
+                    trainer.best.offer(win, trainer.env_steps, cfg, trainer.learner.policy)
                 next_eval += cfg.eval_every
                 plot_curve(trainer, run_dir / "win_rate.png")
                 (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
@@ -274,7 +275,7 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
                 f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
                 f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
                 f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}  " + _learning_info(metrics)))
-    if cfg.keep_best and trainer.best is not None and trainer.env_steps >= total:
+    if cfg.keep_best and trainer.best.record is not None and trainer.env_steps >= total:
         trainer.test = held_out_test(cfg, trainer.learner, trainer.evaluations[-1], trainer.best, run_dir)
     return trainer
 
@@ -283,41 +284,69 @@ BEST_POLICY = "best_policy.pt"
 TEST_RESULT = "test.json"
 
 
-def keep_if_best(best: dict | None, win_rate: float, env_steps: int, cfg, policy: torch.nn.Module, path: Path,
-                 **extra) -> dict | None:
-    """The best evaluation after one of ``win_rate`` at ``env_steps``: when it is at least the best so
-    far (ties go to the later, longer-trained policy) ``policy`` is saved as ``path`` and the new
-    best ``{env_steps, win_rate}`` returned, else ``best`` itself. The serial trainer and the
-    distributed evaluator both keep their best this way."""
-    if best is not None and win_rate < best["win_rate"]:
-        return best
-    save_checkpoint(path, policy_payload(cfg, policy, env_steps, win_rate, **extra))
-    return {"env_steps": env_steps, "win_rate": win_rate}
+class BestPolicy:
+    """The delivered policy of a run's best evaluation so far (ties go to the later, longer-trained
+    policy): in memory, in checkpoints, and as the file ``path``, which ``bicnet eval --checkpoint``
+    plays but which cannot resume a run. The serial trainer and the distributed evaluator both keep
+    theirs this way."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.record: dict | None = None  # env_steps, win_rate (and whatever else the keeper noted)
+        self.weights: dict | None = None  # the policy's state_dict
+
+    def offer(self, win_rate: float, env_steps: int, cfg, policy: torch.nn.Module, **notes) -> bool:
+        """Keep ``policy`` (and write the file) if ``win_rate`` is at least the best so far."""
+        if self.record is not None and win_rate < self.record["win_rate"]:
+            return False
+        self.record = {"env_steps": env_steps, "win_rate": win_rate, **notes}
+        self.weights = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        self._write(cfg)
+        return True
+
+    def _write(self, cfg) -> None:
+        save_checkpoint(self.path, {"model": cfg.model, "config": cfgmod.to_dict(cfg), "kind": "policy",
+                                    **self.record, "state": {"learner": {"actor": self.weights}}})
+
+    def state_dict(self) -> dict:
+        return {"record": self.record, "weights": self.weights}
+
+    def load_state_dict(self, state: dict, cfg) -> None:
+        """Restore from a checkpoint; the file is written again where it is missing (a resume into
+        another run directory)."""
+        self.record, self.weights = state["record"], state["weights"]
+        if self.record is not None and not self.path.exists():
+            self._write(cfg)
+
+    def load_file(self) -> dict | None:
+        """Take the record and weights of an existing file (a restarted keeper); its payload, or None."""
+        if not self.path.exists():
+            return None
+        saved = load_checkpoint(self.path)
+        self.weights = saved["state"]["learner"]["actor"]
+        self.record = {k: v for k, v in saved.items() if k not in ("format", "version", "model", "config", "kind",
+                                                                    "state")}
+        return saved
 
 
-def policy_payload(cfg, policy: torch.nn.Module, env_steps: int, win_rate: float, **extra) -> dict:
-    """A delivered policy alone: ``bicnet eval --checkpoint`` plays it; it cannot resume a run."""
-    return {"model": cfg.model, "config": cfgmod.to_dict(cfg), "kind": "policy", "env_steps": env_steps,
-            "win_rate": win_rate, **extra, "state": {"learner": {"actor": policy.state_dict()}}}
-
-
-def held_out_test(cfg, final_learner: Learner, final: dict, best: dict, out_dir: Path,
+def held_out_test(cfg, final_learner: Learner, final: dict, best: BestPolicy, out_dir: Path,
                   episodes: int | None = None) -> dict:
-    """The final policy (``final_learner``, evaluated as ``final``) and the kept best one (``best``, in
-    ``out_dir/best_policy.pt``) on ``episodes`` (default ``test_episodes``) held-out test games:
-    the result, also written to ``out_dir/test.json``."""
+    """The final policy (``final_learner``, evaluated as ``final``) and the kept ``best`` one on
+    ``episodes`` (default ``test_episodes``) held-out test games: the result, also written to
+    ``out_dir/test.json``."""
     from bicnet.evaluate import load_policy
 
     episodes = episodes or cfg.test_episodes
     final_test = evaluate_policy(final_learner, cfg, episodes, seed=TEST_SEED)
-    if best["env_steps"] == final["env_steps"]:  # the final policy is the best one
+    record = best.record
+    if record["env_steps"] == final["env_steps"]:  # the final policy is the best one
         best_test = final_test
     else:
-        best_test = evaluate_policy(load_policy(str(out_dir / BEST_POLICY))[0], cfg, episodes, seed=TEST_SEED)
+        best_test = evaluate_policy(load_policy(str(best.path))[0], cfg, episodes, seed=TEST_SEED)
     result = {"episodes": episodes, "seed": TEST_SEED,
               "final": {"env_steps": final["env_steps"], "evaluation_win_rate": final["win_rate"],
                         "test_win_rate": final_test},
-              "best": {"env_steps": best["env_steps"], "evaluation_win_rate": best["win_rate"],
+              "best": {"env_steps": record["env_steps"], "evaluation_win_rate": record["win_rate"],
                        "test_win_rate": best_test}}
     (out_dir / TEST_RESULT).write_text(json.dumps(result, indent=1))
     return result

@@ -26,16 +26,16 @@ from pathlib import Path
 import proto
 from bicnet import config as cfgmod
 from bicnet import coordination as co
-from bicnet.checkpoint import CheckpointError, load_checkpoint
+from bicnet.checkpoint import CheckpointError
 from bicnet.train import (
     BEST_POLICY,
     EVAL_SEED,
     TEST_RESULT,
+    BestPolicy,
     build_env,
     build_learner,
     evaluate_policy,
     held_out_test,
-    keep_if_best,
 )
 
 # EVAL_SEED: evaluation combats never coincide with an actor's (actor seeds are far below)
@@ -67,24 +67,24 @@ class Evaluator:
         self.results: list[dict] = []
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.run_id = run_id
-        self.best = self._saved_best()  # env_steps, win_rate of the best evaluation (its policy: best_policy.pt)
+        self.best = BestPolicy(self.out_dir / BEST_POLICY)  # the policy of the best evaluation so far
+        self._pick_up_saved_best()
         self.test: dict | None = None  # the held-out test of the final and the best policy, once the run is done
 
-    def _saved_best(self) -> dict | None:
+    def _pick_up_saved_best(self) -> None:
         """The best a previous evaluator of this same run kept, so that a restart does not forget it."""
-        path = self.out_dir / BEST_POLICY
-        if self.run_id is None or not path.exists():
-            return None
+        if self.run_id is None or not self.best.path.exists():
+            return
         try:
-            saved = load_checkpoint(path)
+            saved = self.best.load_file()
         except CheckpointError as err:
-            log.warning("ignoring %s: %s", path, err)
-            return None
-        if saved.get("run_id") != self.run_id:
-            return None
-        log.info("the best policy so far: %s (%d env steps, win rate %.2f)", path, saved["env_steps"],
+            log.warning("ignoring %s: %s", self.best.path, err)
+            saved = None
+        if saved is None or saved.get("run_id") != self.run_id:  # another run's: overwritten by the first evaluation
+            self.best = BestPolicy(self.best.path)
+            return
+        log.info("the best policy so far: %s (%d env steps, win rate %.2f)", self.best.path, saved["env_steps"],
                  saved["win_rate"])
-        return {"env_steps": saved["env_steps"], "win_rate": saved["win_rate"]}
 
     def _tracker(self):
         """The learner's MLflow run, opened at the first GIF (the learner's status names its store)."""
@@ -124,17 +124,14 @@ class Evaluator:
         return result
 
     def _keep_if_best(self, win: float, env_steps: int, version: int) -> None:
-        best = keep_if_best(self.best, win, env_steps, self.cfg, self.policy.actor, self.out_dir / BEST_POLICY,
-                            run_id=self.run_id, weights_version=version)
-        if best is not self.best:
+        if self.best.offer(win, env_steps, self.cfg, self.policy.actor, run_id=self.run_id, weights_version=version):
             tracker = self._tracker()
             if tracker is not None:
-                tracker.log_artifact(self.out_dir / BEST_POLICY, "best")
-        self.best = best
+                tracker.log_artifact(self.best.path, "best")
 
     def finish(self) -> dict | None:
         """The held-out test of the last evaluated (final) and the best policy; None without a best."""
-        if not (self.cfg.keep_best and self.best is not None and self.results):
+        if not (self.cfg.keep_best and self.best.record is not None and self.results):
             return None
         self.test = held_out_test(self.cfg, self.policy, self.results[-1], self.best, self.out_dir)
         final, best = self.test["final"], self.test["best"]

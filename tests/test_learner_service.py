@@ -179,14 +179,17 @@ def test_evaluator_keeps_its_best_policy_across_a_restart_and_tests_it_at_the_en
     service._talk_to_redis()
     watcher = coord.watch_weights()
     first = evaluator.poll(watcher)
-    assert evaluator.best == {"env_steps": first["env_steps"], "win_rate": first["win_rate"]}
+    assert evaluator.best.record == {"env_steps": first["env_steps"], "win_rate": first["win_rate"], "run_id": "run-a",
+                                     "weights_version": 0}
     kept = load_checkpoint(out / "best_policy.pt")
     assert (kept["kind"], kept["weights_version"], kept["run_id"]) == ("policy", 0, "run-a")
     evaluator._keep_if_best(-1.0, 10**6, 99)  # worse than any win rate: the kept policy stays
     assert load_checkpoint(out / "best_policy.pt")["weights_version"] == 0
     # a restarted evaluator of the same run remembers its best; one of another run starts afresh
-    assert Evaluator(cfg, coord, out, gif=False, run_id="run-a").best == evaluator.best
-    assert Evaluator(cfg, coord, out, gif=False, run_id="run-b").best is None
+    again = Evaluator(cfg, coord, out, gif=False, run_id="run-a").best
+    assert again.record == evaluator.best.record
+    assert all(torch.equal(again.weights[k], v) for k, v in evaluator.best.weights.items())
+    assert Evaluator(cfg, coord, out, gif=False, run_id="run-b").best.record is None
 
     _train(service, actor, 12)
     service.publish()

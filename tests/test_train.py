@@ -18,11 +18,11 @@ from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.train import (
     BEST_POLICY,
     TEST_SEED,
+    BestPolicy,
     SerialTrainer,
     checkpoint_payload,
     evaluate_policy,
     held_out_test,
-    keep_if_best,
     train,
 )
 
@@ -120,14 +120,15 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
     # evaluation is the same
     assert [e["env_steps"] for e in b.pop("evaluations")] == [32, 64]
     assert [e["env_steps"] for e in a.pop("evaluations")] == [64]
-    assert a.pop("best")["env_steps"] == 64 and b.pop("best")["env_steps"] in (32, 64)
+    assert a.pop("best_policy")["record"]["env_steps"] == 64
+    assert b.pop("best_policy")["record"]["env_steps"] in (32, 64)
     assert whole.evaluations[-1] == resumed.evaluations[-1]
     assert_same(a, b)  # actor, critic, targets, Adam, replay, noise, RNGs, env and combats, episodes
     assert_same_env(whole.env, resumed.env)
     # and the checkpoint the resumed run wrote at its end holds that state
     saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model=model)["state"]
     saved.pop("evaluations")
-    saved.pop("best")
+    saved.pop("best_policy")
     assert_same(a, saved, "checkpoint")
     if extra == STABILISERS:  # the twin critic and the policy average were trained and saved with the rest
         assert "critic2" in saved["learner"] and "actor_average" in saved["learner"]
@@ -342,29 +343,35 @@ def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
     def kept():
         return params_of(load_policy(path)[0].actor)
 
-    def offer(best, win_rate):
-        return keep_if_best(best, win_rate, trainer.env_steps, trainer.cfg, trainer.learner.policy, path)
+    best = BestPolicy(path)
+
+    def offer(win_rate):
+        return best.offer(win_rate, trainer.env_steps, trainer.cfg, trainer.learner.policy)
 
     at_first = advance(20)
-    best = offer(None, 0.5)
-    assert best == {"env_steps": 40, "win_rate": 0.5}
+    assert offer(0.5) and best.record == {"env_steps": 40, "win_rate": 0.5}
     assert all(torch.equal(p, q) for p, q in zip(kept(), at_first, strict=True))
     later = advance(5)
     assert not all(torch.equal(p, q) for p, q in zip(later, at_first, strict=True))  # it learned meanwhile
-    assert offer(best, 0.3) is best  # worse: kept as it was
+    assert not offer(0.3) and best.record == {"env_steps": 40, "win_rate": 0.5}  # worse: kept as it was
     assert all(torch.equal(p, q) for p, q in zip(kept(), at_first, strict=True))
-    best = offer(best, 0.5)  # a tie: the longer-trained policy
-    assert best == {"env_steps": 50, "win_rate": 0.5}
+    assert offer(0.5) and best.record == {"env_steps": 50, "win_rate": 0.5}  # a tie: the longer-trained policy
     assert all(torch.equal(p, q) for p, q in zip(kept(), later, strict=True))
     saved = load_checkpoint(path)
     assert (saved["kind"], saved["env_steps"], saved["win_rate"]) == ("policy", 50, 0.5)
+    # a resume into another run directory writes the file there again, from the checkpoint's state
+    moved = BestPolicy(tmp_path / "elsewhere" / BEST_POLICY)
+    moved.load_state_dict(load_checkpoint_roundtrip(best.state_dict(), tmp_path / "state.pt"), trainer.cfg)
+    assert moved.record == best.record
+    assert all(torch.equal(p, q) for p, q in zip(params_of(load_policy(moved.path)[0].actor), later, strict=True))
 
 
 def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
     trainer = SerialTrainer(tiny_cfg(tmp_path, test_episodes=3))
     for _ in range(20):
         trainer.step()
-    best = keep_if_best(None, 1.0, trainer.env_steps, trainer.cfg, trainer.learner.policy, tmp_path / BEST_POLICY)
+    best = BestPolicy(tmp_path / BEST_POLICY)
+    best.offer(1.0, trainer.env_steps, trainer.cfg, trainer.learner.policy)
     for _ in range(10):
         trainer.step()
     result = held_out_test(trainer.cfg, trainer.learner, {"env_steps": trainer.env_steps, "win_rate": 0.25}, best,
@@ -398,9 +405,14 @@ def test_train_reports_the_held_out_test_and_refuses_to_resume_from_a_policy(cap
     assert not (tmp_path / "on").exists()
 
 
+def load_checkpoint_roundtrip(state, path):
+    save_checkpoint(path, {"model": "bicnet", "config": {}, "state": state})
+    return load_checkpoint(path)["state"]
+
+
 def test_no_keep_best_keeps_and_tests_nothing(tmp_path):
     trainer = train(tiny_cfg(tmp_path, keep_best=False), steps=32, progress=False)
-    assert trainer.best is None and trainer.test is None and len(trainer.evaluations) == 1
+    assert trainer.best.record is None and trainer.test is None and len(trainer.evaluations) == 1
     assert not (tmp_path / BEST_POLICY).exists() and not (tmp_path / "test.json").exists()
 
 
