@@ -16,6 +16,7 @@ buffer and actor processes in place of the loop's acting half.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from dataclasses import asdict
@@ -78,6 +79,19 @@ def evaluate_policy(learner: Learner, cfg, episodes: int, seed: int = EVAL_SEED,
             won[episode[slot]] = step.won[slot]
         obs, alive = step.obs, step.alive
     return float(won.mean())
+
+
+@functools.lru_cache(maxsize=16)
+def _builtin_win_rate(scenario: str, frame_skip: int, max_steps: int, episodes: int, seed: int) -> float:
+    from bicnet.evaluate import play
+
+    return play(scenario, "builtin", episodes, seed=seed, frame_skip=frame_skip, max_steps=max_steps).win_rate
+
+
+def builtin_win_rate(cfg, episodes: int, seed: int = EVAL_SEED) -> float:
+    """The built-in AI's own win rate on exactly the games ``evaluate_policy`` plays with these
+    arguments: the fair bar for a policy on them (100 games vary by +-0.08 around the combat's rate)."""
+    return _builtin_win_rate(cfg.scenario, cfg.frame_skip, cfg.max_steps, episodes, seed)
 
 
 def _with(cfg, **changes):
@@ -343,7 +357,7 @@ def held_out_test(cfg, final_learner: Learner, final: dict, best: BestPolicy, ou
         best_test = final_test
     else:
         best_test = evaluate_policy(load_policy(str(best.path))[0], cfg, episodes, seed=TEST_SEED)
-    result = {"episodes": episodes, "seed": TEST_SEED,
+    result = {"episodes": episodes, "seed": TEST_SEED, "builtin_win_rate": builtin_win_rate(cfg, episodes, TEST_SEED),
               "final": {"env_steps": final["env_steps"], "evaluation_win_rate": final["win_rate"],
                         "test_win_rate": final_test},
               "best": {"env_steps": record["env_steps"], "evaluation_win_rate": record["win_rate"],
@@ -398,6 +412,9 @@ def plot_curve(trainer: SerialTrainer, path: Path) -> None:
     if trainer.evaluations:
         ax.plot([e["env_steps"] for e in trainer.evaluations], [e["win_rate"] for e in trainer.evaluations], "o-",
                 label=f"greedy, {trainer.cfg.eval_episodes} games")
+    if trainer.evaluations:
+        ax.axhline(builtin_win_rate(trainer.cfg, trainer.cfg.eval_episodes), color="grey", ls="--", lw=1,
+                   label="built-in AI on these games")
     if trainer.evaluations and trainer.cfg.keep_best:  # the kept one: the best, the latest of ties
         best = max(reversed(trainer.evaluations), key=lambda e: e["win_rate"])
         ax.plot([best["env_steps"]], [best["win_rate"]], "*", ms=12, color="gold", mec="black", label="best kept")
@@ -457,5 +474,6 @@ def run(args) -> int:
         final, best = trainer.test["final"], trainer.test["best"]
         print(f"on {trainer.test['episodes']} held-out test games: final policy {final['test_win_rate']:.2f}, best "
               f"evaluated policy (at {best['env_steps']} env steps, {best['evaluation_win_rate']:.2f} in its "
-              f"evaluation) {best['test_win_rate']:.2f} -> {Path(cfg.run_dir) / BEST_POLICY}")
+              f"evaluation) {best['test_win_rate']:.2f}, the built-in AI {trainer.test['builtin_win_rate']:.2f} "
+              f"-> {Path(cfg.run_dir) / BEST_POLICY}")
     return 0

@@ -367,6 +367,8 @@ def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
 
 
 def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
+    from bicnet.evaluate import play
+
     trainer = SerialTrainer(tiny_cfg(tmp_path, test_episodes=3))
     for _ in range(20):
         trainer.step()
@@ -386,6 +388,9 @@ def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
 
     best = load_policy(tmp_path / BEST_POLICY)[0]
     assert result["best"]["test_win_rate"] == evaluate_policy(best, cfg, 3, seed=TEST_SEED)
+    # the bar on those same games: the built-in AI playing our side
+    builtin = play(cfg.scenario, "builtin", 3, seed=TEST_SEED, frame_skip=cfg.frame_skip, max_steps=cfg.max_steps)
+    assert result["builtin_win_rate"] == builtin.win_rate
 
 
 def test_train_reports_the_held_out_test_and_refuses_to_resume_from_a_policy(capsys, cli_run, tmp_path):
@@ -393,11 +398,12 @@ def test_train_reports_the_held_out_test_and_refuses_to_resume_from_a_policy(cap
     assert code == 0
     test = json.loads((run_dir / "test.json").read_text())
     line = re.search(r"on 4 held-out test games: final policy (\d\.\d\d), best evaluated policy \(at 64 env steps, "
-                     r"(\d\.\d\d) in its evaluation\) (\d\.\d\d) -> (\S+)", out)
+                     r"(\d\.\d\d) in its evaluation\) (\d\.\d\d), the built-in AI (\d\.\d\d) -> (\S+)", out)
     assert line, out
     assert float(line.group(1)) == pytest.approx(test["final"]["test_win_rate"], abs=0.005)
     assert float(line.group(3)) == pytest.approx(test["best"]["test_win_rate"], abs=0.005)
-    assert line.group(4) == str(run_dir / BEST_POLICY)
+    assert float(line.group(4)) == pytest.approx(test["builtin_win_rate"], abs=0.005)
+    assert line.group(5) == str(run_dir / BEST_POLICY)
     code, out, err = run_cli(capsys, "train", "--serial", *TINY_FLAGS, "--steps", "96", "--run-dir", tmp_path / "on",
                              "--resume", run_dir / BEST_POLICY)
     assert code == 2
