@@ -160,18 +160,20 @@ def load_policy(checkpoint: str, scenario: str | None = None):
 
 
 def _run_checkpoint(args) -> int:
-    """A trained policy's greedy win rate, on its own scenario or another."""
-    from bicnet.train import evaluate_policy
+    """A trained policy's greedy win rate, on its own scenario or another, beside the built-in AI's
+    own on the same games (a set of games is a sample: compare on the same one)."""
+    from bicnet.train import builtin_win_rate, evaluate_policy
 
     learner, cfg = load_policy(args.checkpoint, args.scenario)
     win = evaluate_policy(learner, cfg, args.episodes, seed=args.seed)
     wins = round(win * args.episodes)
     low, high = wilson_interval(wins, args.episodes)
+    builtin = builtin_win_rate(cfg, args.episodes, args.seed)
     result = {"scenario": cfg.scenario, "checkpoint": args.checkpoint, "model": cfg.model, "episodes": args.episodes,
-              "wins": wins, "win_rate": win, "ci_low": low, "ci_high": high}
+              "wins": wins, "win_rate": win, "ci_low": low, "ci_high": high, "builtin_win_rate": builtin}
     print(json.dumps(result) if args.json else
           f"{cfg.scenario}, {cfg.model} from {args.checkpoint}: win rate {win:.3f} (95% CI {low:.3f}-{high:.3f}) "
-          f"over {args.episodes} episodes")
+          f"over {args.episodes} episodes; the built-in AI wins {builtin:.3f} of the same games")
     return 0
 
 

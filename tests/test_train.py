@@ -285,6 +285,9 @@ def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
     result = json.loads(out)
     assert (result["scenario"], result["model"], result["episodes"]) == ("5m_vs_5m", "bicnet", 2)
     assert result["wins"] in (0, 1, 2) and result["win_rate"] == result["wins"] / 2
+    from bicnet.evaluate import play  # the bar: the built-in AI on exactly these games
+
+    assert result["builtin_win_rate"] == play("5m_vs_5m", "builtin", 2, seed=0, frame_skip=2, max_steps=30).win_rate
 
 
 def test_record_plays_a_checkpoints_greedy_policy_into_a_gif(capsys, cli_run, tmp_path):
@@ -414,6 +417,17 @@ def test_train_reports_the_held_out_test_and_refuses_to_resume_from_a_policy(cap
 def load_checkpoint_roundtrip(state, path):
     save_checkpoint(path, {"model": "bicnet", "config": {}, "state": state})
     return load_checkpoint(path)["state"]
+
+
+def test_the_built_in_ai_bar_is_played_on_the_evaluations_own_games():
+    from bicnet.evaluate import play
+    from bicnet.train import EVAL_SEED, builtin_win_rate
+
+    cfg = cfgmod.from_dict({"scenario": "5m_vs_5m", "frame_skip": 2, "max_steps": 800})
+    bar = builtin_win_rate(cfg, 20)
+    assert 0.0 < bar < 1.0  # a real bar on 5m_vs_5m (0.826 over 10,000 games)
+    assert bar == play("5m_vs_5m", "builtin", 20, seed=EVAL_SEED).win_rate
+    assert builtin_win_rate(cfg, 20, seed=5) == play("5m_vs_5m", "builtin", 20, seed=5).win_rate
 
 
 def test_no_keep_best_keeps_and_tests_nothing(tmp_path):
