@@ -412,12 +412,11 @@ def plot_curve(trainer: SerialTrainer, path: Path) -> None:
     if trainer.evaluations:
         ax.plot([e["env_steps"] for e in trainer.evaluations], [e["win_rate"] for e in trainer.evaluations], "o-",
                 label=f"greedy, {trainer.cfg.eval_episodes} games")
-    if trainer.evaluations:
         ax.axhline(builtin_win_rate(trainer.cfg, trainer.cfg.eval_episodes), color="grey", ls="--", lw=1,
                    label="built-in AI on these games")
-    if trainer.evaluations and trainer.cfg.keep_best:  # the kept one: the best, the latest of ties
-        best = max(reversed(trainer.evaluations), key=lambda e: e["win_rate"])
-        ax.plot([best["env_steps"]], [best["win_rate"]], "*", ms=12, color="gold", mec="black", label="best kept")
+        if trainer.cfg.keep_best:  # the kept one: the best, the latest of ties
+            best = max(reversed(trainer.evaluations), key=lambda e: e["win_rate"])
+            ax.plot([best["env_steps"]], [best["win_rate"]], "*", ms=12, color="gold", mec="black", label="best kept")
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("env steps")
     ax.set_ylabel("win rate vs built-in AI")
