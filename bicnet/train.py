@@ -35,7 +35,7 @@ from bicnet.nstep import NStepTransitions
 from bicnet.replay_buffer import ReplaySpec, UniformReplay
 from combat.env import CombatEnv
 
-EVAL_SEED = 1_000_000  # the evaluations' combats (keys 1,000,000 onwards): they choose the best policy
+EVAL_SEED = 1_000_000  # the evaluations' combats (keys 1,000,000 on, far above any actor's): they pick the best
 TEST_SEED = 2_000_000  # held-out test combats: they judge the best and the final policy
 
 

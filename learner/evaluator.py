@@ -38,10 +38,7 @@ from bicnet.train import (
     held_out_test,
 )
 
-# EVAL_SEED: evaluation combats never coincide with an actor's (actor seeds are far below)
-
 log = logging.getLogger("bicnet.evaluator")
-
 
 
 def record_greedy_episode(policy, cfg, path: str | Path, *, seed: int = EVAL_SEED, scale: float = 0.6) -> Path:
@@ -73,7 +70,7 @@ class Evaluator:
 
     def _pick_up_saved_best(self) -> None:
         """The best a previous evaluator of this same run kept, so that a restart does not forget it."""
-        if self.run_id is None or not self.best.path.exists():
+        if self.run_id is None:
             return
         try:
             saved = self.best.load_file()
