@@ -78,7 +78,9 @@ from __future__ import annotations
 import copy
 import json
 import math
+import multiprocessing as mp
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -330,12 +332,32 @@ def run_one(model: str, n_agents: int, *, updates: int | None = None, seed: int 
     return GuessResult(model, n_agents, mean, std, TEST_STEPS, updates, seconds, zero, own)
 
 
+def table_results(*, updates: int | None = None, seed: int = 0, jobs: int = 1, progress: bool = True
+                  ) -> list[GuessResult]:
+    """Every cell of Table 2, in the table's order (team size, then ``TABLE_MODELS``). With ``jobs`` > 1
+    the runs go to that many child processes, the longest (the largest teams) first; each run seeds
+    itself and trains on one torch thread, so the results are those of ``jobs=1`` (to float rounding)."""
+    cells = [(m, n) for n in TABLE_AGENTS for m in TABLE_MODELS]
+    if jobs == 1:
+        return [run_one(m, n, updates=updates, seed=seed, progress=progress) for m, n in cells]
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool, \
+            Progress(disable=not progress, transient=True) as bar:
+        futures = {cell: pool.submit(run_one, *cell, updates=updates, seed=seed, progress=False)
+                   for cell in reversed(cells)}
+        task = bar.add_task(f"Table 2, {jobs} runs at a time", total=len(cells))
+        for _ in as_completed(futures.values()):
+            bar.advance(task)
+        return [futures[cell].result() for cell in cells]
+
+
 def add_arguments(p) -> None:
     p.add_argument("--agents", type=int, default=5, help="number of agents (default 5)")
     p.add_argument("--model", default="bicnet", choices=TABLE_MODELS, help="network (default bicnet)")
     p.add_argument("--updates", type=int, help="training updates (default: 1500 for 5 agents, 5000 for more)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--table", action="store_true", help="reproduce all of Table 2 (3 team sizes x 5 models)")
+    p.add_argument("--jobs", type=int, default=1, help="--table: training runs at once, one process and one torch "
+                   "thread each (default 1; the results do not depend on it)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
 
 
@@ -344,6 +366,10 @@ def run(args) -> int:
         raise ValueError(f"--agents must be at least 2, got {args.agents}")
     if args.updates is not None and args.updates < 1:
         raise ValueError(f"--updates must be at least 1, got {args.updates}")
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.jobs > 1 and not args.table:
+        raise ValueError("--jobs runs the cells of --table side by side: one run has nothing to share out")
     if not args.table:
         r = run_one(args.model, args.agents, updates=args.updates, seed=args.seed, progress=not args.json)
         paper = PAPER_TABLE2.get(args.agents, {}).get(args.model)
@@ -356,8 +382,9 @@ def run(args) -> int:
                   f"{r.zero_guess_error:.2f}, own number: {r.own_number_error:.2f}; trained {r.updates} updates "
                   f"in {r.seconds:.0f} s")
         return 0
-    results = [run_one(m, n, updates=args.updates, seed=args.seed, progress=not args.json)
-               for n in TABLE_AGENTS for m in TABLE_MODELS]
+    start = time.perf_counter()
+    results = table_results(updates=args.updates, seed=args.seed, jobs=args.jobs, progress=not args.json)
+    wall = time.perf_counter() - start
     if args.json:
         print(json.dumps([asdict(r) | {"paper": PAPER_TABLE2[r.agents][r.model]} for r in results], indent=1))
         return 0
@@ -372,5 +399,6 @@ def run(args) -> int:
                                 for r in row], f"{row[0].zero_guess_error:.2f} / {row[0].own_number_error:.2f}")
     console = Console(width=max(Console().width, 140))
     console.print(table)
-    console.print(f"total time {sum(r.seconds for r in results):.0f} s")
+    console.print(f"total time {wall:.0f} s" + (f" on {args.jobs} processes (the runs' own times add up to "
+                                                f"{sum(r.seconds for r in results):.0f} s)" if args.jobs > 1 else ""))
     return 0

@@ -3,6 +3,7 @@
 import copy
 import json
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -176,10 +177,25 @@ def test_guess_json_without_a_paper_figure(capsys):
     assert out["paper"] is None and out["agents"] == 3
 
 
-@pytest.mark.parametrize("argv", [["guess", "--agents", "1"], ["guess", "--updates", "0"]])
+@pytest.mark.parametrize("argv", [["guess", "--agents", "1"], ["guess", "--updates", "0"],
+                                  ["guess", "--table", "--jobs", "0"], ["guess", "--jobs", "2"]])
 def test_guess_rejects_bad_arguments(argv, capsys):
     assert main(argv) == 2
-    assert "bicnet guess: error" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "bicnet guess: error" in err and ("--jobs" in err) == ("--jobs" in argv)
+
+
+def test_the_table_on_two_processes_is_the_table_on_one():
+    """Child processes (spawned) give every cell, in the table's order, with the serial run's results."""
+    serial = guess.table_results(updates=2, jobs=1, progress=False)
+    parallel = guess.table_results(updates=2, jobs=2, progress=False)
+    cells = [(m, n) for n in guess.TABLE_AGENTS for m in guess.TABLE_MODELS]
+    assert [(r.model, r.agents) for r in parallel] == [(r.model, r.agents) for r in serial] == cells
+    for one, two in zip(serial, parallel, strict=True):  # equal up to float rounding in the test's matmuls
+        a, b = asdict(one), asdict(two)
+        for key in a.keys() - {"seconds"}:
+            assert b[key] == (pytest.approx(a[key], rel=1e-9) if isinstance(a[key], float) else a[key]), key
+    assert len({r.mean_abs_error for r in serial}) == len(cells)  # 15 different runs, not one result 15 times
 
 
 def test_the_actor_rate_falls_with_the_team_beyond_five_agents():
