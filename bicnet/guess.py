@@ -82,6 +82,7 @@ import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -155,6 +156,11 @@ class GuessResult:
     seconds: float
     zero_guess_error: float  # guessing 0, on the same test rounds
     own_number_error: float  # guessing one's own number (the best without communication)
+    curve: tuple[tuple[int, float], ...] = ()  # (updates done, mean |action - target| on the validation rounds)
+
+    def first_update_under(self, level: float) -> int | None:
+        """The first validation point whose error is at or under ``level`` (None: never)."""
+        return next((k for k, error in self.curve if error <= level), None)
 
 
 def default_updates(n_agents: int) -> int:
@@ -221,17 +227,19 @@ def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
 
 
 def train(model: str, n_agents: int, *, updates: int | None = None, seed: int = 0,
-          settings: Settings = DEFAULTS, on_update=None) -> GuessPolicy:
-    """Train ``model`` on the guessing game; returns the greedy policy in raw units."""
+          settings: Settings = DEFAULTS, on_update=None, on_validation=None) -> GuessPolicy:
+    """Train ``model`` on the guessing game; returns the greedy policy in raw units.
+    ``on_update(k)`` follows update k; ``on_validation(updates_done, error)`` every validation play."""
     threads = torch.get_num_threads()
     torch.set_num_threads(settings.threads)
     try:
-        return _train(model, n_agents, updates or default_updates(n_agents), seed, settings, on_update)
+        return _train(model, n_agents, updates or default_updates(n_agents), seed, settings, on_update,
+                      on_validation)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPolicy:
+def _train(model, n_agents, updates, seed, st: Settings, on_update, on_validation) -> GuessPolicy:
     torch.manual_seed(seed)
     env = _env(n_agents, st.batch, (seed + 1) * TRAIN_SEED_STRIDE)
     scale = target_std(n_agents)
@@ -242,7 +250,9 @@ def _train(model, n_agents, updates, seed, st: Settings, on_update) -> GuessPoli
 
     def finish(k: int) -> None:
         if validator is not None and (k + 1) % st.validate_every == 0:
-            validator.check()
+            error = -validator.check()  # the reward is -|action - target|, in raw units
+            if on_validation:
+                on_validation(k + 1, error)
         if on_update:
             on_update(k)
 
@@ -322,14 +332,15 @@ def run_one(model: str, n_agents: int, *, updates: int | None = None, seed: int 
             label: str | None = None, settings: Settings = DEFAULTS) -> GuessResult:
     updates = updates or default_updates(n_agents)
     start = time.perf_counter()
+    curve = []
     with Progress(disable=not progress, transient=True) as bar:
         task = bar.add_task(label or f"{model}, {n_agents} agents", total=updates)
         policy = train(model, n_agents, updates=updates, seed=seed, settings=settings,
-                       on_update=lambda k: bar.advance(task))
+                       on_update=lambda k: bar.advance(task), on_validation=lambda k, e: curve.append((k, e)))
     mean, std = evaluate(policy, n_agents)
     seconds = time.perf_counter() - start
     zero, own = reference_errors(n_agents)
-    return GuessResult(model, n_agents, mean, std, TEST_STEPS, updates, seconds, zero, own)
+    return GuessResult(model, n_agents, mean, std, TEST_STEPS, updates, seconds, zero, own, tuple(curve))
 
 
 def table_results(*, updates: int | None = None, seed: int = 0, jobs: int = 1, progress: bool = True
@@ -350,6 +361,62 @@ def table_results(*, updates: int | None = None, seed: int = 0, jobs: int = 1, p
         return [futures[cell].result() for cell in cells]
 
 
+def plot_curves(results: list[GuessResult], path: str | Path) -> None:
+    """Validation error against updates, a panel per team size, a line per model (log scale); the
+    paper's Table 2 figure of each model as a dotted line of its colour, guessing one's own number
+    (the best without communication) dashed grey."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FormatStrFormatter
+
+    sizes = sorted({r.agents for r in results})
+    fig, axes = plt.subplots(1, len(sizes), figsize=(4.2 * len(sizes) + 0.6, 3.6), squeeze=False)
+    for ax, n in zip(axes[0], sizes, strict=True):
+        row = [r for r in results if r.agents == n]
+        for r in row:
+            color = f"C{TABLE_MODELS.index(r.model)}"
+            if r.curve:
+                ax.plot(*zip(*r.curve, strict=True), color=color, lw=1.2, label=r.model)
+            paper = PAPER_TABLE2.get(n, {}).get(r.model)
+            if paper:
+                ax.axhline(paper[0], color=color, ls=":", lw=1)
+        ax.axhline(row[0].own_number_error, color="grey", ls="--", lw=1, label="own number")
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(FormatStrFormatter(""))
+        ax.set_xlabel("updates")
+        ax.set_title(f"{n} agents")
+    axes[0][0].set_ylabel("validation |action - target|")
+    axes[0][0].legend(loc="upper right", fontsize=7)
+    fig.suptitle("Guessing game: greedy play on the validation rounds\n(dotted: the paper's Table 2)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_path(arg: str | None) -> Path | None:
+    """``--plot``, checked before any training so that a long run cannot end on a bad path."""
+    if arg is None:
+        return None
+    path = Path(arg)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"--plot writes a PNG: give a path ending in .png, got {arg!r}")
+    if not path.parent.is_dir():
+        raise ValueError(f"--plot: the directory {str(path.parent)!r} does not exist")
+    return path
+
+
+def _reached(r: GuessResult) -> str:
+    """When validation first reached the paper's figure for this cell, as text."""
+    paper = PAPER_TABLE2.get(r.agents, {}).get(r.model)
+    if paper is None or not r.curve:
+        return ""
+    k = r.first_update_under(paper[0])
+    return f"update {k}" if k is not None else "never"
+
+
 def add_arguments(p) -> None:
     p.add_argument("--agents", type=int, default=5, help="number of agents (default 5)")
     p.add_argument("--model", default="bicnet", choices=TABLE_MODELS, help="network (default bicnet)")
@@ -358,6 +425,7 @@ def add_arguments(p) -> None:
     p.add_argument("--table", action="store_true", help="reproduce all of Table 2 (3 team sizes x 5 models)")
     p.add_argument("--jobs", type=int, default=1, help="--table: training runs at once, one process and one torch "
                    "thread each (default 1; the results do not depend on it)")
+    p.add_argument("--plot", help="write the validation curves (error against updates) to this PNG")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
 
 
@@ -370,9 +438,12 @@ def run(args) -> int:
         raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
     if args.jobs > 1 and not args.table:
         raise ValueError("--jobs runs the cells of --table side by side: one run has nothing to share out")
+    plot = _plot_path(args.plot)
     if not args.table:
         r = run_one(args.model, args.agents, updates=args.updates, seed=args.seed, progress=not args.json)
         paper = PAPER_TABLE2.get(args.agents, {}).get(args.model)
+        if plot:
+            plot_curves([r], plot)
         if args.json:
             print(json.dumps(asdict(r) | {"paper": paper}))
         else:
@@ -380,11 +451,16 @@ def run(args) -> int:
             print(f"guessing game, {r.agents} agents, {r.model}: |action - target| = {r.mean_abs_error:.2f} "
                   f"± {r.std_abs_error:.2f} over {r.test_steps} test steps{ref}; guessing 0: "
                   f"{r.zero_guess_error:.2f}, own number: {r.own_number_error:.2f}; trained {r.updates} updates "
-                  f"in {r.seconds:.0f} s")
+                  f"in {r.seconds:.0f} s" + (f"; validation at or under the paper's figure: {_reached(r)}"
+                                            if _reached(r) else ""))
+            if plot:
+                print(f"validation curve: {plot}")
         return 0
     start = time.perf_counter()
     results = table_results(updates=args.updates, seed=args.seed, jobs=args.jobs, progress=not args.json)
     wall = time.perf_counter() - start
+    if plot:
+        plot_curves(results, plot)
     if args.json:
         print(json.dumps([asdict(r) | {"paper": PAPER_TABLE2[r.agents][r.model]} for r in results], indent=1))
         return 0
@@ -399,6 +475,15 @@ def run(args) -> int:
                                 for r in row], f"{row[0].zero_guess_error:.2f} / {row[0].own_number_error:.2f}")
     console = Console(width=max(Console().width, 140))
     console.print(table)
+    reached = Table(title="Validation first at or under the paper's figure (updates, every 100)")
+    reached.add_column("agents")
+    for m in TABLE_MODELS:
+        reached.add_column(m, justify="right")
+    for n in TABLE_AGENTS:
+        reached.add_row(str(n), *[_reached(r) or "-" for r in results if r.agents == n])
+    console.print(reached)
+    if plot:
+        console.print(f"validation curves: {plot}")
     console.print(f"total time {wall:.0f} s" + (f" on {args.jobs} processes (the runs' own times add up to "
                                                 f"{sum(r.seconds for r in results):.0f} s)" if args.jobs > 1 else ""))
     return 0

@@ -202,3 +202,58 @@ def test_the_actor_rate_falls_with_the_team_beyond_five_agents():
     assert guess.actor_lr_for(3) == guess.actor_lr_for(5) == guess.DEFAULTS.actor_lr
     assert guess.actor_lr_for(10) == pytest.approx(guess.DEFAULTS.actor_lr / 2)
     assert guess.actor_lr_for(20) == pytest.approx(guess.DEFAULTS.actor_lr / 4)
+
+
+def _png_size(path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", "not a PNG"
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+@pytest.fixture(scope="module")
+def curved_runs():
+    """Two short runs with validation every 100 updates: SL-MLP on 3 agents, IND on 4."""
+    st = guess.Settings(validation_rounds=200)
+    return [guess.run_one("sl_mlp", 3, updates=300, progress=False, settings=st),
+            guess.run_one("ind", 4, updates=200, progress=False, settings=guess.Settings(batch=32))]
+
+
+def test_a_run_records_its_validation_curve(curved_runs):
+    """One point per validation play; the run learns along it, and the returned (best) policy's test
+    error is that of the curve's best point, not of its last."""
+    sl = curved_runs[0]
+    assert [k for k, _ in sl.curve] == [100, 200, 300]
+    errors = [e for _, e in sl.curve]
+    assert all(math.isfinite(e) and e > 0 for e in errors)
+    assert errors[-1] < errors[0]
+    assert sl.mean_abs_error == pytest.approx(min(errors), rel=0.1)  # 200 validation rounds against 10,000
+    assert sl.first_update_under(errors[0]) == 100
+    assert sl.first_update_under(min(errors)) == sl.curve[errors.index(min(errors))][0]
+    assert sl.first_update_under(min(errors) / 2) is None
+
+
+def test_the_curves_plot_a_panel_per_team_size(curved_runs, tmp_path):
+    one, two = tmp_path / "one.png", tmp_path / "two.png"
+    guess.plot_curves(curved_runs[:1], one)
+    guess.plot_curves(curved_runs, two)
+    (w1, h1), (w2, h2) = _png_size(one), _png_size(two)
+    assert h1 == h2 and w2 > 1.6 * w1
+
+
+def test_guess_plot_and_curve_through_the_cli(capsys, tmp_path):
+    path = tmp_path / "curve.png"
+    assert main(["guess", "--agents", "5", "--model", "sl_mlp", "--updates", "200", "--plot", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert f"validation curve: {path}" in out and "validation at or under the paper's figure: never" in out
+    assert _png_size(path)[0] > 200
+    assert main(["guess", "--agents", "5", "--model", "sl_mlp", "--updates", "200", "--json"]) == 0
+    curve = json.loads(capsys.readouterr().out)["curve"]
+    assert [k for k, _ in curve] == [100, 200] and all(e > 0 for _, e in curve)
+
+
+@pytest.mark.parametrize("plot", ["curve.txt", "no/such/dir/curve.png"])
+def test_guess_refuses_a_bad_plot_path_before_training(plot, capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(guess, "run_one", lambda *a, **k: pytest.fail("trained before checking --plot"))
+    assert main(["guess", "--plot", str(tmp_path / plot)]) == 2
+    err = capsys.readouterr().err
+    assert "bicnet guess: error" in err and "--plot" in err
