@@ -362,9 +362,10 @@ def table_results(*, updates: int | None = None, seed: int = 0, jobs: int = 1, p
 
 
 def plot_curves(results: list[GuessResult], path: str | Path) -> None:
-    """Validation error against updates, a panel per team size, a line per model (log scale); the
-    paper's Table 2 figure of each model as a dotted line of its colour, guessing one's own number
-    (the best without communication) dashed grey."""
+    """Validation error against updates, a panel per team size, a line per run in its model's colour
+    (log scale; several runs of a model, e.g. seeds, share its label); the paper's Table 2 figure of
+    each model as a dotted line of its colour, guessing one's own number (the best without
+    communication) dashed grey."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -375,11 +376,13 @@ def plot_curves(results: list[GuessResult], path: str | Path) -> None:
     fig, axes = plt.subplots(1, len(sizes), figsize=(4.2 * len(sizes) + 0.6, 3.6), squeeze=False)
     for ax, n in zip(axes[0], sizes, strict=True):
         row = [r for r in results if r.agents == n]
-        for r in row:
-            color = f"C{TABLE_MODELS.index(r.model)}"
-            if r.curve:
-                ax.plot(*zip(*r.curve, strict=True), color=color, lw=1.2, label=r.model)
-            paper = PAPER_TABLE2.get(n, {}).get(r.model)
+        for model in dict.fromkeys(r.model for r in row):  # several runs of a model (seeds): one label
+            color = f"C{TABLE_MODELS.index(model)}"
+            runs = [r for r in row if r.model == model and r.curve]
+            for k, r in enumerate(runs):
+                ax.plot(*zip(*r.curve, strict=True), color=color, lw=1.2 if len(runs) == 1 else 0.9,
+                        alpha=1.0 if len(runs) == 1 else 0.7, label=None if k else model)
+            paper = PAPER_TABLE2.get(n, {}).get(model)
             if paper:
                 ax.axhline(paper[0], color=color, ls=":", lw=1)
         ax.axhline(row[0].own_number_error, color="grey", ls="--", lw=1, label="own number")
