@@ -412,12 +412,13 @@ def _plot_path(arg: str | None) -> Path | None:
 
 
 def _reached(r: GuessResult) -> str:
-    """When validation first reached the paper's figure for this cell, as text."""
+    """The update at which validation first reached the paper's figure for this cell: "700",
+    "never", or "" where there is no figure or no curve."""
     paper = PAPER_TABLE2.get(r.agents, {}).get(r.model)
     if paper is None or not r.curve:
         return ""
     k = r.first_update_under(paper[0])
-    return f"update {k}" if k is not None else "never"
+    return str(k) if k is not None else "never"
 
 
 def add_arguments(p) -> None:
@@ -454,8 +455,8 @@ def run(args) -> int:
             print(f"guessing game, {r.agents} agents, {r.model}: |action - target| = {r.mean_abs_error:.2f} "
                   f"± {r.std_abs_error:.2f} over {r.test_steps} test steps{ref}; guessing 0: "
                   f"{r.zero_guess_error:.2f}, own number: {r.own_number_error:.2f}; trained {r.updates} updates "
-                  f"in {r.seconds:.0f} s" + (f"; validation at or under the paper's figure: {_reached(r)}"
-                                            if _reached(r) else ""))
+                  f"in {r.seconds:.0f} s" + {"": "", "never": "; validation never reached the paper's figure"}.get(
+                      _reached(r), f"; validation first reached the paper's figure at update {_reached(r)}"))
             if plot:
                 print(f"validation curve: {plot}")
         return 0

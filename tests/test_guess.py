@@ -244,11 +244,14 @@ def test_guess_plot_and_curve_through_the_cli(capsys, tmp_path):
     path = tmp_path / "curve.png"
     assert main(["guess", "--agents", "5", "--model", "sl_mlp", "--updates", "200", "--plot", str(path)]) == 0
     out = capsys.readouterr().out
-    assert f"validation curve: {path}" in out and "validation at or under the paper's figure: never" in out
+    assert f"validation curve: {path}" in out and "validation never reached the paper's figure" in out
     assert _png_size(path)[0] > 200
     assert main(["guess", "--agents", "5", "--model", "sl_mlp", "--updates", "200", "--json"]) == 0
     curve = json.loads(capsys.readouterr().out)["curve"]
     assert [k for k, _ in curve] == [100, 200] and all(e > 0 for _, e in curve)
+    # the paper's IND (13.92 on 5 agents) is worse than guessing 0: reached at the first validation
+    assert main(["guess", "--agents", "5", "--model", "ind", "--updates", "100"]) == 0
+    assert "validation first reached the paper's figure at update 100" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("plot", ["curve.txt", "no/such/dir/curve.png"])
