@@ -330,6 +330,14 @@ def reference_errors(n_agents: int, test_steps: int = TEST_STEPS, seed: int = TE
 
 def run_one(model: str, n_agents: int, *, updates: int | None = None, seed: int = 0, progress: bool = True,
             label: str | None = None, settings: Settings = DEFAULTS) -> GuessResult:
+    """Train one model on one team size and test it (``train_and_test`` without the policy)."""
+    return train_and_test(model, n_agents, updates=updates, seed=seed, progress=progress, label=label,
+                          settings=settings)[0]
+
+
+def train_and_test(model: str, n_agents: int, *, updates: int | None = None, seed: int = 0, progress: bool = True,
+                   label: str | None = None, settings: Settings = DEFAULTS) -> tuple[GuessResult, GuessPolicy]:
+    """Train, then test on the 10,000 test rounds; the result and the trained (best of run) policy."""
     updates = updates or default_updates(n_agents)
     start = time.perf_counter()
     curve = []
@@ -340,7 +348,7 @@ def run_one(model: str, n_agents: int, *, updates: int | None = None, seed: int 
     mean, std = evaluate(policy, n_agents)
     seconds = time.perf_counter() - start
     zero, own = reference_errors(n_agents)
-    return GuessResult(model, n_agents, mean, std, TEST_STEPS, updates, seconds, zero, own, tuple(curve))
+    return GuessResult(model, n_agents, mean, std, TEST_STEPS, updates, seconds, zero, own, tuple(curve)), policy
 
 
 def table_results(*, updates: int | None = None, seed: int = 0, jobs: int = 1, progress: bool = True
@@ -399,15 +407,102 @@ def plot_curves(results: list[GuessResult], path: str | Path) -> None:
     plt.close(fig)
 
 
-def _plot_path(arg: str | None) -> Path | None:
-    """``--plot``, checked before any training so that a long run cannot end on a bad path."""
+MESSAGE_DRAWS = 5000  # random rounds on which the forward messages' principal direction is found
+
+
+@dataclass
+class MessageFit:
+    """One forward message of a trained BiCNet actor (Figure 5 of the paper), reduced to a number:
+    its projection on its first principal component over random rounds (the sign chosen so that it
+    grows with agent 1's number), fitted linearly on the numbers of the agents it comes from."""
+
+    senders: int  # the message leaves agent ``senders`` (1-based) and carries agents 1..senders
+    variance_share: float  # of the message's variance along the first principal component
+    coefficients: tuple[float, ...]  # of agents 1..senders' raw numbers in the linear fit
+    r2: float  # of that fit
+
+
+def _forward_messages(actor: nn.Module, numbers: np.ndarray) -> np.ndarray:
+    """The forward messages (B, N, h) for raw numbers (B, N)."""
+    obs = torch.as_tensor(numbers[..., None] / SIGMA, dtype=torch.float32)
+    with torch.no_grad():
+        return actor.messages(obs, torch.ones(numbers.shape, dtype=torch.bool))[..., :actor.hidden].numpy()
+
+
+def message_fits(policy: GuessPolicy, seed: int = 0) -> tuple[list[MessageFit], list[np.ndarray]]:
+    """The messages agent 1 passes to agent 2 and agents 1-2 pass to agent 3, each as a
+    ``MessageFit`` and as its principal direction (to project a grid of numbers on, for the picture)."""
+    actor = policy.actor
+    if not hasattr(actor, "messages") or actor.n_agents < 3:
+        raise ValueError("the messages are those of a BiCNet actor of at least 3 agents")
+    numbers = _env(actor.n_agents, MESSAGE_DRAWS, VALIDATION_SEED + seed).reset()[..., 0].astype(np.float32)
+    states = _forward_messages(actor, numbers)
+    fits, directions = [], []
+    for senders in (1, 2):
+        m = states[:, senders - 1]
+        centred = m - m.mean(0)
+        _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+        direction = vt[0] * np.sign(np.corrcoef(centred @ vt[0], numbers[:, 0])[0, 1])
+        value = centred @ direction
+        x = np.c_[numbers[:, :senders], np.ones(len(value))]
+        coef, *_ = np.linalg.lstsq(x, value, rcond=None)
+        r2 = 1 - float(((x @ coef - value) ** 2).sum() / ((value - value.mean()) ** 2).sum())
+        fits.append(MessageFit(senders, float(sv[0] ** 2 / (sv ** 2).sum()), tuple(map(float, coef[:-1])), r2))
+        directions.append((direction, m.mean(0)))
+    return fits, directions
+
+
+def plot_messages(policy: GuessPolicy, path: str | Path, seed: int = 0) -> list[MessageFit]:
+    """The paper's Figure 5 for a trained BiCNet actor: the message agent 1 passes to agent 2 against
+    agent 1's number (left), and the one agents 1 and 2 pass to agent 3 over both numbers (middle),
+    each as its first principal component, one colour scale (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fits, directions = message_fits(policy, seed)
+    span = 3 * SIGMA  # 99.7 % of the numbers
+    grid = np.linspace(-span, span, 121, dtype=np.float32)
+    x1, x2 = np.meshgrid(grid, grid)  # rows: agent 2's number, columns: agent 1's
+    rounds = np.zeros((x1.size, policy.actor.n_agents), np.float32)
+    rounds[:, 0], rounds[:, 1] = x1.ravel(), x2.ravel()
+    states = _forward_messages(policy.actor, rounds)
+    (d1, mean1), (d2, mean2) = directions
+    left = ((states[:, 0] - mean1) @ d1).reshape(x1.shape)[:1]  # agent 1's message ignores agent 2
+    middle = ((states[:, 1] - mean2) @ d2).reshape(x1.shape)
+    vmax = float(max(np.abs(left).max(), np.abs(middle).max()))
+    colours = {"cmap": "coolwarm", "vmin": -vmax, "vmax": vmax}
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4.4), layout="constrained")
+    f1, f2 = fits
+    a.scatter(grid, left[0], c=left[0], s=12, **colours)
+    a.axhline(0, color="grey", lw=0.5)
+    a.set_xlabel("agent 1's number")
+    a.set_ylabel("message (first principal component)")
+    a.set_title(f"agent 1 -> agent 2: {f1.variance_share:.0%} of it on PC1\n"
+                f"PC1 = {f1.coefficients[0]:.2f} x1, R² {f1.r2:.3f}", fontsize=9)
+    image = b.imshow(middle, extent=(-span, span, -span, span), aspect="auto", origin="lower", **colours)
+    b.contour(x1, x2, middle, levels=9, colors="black", linewidths=0.5, alpha=0.6)
+    b.set_xlabel("agent 1's number")
+    b.set_ylabel("agent 2's number")
+    b.set_title(f"agents 1, 2 -> agent 3: {f2.variance_share:.0%} of it on PC1\n"
+                f"PC1 = {f2.coefficients[0]:.2f} x1 + {f2.coefficients[1]:.2f} x2, R² {f2.r2:.3f}", fontsize=9)
+    fig.colorbar(image, ax=b, label="message (first principal component)")
+    fig.suptitle(f"BiCNet's forward messages, {policy.actor.n_agents} agents (the paper's Figure 5)", fontsize=10)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return fits
+
+
+def _png_path(arg: str | None, flag: str) -> Path | None:
+    """A PNG path given to ``flag``, checked before any training so that a long run cannot end on a bad path."""
     if arg is None:
         return None
     path = Path(arg)
     if path.suffix.lower() != ".png":
-        raise ValueError(f"--plot writes a PNG: give a path ending in .png, got {arg!r}")
+        raise ValueError(f"{flag} writes a PNG: give a path ending in .png, got {arg!r}")
     if not path.parent.is_dir():
-        raise ValueError(f"--plot: the directory {str(path.parent)!r} does not exist")
+        raise ValueError(f"{flag}: the directory {str(path.parent)!r} does not exist")
     return path
 
 
@@ -429,7 +524,9 @@ def add_arguments(p) -> None:
     p.add_argument("--table", action="store_true", help="reproduce all of Table 2 (3 team sizes x 5 models)")
     p.add_argument("--jobs", type=int, default=1, help="--table: training runs at once, one process and one torch "
                    "thread each (default 1; the results do not depend on it)")
-    p.add_argument("--plot", help="write the validation curves (error against updates) to this PNG")
+    p.add_argument("--plot", metavar="PATH", help="write the validation curves (error against updates) to this PNG")
+    p.add_argument("--messages", metavar="PATH", help="bicnet, 3 agents or more: draw the messages its agents "
+                   "learnt to pass (the paper's Figure 5) to this PNG")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
 
 
@@ -442,14 +539,19 @@ def run(args) -> int:
         raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
     if args.jobs > 1 and not args.table:
         raise ValueError("--jobs runs the cells of --table side by side: one run has nothing to share out")
-    plot = _plot_path(args.plot)
+    plot, messages = _png_path(args.plot, "--plot"), _png_path(args.messages, "--messages")
+    if messages and (args.table or args.model != "bicnet" or args.agents < 3):
+        raise ValueError("--messages draws what BiCNet's agents pass along their chain: it needs --model bicnet, "
+                         "--agents 3 or more, and no --table")
     if not args.table:
-        r = run_one(args.model, args.agents, updates=args.updates, seed=args.seed, progress=not args.json)
+        r, policy = train_and_test(args.model, args.agents, updates=args.updates, seed=args.seed,
+                                   progress=not args.json)
         paper = PAPER_TABLE2.get(args.agents, {}).get(args.model)
         if plot:
             plot_curves([r], plot)
+        fits = plot_messages(policy, messages) if messages else None
         if args.json:
-            print(json.dumps(asdict(r) | {"paper": paper}))
+            print(json.dumps(asdict(r) | {"paper": paper} | ({"messages": [asdict(f) for f in fits]} if fits else {})))
         else:
             ref = f" (paper: {paper[0]} ± {paper[1]})" if paper else ""
             print(f"guessing game, {r.agents} agents, {r.model}: |action - target| = {r.mean_abs_error:.2f} "
@@ -459,6 +561,13 @@ def run(args) -> int:
                       _reached(r), f"; validation first reached the paper's figure at update {_reached(r)}"))
             if plot:
                 print(f"validation curve: {plot}")
+            for f in fits or ():
+                terms = " + ".join(f"{c:.2f} x{k + 1}" for k, c in enumerate(f.coefficients))
+                print(f"message from agent{'s 1-' if f.senders > 1 else ' '}{f.senders} to agent {f.senders + 1}: "
+                      f"first principal component ({f.variance_share:.0%} of its variance) = {terms} "
+                      f"(R² {f.r2:.3f})")
+            if messages:
+                print(f"messages: {messages}")
         return 0
     start = time.perf_counter()
     results = table_results(updates=args.updates, seed=args.seed, jobs=args.jobs, progress=not args.json)

@@ -350,10 +350,14 @@ class BiCNetActor(Actor):
         self.comm = _recurrent(self.rnn, h, h, bidirectional=True)
         self.head = PerType(self.n_types, lambda: mlp([2 * h, h, a], last_activation=False))
 
-    def pre_squash(self, obs, alive, type_idx):
+    def messages(self, obs: torch.Tensor, alive: torch.Tensor, type_idx: torch.Tensor | None = None) -> torch.Tensor:
+        """The recurrent layer's states (B, N, 2h): ``[..., :h]`` at agent i is the forward message
+        that agents 0..i pass on to agent i + 1, ``[..., h:]`` the backward one from agents i..N-1."""
         e = _masked(self.encoder(obs, type_idx), alive)  # dead agents send zeros
-        z, _ = self.comm(e)  # (B, N, 2h): forward and backward passes over agents 0..N-1
-        return self.head(z, type_idx)
+        return self.comm(e)[0]
+
+    def pre_squash(self, obs, alive, type_idx):
+        return self.head(self.messages(obs, alive, type_idx), type_idx)
 
 
 class BiCNetCritic(Critic):

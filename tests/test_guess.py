@@ -256,7 +256,49 @@ def test_guess_plot_and_curve_through_the_cli(capsys, tmp_path):
 
 @pytest.mark.parametrize("plot", ["curve.txt", "no/such/dir/curve.png"])
 def test_guess_refuses_a_bad_plot_path_before_training(plot, capsys, tmp_path, monkeypatch):
-    monkeypatch.setattr(guess, "run_one", lambda *a, **k: pytest.fail("trained before checking --plot"))
+    monkeypatch.setattr(guess, "train", lambda *a, **k: pytest.fail("trained before checking --plot"))
     assert main(["guess", "--plot", str(tmp_path / plot)]) == 2
     err = capsys.readouterr().err
     assert "bicnet guess: error" in err and "--plot" in err
+
+
+ADDITIVE = (0.6, 1.6)  # bounds on x2's weight over x1's in the message to agent 3 (trained: 0.71-0.95, fresh: 2.0-2.1)
+
+
+def test_bicnet_messages_add_up_as_in_figure_5(bicnet_3, tmp_path):
+    """The paper's Figure 5: agent 1's message to agent 2 grows with its number, and the message
+    agents 1-2 pass to agent 3 is "additive", weighing both numbers alike. Measured on the 1,200-update
+    fixture: 0.42 x1 (R² 0.999); 0.39 x1 + 0.37 x2 (R² 0.999) (seed 1: 0.46 x1 + 0.33 x2)."""
+    one, two = guess.plot_messages(bicnet_3, tmp_path / "fig5.png")
+    assert _png_size(tmp_path / "fig5.png")[0] > 500
+    assert one.senders == 1 and len(one.coefficients) == 1 and one.coefficients[0] > 0
+    assert one.r2 > 0.95 and one.variance_share > 0.5
+    assert two.senders == 2 and len(two.coefficients) == 2 and min(two.coefficients) > 0
+    assert ADDITIVE[0] < two.coefficients[1] / two.coefficients[0] < ADDITIVE[1]
+    assert two.r2 > 0.9
+
+
+def test_an_untrained_bicnet_does_not_add_up():
+    """The same measure on fresh weights fails the test above: the untrained recurrent layer weighs
+    the nearer agent twice as much (0.04 x1 + 0.08 x2 on seeds 0 and 1)."""
+    torch.manual_seed(0)
+    fresh = guess.train("bicnet", 3, updates=1, seed=0, settings=guess.Settings(batch=8))
+    two = guess.message_fits(fresh)[0][1]
+    assert not ADDITIVE[0] < two.coefficients[1] / two.coefficients[0] < ADDITIVE[1]
+
+
+def test_guess_messages_through_the_cli(capsys, tmp_path):
+    path = tmp_path / "m.png"
+    assert main(["guess", "--agents", "3", "--model", "bicnet", "--updates", "100", "--messages", str(path),
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [m["senders"] for m in out["messages"]] == [1, 2]
+    assert [len(m["coefficients"]) for m in out["messages"]] == [1, 2]
+    assert path.exists()
+
+
+@pytest.mark.parametrize("argv", [["--model", "commnet"], ["--agents", "2"], ["--table"]])
+def test_guess_messages_need_a_bicnet_chain_of_three(argv, capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(guess, "train", lambda *a, **k: pytest.fail("trained before checking --messages"))
+    assert main(["guess", *argv, "--messages", str(tmp_path / "m.png")]) == 2
+    assert "--messages draws what BiCNet's agents pass" in capsys.readouterr().err

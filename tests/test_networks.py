@@ -95,6 +95,21 @@ def test_critic_shape_and_dtype(model):
     assert q.std() > 0
 
 
+def test_bicnet_messages_run_forward_and_backward_along_the_agents():
+    """The forward half of agent i's state carries agents 0..i only, the backward half agents i..N-1:
+    changing agent 2's observation moves forward states from position 2 on and backward ones up to 2."""
+    actor = _actor("bicnet")
+    obs, _, alive = _inputs()
+    h = actor.hidden
+    before = actor.messages(obs, alive)
+    obs[:, 2] += 1.0
+    changed = (actor.messages(obs, alive) - before).abs().amax(0)  # (N, 2h), over the batch
+    forward, backward = changed[:, :h].amax(-1), changed[:, h:].amax(-1)
+    assert before.shape == (B, N, 2 * h)
+    assert (forward[:2] == 0).all() and (forward[2:] > 1e-6).all()
+    assert (backward[3:] == 0).all() and (backward[:3] > 1e-6).all()
+
+
 def test_squash_rule_is_low_plus_range_times_sigmoid():
     actor = _actor("ind")
     obs, _, alive = _inputs()
