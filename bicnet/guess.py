@@ -429,9 +429,11 @@ def _forward_messages(actor: nn.Module, numbers: np.ndarray) -> np.ndarray:
         return actor.messages(obs, torch.ones(numbers.shape, dtype=torch.bool))[..., :actor.hidden].numpy()
 
 
-def message_fits(policy: GuessPolicy, seed: int = 0) -> tuple[list[MessageFit], list[np.ndarray]]:
+def message_fits(policy: GuessPolicy, seed: int = 0
+                 ) -> tuple[list[MessageFit], list[tuple[np.ndarray, np.ndarray]]]:
     """The messages agent 1 passes to agent 2 and agents 1-2 pass to agent 3, each as a
-    ``MessageFit`` and as its principal direction (to project a grid of numbers on, for the picture)."""
+    ``MessageFit`` and as (principal direction, mean state), to project a grid of numbers on for the
+    picture. The random rounds are drawn like the validation rounds (seed ``VALIDATION_SEED + seed``)."""
     actor = policy.actor
     if not hasattr(actor, "messages") or actor.n_agents < 3:
         raise ValueError("the messages are those of a BiCNet actor of at least 3 agents")
@@ -543,32 +545,43 @@ def run(args) -> int:
     if messages and (args.table or args.model != "bicnet" or args.agents < 3):
         raise ValueError("--messages draws what BiCNet's agents pass along their chain: it needs --model bicnet, "
                          "--agents 3 or more, and no --table")
-    if not args.table:
-        r, policy = train_and_test(args.model, args.agents, updates=args.updates, seed=args.seed,
-                                   progress=not args.json)
-        paper = PAPER_TABLE2.get(args.agents, {}).get(args.model)
-        if plot:
-            plot_curves([r], plot)
-        fits = plot_messages(policy, messages) if messages else None
-        if args.json:
-            print(json.dumps(asdict(r) | {"paper": paper} | ({"messages": [asdict(f) for f in fits]} if fits else {})))
-        else:
-            ref = f" (paper: {paper[0]} ± {paper[1]})" if paper else ""
-            print(f"guessing game, {r.agents} agents, {r.model}: |action - target| = {r.mean_abs_error:.2f} "
-                  f"± {r.std_abs_error:.2f} over {r.test_steps} test steps{ref}; guessing 0: "
-                  f"{r.zero_guess_error:.2f}, own number: {r.own_number_error:.2f}; trained {r.updates} updates "
-                  f"in {r.seconds:.0f} s" + {"": "", "never": "; validation never reached the paper's figure"}.get(
-                      _reached(r), f"; validation first reached the paper's figure at update {_reached(r)}"))
-            if plot:
-                print(f"validation curve: {plot}")
-            for f in fits or ():
-                terms = " + ".join(f"{c:.2f} x{k + 1}" for k, c in enumerate(f.coefficients))
-                print(f"message from agent{'s 1-' if f.senders > 1 else ' '}{f.senders} to agent {f.senders + 1}: "
-                      f"first principal component ({f.variance_share:.0%} of its variance) = {terms} "
-                      f"(R² {f.r2:.3f})")
-            if messages:
-                print(f"messages: {messages}")
-        return 0
+    if args.table:
+        _table_command(args, plot)
+    else:
+        _one_run_command(args, plot, messages)
+    return 0
+
+
+def _one_run_command(args, plot: Path | None, messages: Path | None) -> None:
+    r, policy = train_and_test(args.model, args.agents, updates=args.updates, seed=args.seed, progress=not args.json)
+    paper = PAPER_TABLE2.get(args.agents, {}).get(args.model)
+    if plot:
+        plot_curves([r], plot)
+    fits = plot_messages(policy, messages) if messages else []
+    if args.json:
+        print(json.dumps(asdict(r) | {"paper": paper} | ({"messages": [asdict(f) for f in fits]} if fits else {})))
+        return
+    ref = f" (paper: {paper[0]} ± {paper[1]})" if paper else ""
+    reached = _reached(r)
+    if reached == "never":
+        reached = "; validation never reached the paper's figure"
+    elif reached:
+        reached = f"; validation first reached the paper's figure at update {reached}"
+    print(f"guessing game, {r.agents} agents, {r.model}: |action - target| = {r.mean_abs_error:.2f} "
+          f"± {r.std_abs_error:.2f} over {r.test_steps} test steps{ref}; guessing 0: {r.zero_guess_error:.2f}, "
+          f"own number: {r.own_number_error:.2f}; trained {r.updates} updates in {r.seconds:.0f} s{reached}")
+    if plot:
+        print(f"validation curve: {plot}")
+    for f in fits:
+        senders = "agents 1-2" if f.senders == 2 else "agent 1"
+        terms = " + ".join(f"{c:.2f} x{k + 1}" for k, c in enumerate(f.coefficients))
+        print(f"message from {senders} to agent {f.senders + 1}: first principal component "
+              f"({f.variance_share:.0%} of its variance) = {terms} (R² {f.r2:.3f})")
+    if messages:
+        print(f"messages: {messages}")
+
+
+def _table_command(args, plot: Path | None) -> None:
     start = time.perf_counter()
     results = table_results(updates=args.updates, seed=args.seed, jobs=args.jobs, progress=not args.json)
     wall = time.perf_counter() - start
@@ -576,27 +589,24 @@ def run(args) -> int:
         plot_curves(results, plot)
     if args.json:
         print(json.dumps([asdict(r) | {"paper": PAPER_TABLE2[r.agents][r.model]} for r in results], indent=1))
-        return 0
+        return
     table = Table(title="Guessing game: mean |action - target| ± std over 10,000 test steps (ours / paper)")
+    reached = Table(title="Validation first at or under the paper's figure (updates, every 100)")
     table.add_column("agents")
+    reached.add_column("agents")
     for m in TABLE_MODELS:
         table.add_column(m, justify="right")
+        reached.add_column(m, justify="right")
     table.add_column("guess 0 / own number", justify="right")
     for n in TABLE_AGENTS:
         row = [r for r in results if r.agents == n]
         table.add_row(str(n), *[f"{r.mean_abs_error:.2f}±{r.std_abs_error:.2f} / {PAPER_TABLE2[n][r.model][0]}"
                                 for r in row], f"{row[0].zero_guess_error:.2f} / {row[0].own_number_error:.2f}")
+        reached.add_row(str(n), *[_reached(r) or "-" for r in row])
     console = Console(width=max(Console().width, 140))
     console.print(table)
-    reached = Table(title="Validation first at or under the paper's figure (updates, every 100)")
-    reached.add_column("agents")
-    for m in TABLE_MODELS:
-        reached.add_column(m, justify="right")
-    for n in TABLE_AGENTS:
-        reached.add_row(str(n), *[_reached(r) or "-" for r in results if r.agents == n])
     console.print(reached)
     if plot:
         console.print(f"validation curves: {plot}")
     console.print(f"total time {wall:.0f} s" + (f" on {args.jobs} processes (the runs' own times add up to "
                                                 f"{sum(r.seconds for r in results):.0f} s)" if args.jobs > 1 else ""))
-    return 0

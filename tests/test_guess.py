@@ -302,3 +302,13 @@ def test_guess_messages_need_a_bicnet_chain_of_three(argv, capsys, tmp_path, mon
     monkeypatch.setattr(guess, "train", lambda *a, **k: pytest.fail("trained before checking --messages"))
     assert main(["guess", *argv, "--messages", str(tmp_path / "m.png")]) == 2
     assert "--messages draws what BiCNet's agents pass" in capsys.readouterr().err
+
+
+def test_the_table_through_the_cli_prints_both_tables_and_draws_three_panels(capsys, tmp_path):
+    path = tmp_path / "table.png"
+    assert main(["guess", "--table", "--updates", "1", "--jobs", "2", "--plot", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "ours / paper" in out and "Validation first at or under the paper's figure" in out
+    assert f"validation curves: {path}" in out and "on 2 processes" in out
+    width, height = _png_size(path)
+    assert width > 2.5 * height  # one panel per team size, side by side
