@@ -66,6 +66,12 @@ with no action noise its critic sees too little of how Q depends on the actions 
 well above that bound (2.46 / 3.77 / 9.94 for 5 / 10 / 20 agents; with the old linear-head critic
 and actor 1e-4, ``gmezo_action_noise=True``, the other models' noise, brought 5 agents to it).
 
+Pictures. ``plot_curves`` (``--plot``) draws the validation error against updates: every
+communicating run starts on a plateau at the no-communication error, and BiCNet leaves it before
+CommNet on every team size and seed tried (docs/guessing.md). ``plot_messages`` (``--messages``)
+draws the paper's Figure 5 from a trained BiCNet: the forward message of agent 1, and of agents
+1-2, as its first principal component against the senders' numbers.
+
 History: the BiCNet critic used to end in one linear layer on the concatenated forward and
 backward GRU states, so ``Q_i`` was a sum ``f(forward_i) + g(backward_i)``, which cannot express
 ``-|a_i - t|`` for an agent in the middle (neither half sees all the numbers). CommNet beat BiCNet
