@@ -12,10 +12,10 @@ import sys
 
 # subcommand -> (module, one-line help)
 SUBCOMMANDS = {
-    "up": ("bicnet.up", "run the main job (today: a scripted demo combat that prints its result and writes a GIF)"),
+    "up": ("bicnet.up", "the whole service on one machine (Redis, MLflow, replay, actors, learner), with a live view"),
     "eval": ("bicnet.evaluate", "win rate of a script or a checkpoint against the built-in AI; Table 1's rule grid"),
     "record": ("bicnet.record", "record one episode of a scenario as an animated GIF"),
-    "bench": ("bicnet.bench", "benchmarks (bench sim: the simulator's speed and memory)"),
+    "bench": ("bicnet.bench", "benchmarks: sim (the simulator), learner (update, inference), system (the service)"),
     "train": ("bicnet.train", "train BiCNet or a baseline (--serial: in this one process)"),
     "guess": ("bicnet.guess", "the paper's guessing game (Table 2): train and test a model"),
     "replay": ("replay.cli", "the replay server: actors' transitions in, learners' minibatches out (ZeroMQ)"),
