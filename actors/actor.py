@@ -79,8 +79,9 @@ class Actor:
         self.stopped = False  # the learner said the run is finished
         self.pending: deque[proto.EpisodeResult] = deque(maxlen=MAX_PENDING_EPISODES)
         self.watcher = coord.watch_weights() if coord is not None else None
-        self.redis_backoff = Backoff(f"actor {actor_id}: redis", logger=log)
-        self.replay_backoff = Backoff(f"actor {actor_id}: replay server", logger=log)
+        # the log line already names the actor (``setup_logging``)
+        self.redis_backoff = Backoff("redis", logger=log)
+        self.replay_backoff = Backoff("replay server", logger=log)
         self.stop = stop
         self.next_beat = 0.0
 

@@ -39,7 +39,7 @@ def actor_main(actor_id: int, num_actors: int, options: dict) -> None:
     torch.set_num_threads(1)  # many actors share the cores; tiny networks gain nothing from threads
     parent = os.getppid()
     coord = co.Coordinator(options["redis_url"], namespace=options["namespace"])
-    meta = coord.wait_run_metadata(stop, who=f"actor {actor_id}: ")
+    meta = coord.wait_run_metadata(stop)
     if meta is None:
         return
     from actors.actor import Actor

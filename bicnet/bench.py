@@ -164,8 +164,8 @@ def run(args) -> int:
         r = bench_learner(args.model, args.scenario, infer_batch=args.infer_batch, repeats=args.repeats,
                           hidden=args.hidden)
         print(json.dumps(r) if args.json else
-              f"{r['model']} (hidden {r['hidden']}) on {r['scenario']} ({r['torch_threads']} torch threads, median of "
-              f"{r['repeats']}): update (batch "
+              f"{r['model']} (hidden {r['hidden']}) on {r['scenario']} ({r['torch_threads']} torch thread"
+              f"{'s' if r['torch_threads'] != 1 else ''}, median of {r['repeats']}): update (batch "
               f"{r['update_batch']}) {r['update_ms']:.2f} ms; actor inference (B={r['inference_batch']}) "
               f"{r['inference_ms']:.2f} ms vs simulator step {r['sim_step_ms']:.2f} ms "
               f"(ratio {r['inference_over_sim_step']:.2f})")

@@ -28,7 +28,9 @@ import collections
 import dataclasses
 import os
 import pickle
+import re
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -219,15 +221,20 @@ def load_checkpoint(path: str | os.PathLike, *, expect_model: str | None = None)
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r}: no such file")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; anything else is never unpickled
+        raise CheckpointError(f"checkpoint {str(path)!r}: cannot be read: not a torch archive (truncated, "
+                              f"corrupt, or another kind of file)")
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        # torch's own message suggests weights_only=False, which bicnet never does: name what it refused
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
+        what = f" (it found {found.group(1)})" if found else ""
         raise CheckpointError(
-            f"checkpoint {str(path)!r}: cannot be loaded with weights_only=True: it is corrupt, or not a "
-            f"bicnet checkpoint (it holds objects other than tensors and plain data): {first}"
+            f"checkpoint {str(path)!r}: cannot be loaded with weights_only=True: it is corrupt, or holds Python "
+            f"objects other than tensors and plain data{what}, which bicnet does not unpickle"
         ) from err
-    except Exception as err:  # truncated zip, garbage bytes, unreadable file, ...
+    except Exception as err:  # a damaged archive, an unreadable file, ...
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(
             f"checkpoint {str(path)!r}: cannot be read (truncated, corrupt, or not a torch file): {first}"

@@ -376,19 +376,45 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def add_cli_flags(parser: argparse.ArgumentParser, *, config_flag: bool = True) -> argparse.ArgumentParser:
+def resolve_device(name: str) -> str:
+    """The torch device a run uses for the config's ``device``: ``auto`` becomes cuda when this torch
+    sees a GPU, else cpu; a named device this machine lacks is a ``ConfigError``, so a run stops
+    with a clear message before it starts. (``validate`` checks only the spelling: a config
+    written here may be meant for a GPU machine elsewhere.)"""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {name!r}: this torch ({torch.__version__}) sees no CUDA GPU; "
+                              "use --device cpu, or auto to take a GPU when there is one")
+        index = int(name.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise ConfigError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA GPU(s), "
+                              f"numbered from 0")
+    if name == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError("device 'mps': this torch or machine has no Apple MPS device; use --device cpu")
+    return name
+
+
+def add_cli_flags(parser: argparse.ArgumentParser, *, config_flag: bool = True,
+                  shown_defaults: Mapping[str, str] | None = None) -> argparse.ArgumentParser:
     """Add one ``--kebab-case`` flag per field (default None, so unset flags do not override) and ``--config``.
 
     The flag's type comes from the field's annotation (a Literal gives ``choices``), booleans become
-    ``--flag/--no-flag``, and the help is the field's doc plus its default.
+    ``--flag/--no-flag``, and the help is the field's doc plus its default (or, for a command that
+    chooses its own, the text ``shown_defaults`` gives for that field).
     """
+    shown_defaults = shown_defaults or {}
     if config_flag:
         parser.add_argument("--config", default=None, metavar="PATH",
                             help="TOML file of config values (overridden by explicit flags)")
     for f in dataclasses.fields(TrainConfig):
         hint = FIELD_TYPES[f.name]
         doc = FIELD_DOCS.get(f.name, "")
-        help_text = f"{doc} (default: {f.default!r})".strip().replace("%", "%%")
+        default = shown_defaults.get(f.name, repr(f.default))
+        help_text = f"{doc} (default: {default})".strip().replace("%", "%%")
         kwargs: dict[str, Any] = {"default": None, "dest": f.name, "help": help_text}
         if hint is bool:
             kwargs["action"] = argparse.BooleanOptionalAction

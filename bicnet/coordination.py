@@ -96,10 +96,10 @@ class Coordinator:
     def run_metadata(self) -> proto.RunMetadata | None:
         return from_bytes(proto.RunMetadata, self.redis.get(self.key("run")))
 
-    def wait_run_metadata(self, stop: threading.Event, *, poll: float = 0.5, who: str = "") -> proto.RunMetadata | None:
+    def wait_run_metadata(self, stop: threading.Event, *, poll: float = 0.5) -> proto.RunMetadata | None:
         """The run metadata once a learner has written it (None if ``stop`` is set first); Redis
         being down meanwhile is waited out, not an error."""
-        backoff = Backoff(f"{who}redis {self.url}")
+        backoff = Backoff(f"redis {self.url}")
         announced = False
         while not stop.is_set():
             if backoff.ready():
@@ -109,7 +109,7 @@ class Coordinator:
                     if meta is not None:
                         return meta
                     if not announced:
-                        log.info("%swaiting for a learner to publish the run metadata at %s", who, self.key("run"))
+                        log.info("waiting for a learner to publish the run metadata at %s", self.key("run"))
                         announced = True
                 except REDIS_ERRORS as err:
                     backoff.failed(err)
@@ -366,7 +366,8 @@ def stop_on_signals() -> threading.Event:
     stop = threading.Event()
 
     def handler(signum, _frame):
-        log.info("received %s: stopping", signal.Signals(signum).name)
+        if not stop.is_set():  # a process group's signal and its parent's may both arrive: say it once
+            log.info("received %s: stopping", signal.Signals(signum).name)
         stop.set()
 
     signal.signal(signal.SIGTERM, handler)

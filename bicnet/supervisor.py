@@ -220,7 +220,7 @@ def redis_service(data_dir: Path, port: int | None = None) -> tuple[Service, str
     return Service("redis", argv, ready_line="Ready to accept connections"), f"redis://127.0.0.1:{port}/0"
 
 
-def _http_ok(url: str) -> bool:
+def http_ok(url: str) -> bool:
     with urllib.request.urlopen(url, timeout=2) as response:  # noqa: S310 (a loopback URL we built)
         return response.status == 200
 
@@ -236,4 +236,4 @@ def mlflow_service(store_dir: Path, port: int | None = None) -> tuple[Service, s
     # No background job workers (about ten huey processes, for features training does not use)
     # and no usage telemetry (it would try to reach MLflow's servers).
     env = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TELEMETRY": "true"}
-    return Service("mlflow", argv, probe=lambda: _http_ok(f"{uri}/health"), env=env, ready_timeout=180.0), uri
+    return Service("mlflow", argv, probe=lambda: http_ok(f"{uri}/health"), env=env, ready_timeout=180.0), uri

@@ -55,15 +55,11 @@ def build_learner(cfg, env: CombatEnv) -> Learner:
     critic2 = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common) if cfg.twin_critic else None
     # n-step replay entries already hold n discounted rewards: bootstrap n steps ahead
     return Learner(actor, critic, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma ** cfg.n_step,
-                   tau=cfg.tau, device=_device(cfg.device), reward_scale=cfg.reward_scale,
+                   tau=cfg.tau, device=cfgmod.resolve_device(cfg.device), reward_scale=cfg.reward_scale,
                    grad_clip=cfg.grad_clip or None, action_reg=cfg.action_reg, critic2=critic2,
                    target_noise=cfg.target_noise,
                    target_noise_clip=cfg.target_noise_clip, policy_delay=cfg.policy_delay,
                    policy_average=cfg.policy_average)
-
-
-def _device(name: str) -> str:
-    return ("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name
 
 
 def evaluate_policy(learner: Learner, cfg, episodes: int, seed: int = EVAL_SEED, scenario: str | None = None) -> float:
@@ -454,8 +450,8 @@ def plot_runs(run_dirs: list[str], path: str | Path, title: str, baseline: float
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--serial", action="store_true", help="train in this one process (the only mode until the "
-                   "distributed service lands)")
+    p.add_argument("--serial", action="store_true", help="train in this one process (required: the distributed "
+                   "service is `bicnet up`)")
     p.add_argument("--steps", type=int, help="env steps to train to (default: total_steps)")
     p.add_argument("--resume", help="continue from this checkpoint")
     cfgmod.add_cli_flags(p)
@@ -463,8 +459,12 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     if not args.serial:
-        raise ValueError("only --serial training exists so far: run `bicnet train --serial ...`")
+        raise ValueError("bicnet train trains in one process: give --serial. The distributed service (replay, "
+                         "actors, learner, evaluator) is `bicnet up`, with the same config flags")
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be a positive number of env steps, got {args.steps}")
     cfg = cfgmod.from_args(args)
+    cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: stop here, not in the first update
     trainer = train(cfg, steps=args.steps, resume=args.resume)
     last = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else float("nan")
     print(f"{cfg.model} on {cfg.scenario}: {trainer.env_steps} env steps, {trainer.learner.updates} updates, "

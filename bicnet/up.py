@@ -32,14 +32,16 @@ from dataclasses import replace
 from pathlib import Path
 
 from bicnet import config as cfgmod
-from bicnet.supervisor import Service, Supervisor, free_port, mlflow_service, redis_service
+from bicnet import coordination as co
+from bicnet.checkpoint import load_checkpoint
+from bicnet.supervisor import Service, ServiceError, Supervisor, free_port, http_ok, mlflow_service, redis_service
 
 STOP_ORDER = ("actors", "evaluator", "learner", "replay", "mlflow", "redis")
 LEARNER_STOP_TIMEOUT = 120.0  # its final checkpoint and MLflow artifacts take a while on a busy machine
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    cfgmod.add_cli_flags(p)
+    cfgmod.add_cli_flags(p, shown_defaults={"run_dir": "runs/SCENARIO-MODEL, e.g. runs/5m_vs_5m-bicnet"})
     p.add_argument("--steps", type=int, help="env steps to train for (the same as --total-steps)")
     p.add_argument("--num-actors", type=int, default=2, help="actor processes (default: %(default)s)")
     p.add_argument("--redis-url", help="use this Redis instead of starting a private redis-server")
@@ -113,14 +115,57 @@ def _sigterm_as_interrupt(*_) -> None:
     raise KeyboardInterrupt
 
 
+def check_given_services(redis_url: str | None, mlflow_uri: str | None) -> None:
+    """A Redis or MLflow server named on the command line must answer now: otherwise every service
+    would wait for it in turn, and the run would fail a minute later with the reason in a log."""
+    if redis_url:
+        try:
+            coord = co.Coordinator(redis_url, timeout=3.0)
+        except ValueError as err:  # not a Redis URL
+            raise ValueError(f"--redis-url {redis_url}: {err}") from err
+        try:
+            coord.ping()
+        except co.REDIS_ERRORS as err:
+            raise ValueError(f"--redis-url {redis_url}: no Redis answers there ({err})") from err
+        finally:
+            coord.close()
+    if mlflow_uri and mlflow_uri.startswith(("http://", "https://")):
+        try:
+            http_ok(f"{mlflow_uri.rstrip('/')}/health")
+        except (OSError, ValueError) as err:
+            raise ValueError(f"--mlflow-uri {mlflow_uri}: no MLflow server answers there ({err})") from err
+
+
+def finished_run(cfg) -> str | None:
+    """A line saying so when the run directory's checkpoint is already at ``total_steps``."""
+    path = Path(cfg.run_dir) / "checkpoint.pt"
+    if not path.exists():
+        return None
+    state = load_checkpoint(path, expect_model=cfg.model).get("state") or {}
+    steps = state.get("env_steps")
+    if not isinstance(steps, int) or steps < cfg.total_steps:
+        return None
+    evaluations = state.get("evaluations") or []
+    last = f" (last evaluation win rate {evaluations[-1]['win_rate']:.2f})" if evaluations else ""
+    return (f"{cfg.run_dir} is already at {steps:,} env steps of its {cfg.total_steps:,}{last}: nothing to train; "
+            f"give --steps above {steps} to train on")
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = run_config(args)
+    cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: say so before anything starts
+    check_given_services(args.redis_url, args.mlflow_uri)
+    done = finished_run(cfg)
+    if done:
+        print(f"bicnet up: {done}", flush=True)
+        _summary(cfg, None)
+        return 0
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfgmod.save(cfg, run_dir / "config.toml")
     supervisor = Supervisor(run_dir / "logs", echo=lambda line: print(f"bicnet up: {line}", flush=True))
     previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
-    dashboard = None
+    dashboard, failure = None, None
     try:
         redis_url = args.redis_url or _start(supervisor, *redis_service(run_dir / "redis"))
         if args.mlflow_uri:
@@ -151,10 +196,15 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("\nbicnet up: stopping (the learner writes a final checkpoint) ...", flush=True)
         status = None
+    except ServiceError as err:  # a service could not start or kept dying: its log's end says why
+        failure, status = err, None
     finally:
         _stop(supervisor, STOP_ORDER)
         signal.signal(signal.SIGTERM, previous)
-    _summary(cfg, status, dashboard)
+    if failure is not None:
+        print(f"bicnet up: error: {failure}", file=sys.stderr, flush=True)
+        return 1
+    _summary(cfg, status)
     return 0
 
 
@@ -170,12 +220,15 @@ def _stop(supervisor: Supervisor, names) -> None:
             print(f"bicnet up: {name} exited with code {code} (log: {supervisor.log_dir / (name + '.log')})")
 
 
-def _summary(cfg, status: dict | None, dashboard: str | None) -> None:
+def _summary(cfg, status: dict | None) -> None:
     run_dir = Path(cfg.run_dir)
     if status:
+        win = status.get("eval_win_rate")
         print(f"bicnet up: {cfg.model} on {cfg.scenario}: {status.get('env_steps', '?')} env steps, "
-              f"{status.get('updates', '?')} updates, evaluation win rate {status.get('eval_win_rate', '-')}")
+              f"{status.get('updates', '?')} updates, evaluation win rate "
+              f"{f'{win:.2f}' if isinstance(win, (int, float)) else '-'}")
     print(f"bicnet up: checkpoint {run_dir / 'checkpoint.pt'}, logs {run_dir / 'logs'}")
     store = run_dir / "mlflow" / "mlflow.db"
-    if dashboard:
-        print(f"bicnet up: browse the run again with: mlflow ui --backend-store-uri sqlite:///{store}")
+    if store.exists():  # the private MLflow's store (not there with --mlflow-uri)
+        mlflow = Path(sys.executable).parent / "mlflow"  # this environment's, whether or not it is on PATH
+        print(f"bicnet up: browse the run again with: {mlflow} ui --backend-store-uri sqlite:///{store}")

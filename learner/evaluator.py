@@ -195,7 +195,7 @@ def run(args) -> int:
     torch.set_num_threads(1)
     stop = co.stop_on_signals()
     coord = co.Coordinator(args.redis_url, namespace=args.namespace)
-    meta = coord.wait_run_metadata(stop, who="evaluator: ")
+    meta = coord.wait_run_metadata(stop)
     if meta is None:
         return 0
     cfg = cfgmod.from_dict(meta.config)

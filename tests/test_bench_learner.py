@@ -27,7 +27,7 @@ def test_bench_learner_text_names_the_model_and_batch(capsys):
     assert cli.main(["bench", "learner", "--scenario", "3m_vs_1sz", "--model", "commnet", "--hidden", "8",
                      "--infer-batch", "8", "--repeats", "2"]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("commnet (hidden 8) on 3m_vs_1sz (1 torch threads, median of 2): update (batch 32)"), out
+    assert out.startswith("commnet (hidden 8) on 3m_vs_1sz (1 torch thread, median of 2): update (batch 32)"), out
     assert "actor inference (B=8)" in out and "ratio" in out
 
 

@@ -214,8 +214,12 @@ def test_truncated_file_raises(tmp_path):
 def test_garbage_and_missing_file_raise(tmp_path):
     bad = tmp_path / "notes.txt"
     bad.write_text("hello, not a checkpoint\n" * 20)
-    with pytest.raises(CheckpointError, match="notes.txt"):
+    with pytest.raises(CheckpointError, match="notes.txt.*not a torch archive"):
         load_checkpoint(bad)
+    noise = tmp_path / "noise.pt"
+    noise.write_bytes(np.random.default_rng(0).bytes(1000))
+    with pytest.raises(CheckpointError, match="noise.pt.*not a torch archive"):
+        load_checkpoint(noise)
     with pytest.raises(CheckpointError, match="no such file"):
         load_checkpoint(tmp_path / "nope.pt")
 
@@ -229,8 +233,10 @@ def test_non_checkpoint_torch_files_raise(tmp_path):
     pickled = tmp_path / "object.pt"
     torch.save({"format": "bicnet-checkpoint", "version": 1, "model": "bicnet", "obj": torch.nn.Linear(2, 2)},
                pickled)  # a whole module object: refused by weights_only
-    with pytest.raises(CheckpointError, match="object.pt.*weights_only"):
+    refused = r"object.pt.*weights_only.*found torch\.nn\.modules\.linear\.Linear"
+    with pytest.raises(CheckpointError, match=refused) as err:
         load_checkpoint(pickled)
+    assert "weights_only` set to `False" not in str(err.value)  # torch's advice to unpickle is not passed on
     with pickled.open("wb") as f:
         pickle.dump([1, 2, 3], f)  # a plain pickle, not a torch file
     with pytest.raises(CheckpointError, match="object.pt"):

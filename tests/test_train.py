@@ -190,6 +190,26 @@ def bad_checkpoints(tmp_path_factory):
     return root
 
 
+def _no_cuda_here():
+    return [] if torch.cuda.is_available() else [(["--device", "cuda"], "device 'cuda': this torch")]
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--steps", "-5"], "--steps must be a positive number of env steps, got -5"),
+    (["--steps", "0"], "--steps must be a positive number of env steps, got 0"),
+    *_no_cuda_here(),
+])
+def test_train_refuses_bad_flags_before_it_writes_anything(capsys, tmp_path, flags, message):
+    code, out, err = run_cli(capsys, "train", "--serial", *TINY_FLAGS, "--run-dir", tmp_path / "run", *flags)
+    assert code == 2 and message in err, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_train_without_serial_points_to_the_service(capsys, tmp_path):
+    code, out, err = run_cli(capsys, "train", *TINY_FLAGS, "--run-dir", tmp_path / "run")
+    assert code == 2 and "give --serial" in err and "bicnet up" in err, err
+
+
 @pytest.mark.parametrize("name, message", [
     ("garbage.pt", r"cannot be (loaded|read)"),
     ("truncated.pt", r"cannot be (loaded|read)"),

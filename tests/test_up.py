@@ -69,6 +69,59 @@ def test_up_refuses_bad_flags_before_starting_anything(tmp_path, capsys, flags, 
     assert not (tmp_path / "run" / "logs").exists()
 
 
+def test_up_refuses_servers_that_do_not_answer_and_a_missing_gpu_before_starting_anything(tmp_path, capsys):
+    import torch
+
+    from bicnet import cli
+    from bicnet.supervisor import free_port
+
+    nobody = free_port()  # nothing listens there
+    refused = {
+        "--redis-url": (f"redis://127.0.0.1:{nobody}/0", "no Redis answers there"),
+        "--mlflow-uri": (f"http://127.0.0.1:{nobody}", "no MLflow server answers there"),
+    }
+    if not torch.cuda.is_available():
+        refused["--device"] = ("cuda", "sees no CUDA GPU; use --device cpu")
+    for flag, (value, message) in refused.items():
+        assert cli.main(["up", "--run-dir", str(tmp_path / "run"), flag, value]) == 2
+        err = capsys.readouterr().err
+        assert f"bicnet up: error: {flag if flag != '--device' else 'device'}" in err and message in err, err
+        assert not (tmp_path / "run").exists()
+
+
+def test_a_service_that_cannot_start_is_one_error_line_that_says_why(tmp_path, capsys, monkeypatch, redis_server,
+                                                                     mlflow_uri):
+    from bicnet import up
+    from bicnet.supervisor import Service
+
+    def broken_replay(cfg, **kwargs):
+        parts = real_services(cfg, **kwargs)
+        parts["replay"] = Service("replay", [sys.executable, "-c", "print('replay: no room for its snapshot'); "
+                                             "raise SystemExit(3)"], ready_line="replay server ready")
+        return parts
+
+    real_services = up.services
+    monkeypatch.setattr(up, "services", broken_replay)
+    args = up_parser().parse_args(["--run-dir", str(tmp_path / "run"), "--redis-url", redis_server.url,
+                                   "--mlflow-uri", mlflow_uri, "--no-live"])
+    assert up.run(args) == 1
+    err = capsys.readouterr().err
+    assert "bicnet up: error: replay exited with code 3 before it was ready" in err
+    assert "no room for its snapshot" in err  # the end of its log says why
+    assert "Traceback" not in err
+    assert [p.name for p in (tmp_path / "run" / "logs").iterdir()] == ["replay.log"]  # nothing after it started
+
+
+def up_parser():
+    import argparse
+
+    from bicnet import up
+
+    parser = argparse.ArgumentParser()
+    up.add_arguments(parser)
+    return parser
+
+
 def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path):
     run_dir = tmp_path / "run"
     logs = run_dir / "logs"
@@ -95,6 +148,11 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     finished = re.search(r"bicnet up: bicnet on 3m_vs_1sz: (\d+) env steps, (\d+) updates", out)
     assert finished, out
     assert int(finished.group(1)) >= stopped_at + 400 and int(finished.group(2)) > 0
+
+    again = _up(run_dir, steps=stopped_at + 400)  # nothing left to train: said at once, no service started
+    out, _ = again.communicate(timeout=120)
+    assert again.returncode == 0, out
+    assert re.search(rf"already at [\d,]+ env steps of its {stopped_at + 400:,}.*nothing to train", out), out
 
     client, run = _mlflow_run(run_dir)  # still the one run
     assert run.info.run_id == first_run_id
