@@ -469,6 +469,7 @@ def run(args) -> int:
     if args.torch_threads < 1:
         raise ValueError(f"--torch-threads must be at least 1, got {args.torch_threads}")
     cfg = config_from_args(args)
+    cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: one error line, before anything starts
     co.setup_logging("learner")
     import torch
 

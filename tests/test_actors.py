@@ -160,6 +160,11 @@ def test_bad_flags_are_refused_with_a_clear_message(capsys):
     assert "--publish-every must be at least 1" in capsys.readouterr().err
     assert main(["evaluator", "--every", "0"]) == 2
     assert "--every must be at least 1" in capsys.readouterr().err
+    import torch
+
+    if not torch.cuda.is_available():
+        assert main(["learner", "--device", "cuda"]) == 2
+        assert "bicnet learner: error: device 'cuda': this torch" in capsys.readouterr().err
 
 
 def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
