@@ -7,7 +7,9 @@ A ``Service`` is a command line and the line it prints once it is ready (or a re
 - ``start`` waits for the ready line (or the probe) with a timeout, and raises
   ``ServiceError`` naming the service and quoting the end of its log if it exits or times out;
 - ``check`` restarts a service that crashed (a non-zero exit or a signal; up to ``max_restarts``
-  times each); one that exited with 0 has finished its work and is left alone (``finished``);
+  times in a row, a count that starts afresh once it has run ``stable_after`` seconds), after
+  killing what is left of its process group; one that exited with 0 has finished its work and is
+  left alone (``finished``);
 - ``stop_all`` stops services in the reverse order of their start, SIGTERM first (so that a
   learner writes its final checkpoint and the replay server its snapshot), SIGKILL after a grace
   period.
@@ -65,15 +67,18 @@ class _Running:
     log_path: Path
     log_offset: int  # where this incarnation's output starts in the log
     restarts: int = 0
+    started: float = field(default_factory=time.monotonic)
 
 
 class Supervisor:
     """Runs services as child processes; see the module docstring."""
 
-    def __init__(self, log_dir: Path, *, max_restarts: int = 3, echo: Callable[[str], None] = print):
+    def __init__(self, log_dir: Path, *, max_restarts: int = 3, stable_after: float = 600.0,
+                 echo: Callable[[str], None] = print):
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.max_restarts = max_restarts
+        self.stable_after = stable_after  # a service that ran this long before it died starts a fresh count
         self.echo = echo
         self.running: dict[str, _Running] = {}
 
@@ -146,14 +151,25 @@ class Supervisor:
             code = entry.process.poll()
             if code is None or code == 0:
                 continue
-            if entry.restarts >= self.max_restarts:
-                raise ServiceError(f"{name} exited with code {code} and was restarted {entry.restarts} times "
-                                   f"already; the end of {entry.log_path}:\n{self.log_tail(name)}")
-            self.echo(f"{name} exited with code {code}; restarting it (log: {entry.log_path})")
-            entry.restarts += 1
-            self.start(entry.service)
+            self.restart(name, f"exited with code {code}")
             restarted.append(name)
         return restarted
+
+    def restart(self, name: str, why: str) -> None:
+        """Start service ``name`` again after it stopped (``why``, for the message), unless it has
+        been restarted ``max_restarts`` times since it last ran ``stable_after`` seconds: then
+        ServiceError. What is left of its process group (a server's worker holding its port) is
+        killed first."""
+        entry = self.running[name]
+        _signal_group(entry.process, signal.SIGKILL)
+        if time.monotonic() - entry.started >= self.stable_after:
+            entry.restarts = 0
+        if entry.restarts >= self.max_restarts:
+            raise ServiceError(f"{name} {why} and was restarted {entry.restarts} times already; the end of "
+                               f"{entry.log_path}:\n{self.log_tail(name)}")
+        self.echo(f"{name} {why}; restarting it (log: {entry.log_path})")
+        entry.restarts += 1
+        self.start(entry.service)
 
     def finished(self, name: str) -> bool:
         """Whether service ``name`` exited by itself with code 0."""
@@ -179,6 +195,7 @@ class Supervisor:
                 self.echo(f"{name} did not stop within {entry.service.stop_timeout:.0f} s of SIGTERM; killing it")
                 _signal_group(process, signal.SIGKILL)
                 process.wait()
+        _signal_group(process, signal.SIGKILL)  # children it left behind, if it died before them
         return process.returncode
 
     def stop_all(self) -> dict[str, int | None]:
@@ -215,8 +232,9 @@ def redis_service(data_dir: Path, port: int | None = None) -> tuple[Service, str
     """A private redis-server on a loopback port, its data in ``data_dir``; and its URL."""
     port = port or free_port()
     data_dir.mkdir(parents=True, exist_ok=True)
+    # "--save", "60", "1": one argv entry "60 1" would leave saving off, and a restart empty
     argv = [redis_executable(), "--port", str(port), "--bind", "127.0.0.1", "--dir", str(data_dir),
-            "--save", "60 1", "--appendonly", "no", "--protected-mode", "yes"]
+            "--save", "60", "1", "--appendonly", "no", "--protected-mode", "yes"]
     return Service("redis", argv, ready_line="Ready to accept connections"), f"redis://127.0.0.1:{port}/0"
 
 

@@ -79,6 +79,63 @@ def test_check_restarts_a_killed_service_until_max_restarts(tmp_path):
     sup.stop_all()
 
 
+def test_a_service_that_ran_stable_after_seconds_starts_a_fresh_restart_count(tmp_path):
+    sup = Supervisor(tmp_path / "logs", max_restarts=1, stable_after=1.0, echo=lambda _: None)
+    sup.start(Service("worker", _python(SERVER), ready_line="worker ready"))
+    for _ in range(3):  # three crashes, each after a stable second: never "restarted 1 times already"
+        time.sleep(1.2)
+        sup.running["worker"].process.kill()
+        sup.running["worker"].process.wait()
+        assert sup.check() == ["worker"]
+    sup.running["worker"].process.kill()  # at once, this time: the one restart allowed is used up
+    sup.running["worker"].process.wait()
+    with pytest.raises(ServiceError, match="restarted 1 times already"):
+        sup.check()
+    sup.stop_all()
+
+
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` is dead (a zombie that nobody reaped yet counts as dead)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_what_a_killed_service_leaves_of_its_process_group_is_killed_before_the_restart(tmp_path):
+    # like `mlflow server`, whose uvicorn worker outlived it on its port and failed every restart
+    pids = tmp_path / "worker.pid"
+    leader = f"""
+        import os, sys, time
+        if os.fork() == 0:
+            open({str(pids)!r}, "a").write(f"{{os.getpid()}}\\n")
+            while True:
+                time.sleep(0.05)
+        print("server ready", flush=True)
+        while True:
+            time.sleep(0.05)
+    """
+    sup = Supervisor(tmp_path / "logs", echo=lambda _: None)
+    first = sup.start(Service("server", _python(leader), ready_line="server ready"))
+    deadline = time.monotonic() + 10
+    while not pids.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    orphan = int(pids.read_text().split()[0])
+    first.kill()
+    first.wait()
+    assert not _gone(orphan)  # the leader's death alone leaves its worker running
+    assert sup.check() == ["server"]
+    deadline = time.monotonic() + 5
+    while not _gone(orphan) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _gone(orphan)
+    sup.stop_all()
+    time.sleep(0.5)
+    assert all(_gone(int(pid)) for pid in pids.read_text().split())  # the second worker went with stop_all
+
+
 def test_a_service_that_exits_with_0_has_finished_and_is_not_restarted(tmp_path):
     sup = Supervisor(tmp_path / "logs")
     done = sup.start(Service("job", _python("print('ready', flush=True)"), ready_line="ready"))
@@ -95,6 +152,7 @@ def test_redis_service_is_a_real_private_redis(tmp_path):
         client = redis.Redis.from_url(url)
         client.set("k", b"v")
         assert client.get("k") == b"v"
+        assert client.config_get("save")["save"] == "60 1"  # it saves its data: a restart is not empty
     finally:
         sup.stop_all()
     deadline = time.monotonic() + 10
