@@ -19,7 +19,8 @@ from bicnet.supervisor import Supervisor
 PRINT_EVERY = 10.0  # seconds between status lines without a live view
 
 
-def _number(status: dict, key: str, fmt: str = ",.0f") -> str:
+def status_number(status: dict, key: str, fmt: str = ",.0f") -> str:
+    """A number of the learner's status (Redis hands back strings), formatted; "-" if it has none."""
     try:
         return format(float(status[key]), fmt)
     except (KeyError, ValueError):
@@ -28,10 +29,11 @@ def _number(status: dict, key: str, fmt: str = ",.0f") -> str:
 
 def status_line(status: dict, actors_alive: int, num_actors: int, total_steps: int) -> str:
     """One line of the numbers a user watches."""
-    return (f"{status.get('state', 'starting')}: env steps {_number(status, 'env_steps')}/{total_steps:,}  "
-            f"{_number(status, 'env_steps_s')} steps/s  {_number(status, 'updates_s', ',.1f')} updates/s  "
-            f"win rate train {_number(status, 'train_win_rate', '.2f')} eval {_number(status, 'eval_win_rate', '.2f')}"
-            f"  replay {_number(status, 'replay_size')}  weights v{status.get('weights_version', '-')}"
+    n = status_number
+    return (f"{status.get('state', 'starting')}: env steps {n(status, 'env_steps')}/{total_steps:,}  "
+            f"{n(status, 'env_steps_s')} steps/s  {n(status, 'updates_s', ',.1f')} updates/s  "
+            f"win rate train {n(status, 'train_win_rate', '.2f')} eval {n(status, 'eval_win_rate', '.2f')}"
+            f"  replay {n(status, 'replay_size')}  weights v{status.get('weights_version', '-')}"
             f"  actors alive {actors_alive}/{num_actors}")
 
 
@@ -42,12 +44,12 @@ def render(status: dict, actors_alive: int, num_actors: int, cfg, dashboard: str
     steps = float(status.get("env_steps", 0) or 0)
     rows = [
         ("state", status.get("state", "starting")),
-        ("env steps", f"{_number(status, 'env_steps')} / {cfg.total_steps:,}"),
-        ("env steps/s", _number(status, "env_steps_s")),
-        ("updates", f"{_number(status, 'updates')}  ({_number(status, 'updates_s', ',.1f')}/s)"),
-        ("win rate (training episodes)", _number(status, "train_win_rate", ".2f")),
-        ("win rate (evaluation, greedy)", _number(status, "eval_win_rate", ".2f")),
-        ("replay size", _number(status, "replay_size")),
+        ("env steps", f"{status_number(status, 'env_steps')} / {cfg.total_steps:,}"),
+        ("env steps/s", status_number(status, "env_steps_s")),
+        ("updates", f"{status_number(status, 'updates')}  ({status_number(status, 'updates_s', ',.1f')}/s)"),
+        ("win rate (training episodes)", status_number(status, "train_win_rate", ".2f")),
+        ("win rate (evaluation, greedy)", status_number(status, "eval_win_rate", ".2f")),
+        ("replay size", status_number(status, "replay_size")),
         ("weights version", status.get("weights_version", "-")),
         ("actors alive", f"{actors_alive} / {num_actors}"),
         ("services", "  ".join(f"{n} {'up' if ok else 'DOWN'}" for n, ok in services.items())),
@@ -60,7 +62,9 @@ def render(status: dict, actors_alive: int, num_actors: int, cfg, dashboard: str
 
 def watch(supervisor: Supervisor, redis_url: str, cfg, *, num_actors: int, live: bool = True,
           dashboard: str | None = None, poll: float = 1.0) -> dict:
-    """Show the run until the learner finishes; returns its last status."""
+    """Show the run until the learner finishes; returns its last status. A learner that exits
+    cleanly before the run's end (someone sent it SIGTERM) is restarted: it resumes from its
+    checkpoint, and the run goes on."""
     coord = Coordinator(redis_url, timeout=2.0)
     status: dict = {}
     actors_alive = 0
@@ -68,12 +72,21 @@ def watch(supervisor: Supervisor, redis_url: str, cfg, *, num_actors: int, live:
     console = Console()
     try:
         with Live(console=console, refresh_per_second=2, transient=False) if live else _NoLive() as view:
-            while not supervisor.finished("learner"):
+            while True:
                 supervisor.check()
                 try:
                     status, actors_alive = coord.status() or status, len(coord.actors())
                 except REDIS_ERRORS:
                     status = {**status, "state": "redis unreachable"}
+                if supervisor.finished("learner"):
+                    try:  # what it wrote last, as it exited (the read above may predate it)
+                        status = coord.status() or status
+                    except REDIS_ERRORS:
+                        pass
+                    if status.get("state") == "finished":
+                        break
+                    supervisor.restart("learner", f"stopped at {status.get('env_steps', '?')} of "
+                                                  f"{cfg.total_steps} env steps")
                 services = {n: supervisor.alive(n) or supervisor.finished(n) for n in supervisor.running}
                 if live:
                     view.update(render(status, actors_alive, num_actors, cfg, dashboard, services))
@@ -81,10 +94,6 @@ def watch(supervisor: Supervisor, redis_url: str, cfg, *, num_actors: int, live:
                     print(status_line(status, actors_alive, num_actors, cfg.total_steps), flush=True)
                     last_print = time.monotonic()
                 time.sleep(poll)
-        try:
-            status = coord.status() or status
-        except REDIS_ERRORS:
-            pass
         return status
     finally:
         coord.close()

@@ -34,6 +34,7 @@ from pathlib import Path
 from bicnet import config as cfgmod
 from bicnet import coordination as co
 from bicnet.checkpoint import load_checkpoint
+from bicnet.live import status_number, watch
 from bicnet.supervisor import Service, ServiceError, Supervisor, free_port, http_ok, mlflow_service, redis_service
 
 STOP_ORDER = ("actors", "evaluator", "learner", "replay", "mlflow", "redis")
@@ -137,11 +138,16 @@ def check_given_services(redis_url: str | None, mlflow_uri: str | None) -> None:
 
 
 def finished_run(cfg) -> str | None:
-    """A line saying so when the run directory's checkpoint is already at ``total_steps``."""
+    """A line saying so when the run directory's checkpoint is already at ``total_steps``. A
+    checkpoint of another run is refused here, before ``config.toml`` is written over."""
+    from learner.service import check_same_run
+
     path = Path(cfg.run_dir) / "checkpoint.pt"
     if not path.exists():
         return None
-    state = load_checkpoint(path, expect_model=cfg.model).get("state") or {}
+    payload = load_checkpoint(path, expect_model=cfg.model)
+    check_same_run(payload, cfg, path)
+    state = payload.get("state") or {}
     steps = state.get("env_steps")
     if not isinstance(steps, int) or steps < cfg.total_steps:
         return None
@@ -184,8 +190,6 @@ def run(args: argparse.Namespace) -> int:
         supervisor.start(parts["learner"])
         supervisor.wait_ready("actors")
         supervisor.wait_ready("evaluator")
-        from bicnet.live import watch
-
         status = watch(supervisor, redis_url, cfg, num_actors=args.num_actors, live=not args.no_live,
                        dashboard=dashboard)
         if dashboard and args.keep_dashboard:
@@ -223,10 +227,9 @@ def _stop(supervisor: Supervisor, names) -> None:
 def _summary(cfg, status: dict | None) -> None:
     run_dir = Path(cfg.run_dir)
     if status:
-        win = status.get("eval_win_rate")
         print(f"bicnet up: {cfg.model} on {cfg.scenario}: {status.get('env_steps', '?')} env steps, "
               f"{status.get('updates', '?')} updates, evaluation win rate "
-              f"{f'{win:.2f}' if isinstance(win, (int, float)) else '-'}")
+              f"{status_number(status, 'eval_win_rate', '.2f')}")
     print(f"bicnet up: checkpoint {run_dir / 'checkpoint.pt'}, logs {run_dir / 'logs'}")
     store = run_dir / "mlflow" / "mlflow.db"
     if store.exists():  # the private MLflow's store (not there with --mlflow-uri)

@@ -354,15 +354,10 @@ class LearnerService:
         return self.checkpoint_path
 
     def _resume(self) -> None:
-        from bicnet.checkpoint import CheckpointError, load_checkpoint
+        from bicnet.checkpoint import load_checkpoint
 
         payload = load_checkpoint(self.checkpoint_path, expect_model=self.cfg.model)
-        saved = payload.get("config") or {}
-        differ = [f"{k} {saved[k]!r} (this run: {getattr(self.cfg, k)!r})" for k in SHAPE_KEYS
-                  if k in saved and saved[k] != getattr(self.cfg, k)]
-        if differ:
-            raise CheckpointError(f"checkpoint {str(self.checkpoint_path)!r} belongs to another run: it was saved "
-                                  f"with {', '.join(differ)}; use another --run-dir")
+        check_same_run(payload, self.cfg, self.checkpoint_path)
         self.load_state_dict(payload["state"])
         self.mlflow_run_id = self.tracker.start(params={}, name="", run_id=self.mlflow_run_id)
         log.info("resumed run %s from %s: %d env steps, %d updates, weights version %d, MLflow run %s", self.run_id,
@@ -385,6 +380,18 @@ class LearnerService:
         self.tracker.finish("FINISHED" if self.finished else "KILLED")
         log.info("%s at %d env steps, %d updates, weights version %d",
                  "finished" if self.finished else "stopped", self.env_steps, self.learner.updates, self.version)
+
+
+def check_same_run(payload: dict, cfg, path) -> None:
+    """CheckpointError unless the checkpoint ``payload`` (at ``path``) holds networks of ``cfg``'s shape."""
+    from bicnet.checkpoint import CheckpointError
+
+    saved = payload.get("config") or {}
+    differ = [f"{k} {saved[k]!r} (this run: {getattr(cfg, k)!r})" for k in SHAPE_KEYS
+              if k in saved and saved[k] != getattr(cfg, k)]
+    if differ:
+        raise CheckpointError(f"checkpoint {str(path)!r} belongs to another run: it was saved with "
+                              f"{', '.join(differ)}; use another --run-dir")
 
 
 def td_priorities(learner, batch: dict[str, np.ndarray], eps: float = 1e-3) -> np.ndarray:

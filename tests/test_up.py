@@ -21,10 +21,13 @@ SMALL = ["--hidden", "16", "--num-envs", "4", "--learning-starts", "64", "--eval
          "--checkpoint-every", "100000", "--eval-every", "400"]
 
 
-def _up(run_dir: Path, steps: int) -> subprocess.Popen:
-    argv = [sys.executable, "-m", "bicnet.cli", "up", "--scenario", SCENARIO, "--num-actors", "1", "--steps",
+def _up_argv(run_dir: Path, steps: int) -> list[str]:
+    return [sys.executable, "-m", "bicnet.cli", "up", "--scenario", SCENARIO, "--num-actors", "1", "--steps",
             str(steps), "--run-dir", str(run_dir), "--no-live", *SMALL]
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _up(run_dir: Path, steps: int) -> subprocess.Popen:
+    return subprocess.Popen(_up_argv(run_dir, steps), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 def _wait_for(path: Path, pattern: str, process: subprocess.Popen, timeout: float) -> re.Match:
@@ -153,9 +156,41 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     out, _ = again.communicate(timeout=120)
     assert again.returncode == 0, out
     assert re.search(rf"already at [\d,]+ env steps of its {stopped_at + 400:,}.*nothing to train", out), out
+    saved = (run_dir / "config.toml").read_text()
+    other = subprocess.run([*_up_argv(run_dir, stopped_at + 800), "--hidden", "32"], capture_output=True, text=True,
+                           timeout=120)  # networks of another shape: refused, and the run's config left as it was
+    assert other.returncode == 2 and "saved with hidden 16 (this run: 32)" in other.stderr, other.stderr
+    assert (run_dir / "config.toml").read_text() == saved
 
     client, run = _mlflow_run(run_dir)  # still the one run
     assert run.info.run_id == first_run_id
     assert run.data.params["scenario"] == SCENARIO and run.data.params["hidden"] == "16"
     steps = [m.step for m in client.get_metric_history(first_run_id, "env_steps_s")]
     assert steps and max(steps) > stopped_at, "metrics of the resumed part are logged with env steps as step"
+
+
+def test_a_learner_stopped_before_the_end_is_restarted_and_the_watch_ends_when_it_has_finished(tmp_path, capsys,
+                                                                                            redis_server):
+    # A learner stand-in (a real child process, talking to a real Redis through the learner's API):
+    # the first time it stops early (someone sent it SIGTERM), the second time it finishes the run.
+    from bicnet import config as cfgmod
+    from bicnet.live import watch
+    from bicnet.supervisor import Service, Supervisor
+
+    learner = f"""
+import redis
+from bicnet.coordination import Coordinator
+starts = redis.Redis.from_url({redis_server.url!r}).incr("test:starts")
+state, steps = ("stopped", 400) if starts == 1 else ("finished", 1000)
+Coordinator({redis_server.url!r}).set_status({{"state": state, "env_steps": steps, "eval_win_rate": 0.5}})
+print("learner ready", flush=True)
+"""
+    messages = []
+    supervisor = Supervisor(tmp_path / "logs", echo=messages.append)
+    supervisor.start(Service("learner", [sys.executable, "-c", learner], ready_line="learner ready"))
+    cfg = cfgmod.TrainConfig(total_steps=1000)
+    status = watch(supervisor, redis_server.url, cfg, num_actors=1, live=False, poll=0.1)
+    assert status["state"] == "finished" and status["env_steps"] == "1000"
+    assert len(messages) == 1 and "learner stopped at 400 of 1000 env steps; restarting it" in messages[0], messages
+    assert redis_server.client().get("test:starts") == b"2"
+    supervisor.stop_all()
