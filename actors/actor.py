@@ -81,7 +81,9 @@ class Actor:
         self.watcher = coord.watch_weights() if coord is not None else None
         # the log line already names the actor (``setup_logging``)
         self.redis_backoff = Backoff("redis", logger=log)
-        self.replay_backoff = Backoff("replay server", logger=log)
+        # a send times out when the server is down and when its rate limiter holds batches back
+        self.replay_backoff = Backoff("replay server", logger=log, problem="not taking batches",
+                                      recovered="taking batches again")
         self.stop = stop
         self.next_beat = 0.0
 
@@ -185,7 +187,7 @@ class Actor:
             try:
                 flush(timeout=flush_timeout)
             except (TimeoutError, ValueError) as err:  # ValueError: the server refused what was held
-                log.warning("actor %d: %s; closing anyway", self.actor_id, err)
+                log.warning("%s; closing anyway", err)
         close = getattr(self.adder, "close", None)
         if close is not None:
             close()

@@ -316,8 +316,10 @@ class Backoff:
     """
 
     def __init__(self, what: str, *, initial: float = 0.2, max_delay: float = 5.0,
-                 clock: Callable[[], float] = time.monotonic, logger: logging.Logger = log):
+                 clock: Callable[[], float] = time.monotonic, logger: logging.Logger = log,
+                 problem: str = "unreachable", recovered: str = "reachable again"):
         self.what, self.initial, self.max_delay, self.clock, self.log = what, initial, max_delay, clock, logger
+        self.problem, self.recovered = problem, recovered  # the words of the two log lines
         self.delay = 0.0
         self.next_try = 0.0
         self.failures = 0  # in the current outage
@@ -333,14 +335,15 @@ class Backoff:
     def failed(self, err: BaseException) -> None:
         if self.failures == 0:
             self.outages += 1
-            self.log.warning("%s unreachable (%s: %s); retrying with back-off", self.what, type(err).__name__, err)
+            self.log.warning("%s %s (%s: %s); retrying with back-off", self.what, self.problem, type(err).__name__,
+                             err)
         self.failures += 1
         self.delay = min(self.max_delay, self.delay * 2 if self.delay else self.initial)
         self.next_try = self.clock() + self.delay
 
     def succeeded(self) -> None:
         if self.failures:
-            self.log.warning("%s reachable again after %d failed tries", self.what, self.failures)
+            self.log.warning("%s %s after %d failed tries", self.what, self.recovered, self.failures)
         self.failures, self.delay, self.next_try = 0, 0.0, 0.0
 
 

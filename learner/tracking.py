@@ -101,5 +101,13 @@ class Tracker:
             self.backoff.failed(err)
 
     def finish(self, status: str = "FINISHED") -> None:
-        if self.run_id is not None:
+        """Mark the run ``status``. A store that is gone by then (its server stopped first, as when
+        ``bicnet up`` itself is killed) costs a warning, not the learner's clean exit: the run then
+        stays RUNNING, and a resumed learner takes it up again."""
+        if self.run_id is None:
+            return
+        try:
             self.client.set_terminated(self.run_id, status=status)
+        except Exception as err:  # MLflow raises its own, HTTP and database errors alike
+            log.warning("MLflow run %s not marked %s: the tracking store is unreachable (%s: %s)", self.run_id,
+                        status, type(err).__name__, str(err).splitlines()[0] if str(err) else "")

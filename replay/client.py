@@ -210,7 +210,7 @@ class ReplayAdder:
         state = (f"it has said nothing for {silent:.0f} s (is it running at {self.link.endpoint}?)"
                  if silent > 2 * self.link.probe_after else
                  "it is alive but holds the batches back (its samples-per-insert rate limiter waits for the learner)")
-        return (f"actor {self.actor_id}: waited {waited:g} s for {what} from the replay server "
+        return (f"waited {waited:g} s for {what} from the replay server "
                 f"({len(self._unacked)} batches unacknowledged, credit {self.credit}): {state}")
 
     def close(self, flush_timeout: float = 0.0) -> None:

@@ -327,9 +327,11 @@ class ReplayServer:
 
     def save_snapshot(self, path: str | Path, state: dict[str, Any] | None = None) -> None:
         t0 = time.monotonic()
-        size = snapshot.save(path, state if state is not None else self.state())
+        state = state if state is not None else self.state()
+        size = snapshot.save(path, state)
         self.counters["snapshots"] += 1
-        log.info("replay snapshot: %d transitions, %.1f MB in %.2f s -> %s", len(self.table), size / 1e6,
+        # the transitions in the file: a background write's table has grown meanwhile
+        log.info("replay snapshot: %d transitions, %.1f MB in %.2f s -> %s", state["table"]["size"], size / 1e6,
                  time.monotonic() - t0, path)
 
     def _snapshot_in_background(self) -> None:

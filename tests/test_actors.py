@@ -195,7 +195,8 @@ def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
         assert not done.is_alive() and not actor.replay_backoff.down
         adder.flush(30)
         assert server.stats()["inserted"] == steps * CFG.num_envs  # every batch sent after the crash arrived
-        assert "replay server unreachable" in caplog.text and "reachable again" in caplog.text
+        assert "replay server not taking batches (TimeoutError: waited" in caplog.text
+        assert "replay server taking batches again" in caplog.text
     finally:
         actor.stop.set()
         adder.close()

@@ -267,6 +267,9 @@ def test_a_failing_tracking_store_never_stops_training(mlflow_uri, caplog):
     tracker.log_metrics({"loss": 2.0}, step=2)
     assert not tracker.backoff.down
     assert [m.value for m in MlflowClient(mlflow_uri).get_metric_history(run_id, "loss")] == [2.0]
+    tracker.run_id = "no-such-run"
+    tracker.finish("KILLED")  # the store is gone as the learner stops: a warning, not an exception
+    assert "MLflow run no-such-run not marked KILLED" in caplog.text
 
 
 def test_a_new_run_does_not_count_a_previous_runs_episodes(tmp_path, redis_server, mlflow_uri):

@@ -365,6 +365,19 @@ def test_snapshots_restore_the_table_counters_and_sequences(serve, raw, tmp_path
     assert reply.ok and second.stats()["duplicates"] == 1  # a resend of a batch the snapshot holds
 
 
+def test_a_background_snapshot_logs_the_transitions_it_holds(tmp_path, caplog):
+    import logging
+
+    server = ReplayServer(SPEC, 50, LOOPBACK, LOOPBACK)
+    server.table.insert(make_batch(0, 10))
+    state = server.state()  # copied, as the loop does, before the write in a thread ...
+    server.table.insert(make_batch(10, 10))  # ... while the table goes on filling
+    with caplog.at_level(logging.INFO, logger="replay"):
+        server.save_snapshot(tmp_path / "s.npz", state)
+    assert "replay snapshot: 10 transitions" in caplog.text, caplog.text
+    assert snapshot.load(tmp_path / "s.npz")["table"]["size"] == 10
+
+
 def test_a_corrupt_or_mismatched_snapshot_is_refused_naming_the_file(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"PK\x03\x04 truncated")
