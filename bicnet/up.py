@@ -18,8 +18,9 @@ The config is every ``TrainConfig`` flag (``bicnet train --help`` lists them) ov
 the learner resumes from its checkpoint, in the same MLflow run. A live view shows env steps/s,
 updates/s, win rates, replay size and actors alive, read from the learner's status in Redis.
 A crashed service is restarted (the actors' parent restarts its own actor processes), and so is
-a learner stopped before the run's end. The run ends when the learner reaches ``--steps``, or at Ctrl-C: actors, evaluator, learner (final
-checkpoint), replay (snapshot), MLflow and Redis are then stopped in that order.
+a learner stopped before the run's end. The run ends when the learner reaches ``--steps``, or at
+Ctrl-C: actors, evaluator, learner (final checkpoint), replay (snapshot), MLflow and Redis are
+then stopped in that order.
 """
 
 from __future__ import annotations
