@@ -138,9 +138,9 @@ def check_given_services(redis_url: str | None, mlflow_uri: str | None) -> None:
             raise ValueError(f"--mlflow-uri {mlflow_uri}: no MLflow server answers there ({err})") from err
 
 
-def finished_run(cfg) -> str | None:
-    """A line saying so when the run directory's checkpoint is already at ``total_steps``. A
-    checkpoint of another run is refused here, before ``config.toml`` is written over."""
+def check_checkpoint(cfg) -> str | None:
+    """Before anything starts, the run directory's checkpoint (if any): refused if it is of another
+    run, before ``config.toml`` is written over; a line saying so if it already has ``total_steps``."""
     from learner.service import check_same_run
 
     path = Path(cfg.run_dir) / "checkpoint.pt"
@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = run_config(args)
     cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: say so before anything starts
     check_given_services(args.redis_url, args.mlflow_uri)
-    done = finished_run(cfg)
+    done = check_checkpoint(cfg)
     if done:
         print(f"bicnet up: {done}", flush=True)
         _summary(cfg, None)
