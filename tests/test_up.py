@@ -95,6 +95,7 @@ def test_up_refuses_servers_that_do_not_answer_and_a_missing_gpu_before_starting
 def test_a_service_that_cannot_start_is_one_error_line_that_says_why(tmp_path, capsys, monkeypatch, redis_server,
                                                                      mlflow_uri):
     from bicnet import up
+    from bicnet.cli import build_parser
     from bicnet.supervisor import Service
 
     def broken_replay(cfg, **kwargs):
@@ -105,24 +106,14 @@ def test_a_service_that_cannot_start_is_one_error_line_that_says_why(tmp_path, c
 
     real_services = up.services
     monkeypatch.setattr(up, "services", broken_replay)
-    args = up_parser().parse_args(["--run-dir", str(tmp_path / "run"), "--redis-url", redis_server.url,
-                                   "--mlflow-uri", mlflow_uri, "--no-live"])
+    args = build_parser().parse_args(["up", "--run-dir", str(tmp_path / "run"), "--redis-url", redis_server.url,
+                                      "--mlflow-uri", mlflow_uri, "--no-live"])
     assert up.run(args) == 1
     err = capsys.readouterr().err
     assert "bicnet up: error: replay exited with code 3 before it was ready" in err
     assert "no room for its snapshot" in err  # the end of its log says why
     assert "Traceback" not in err
     assert [p.name for p in (tmp_path / "run" / "logs").iterdir()] == ["replay.log"]  # nothing after it started
-
-
-def up_parser():
-    import argparse
-
-    from bicnet import up
-
-    parser = argparse.ArgumentParser()
-    up.add_arguments(parser)
-    return parser
 
 
 def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path):
@@ -169,7 +160,7 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     assert steps and max(steps) > stopped_at, "metrics of the resumed part are logged with env steps as step"
 
 
-def test_a_learner_stopped_before_the_end_is_restarted_and_the_watch_ends_when_it_has_finished(tmp_path, capsys,
+def test_a_learner_stopped_before_the_end_is_restarted_and_the_watch_ends_when_it_has_finished(tmp_path,
                                                                                             redis_server):
     # A learner stand-in (a real child process, talking to a real Redis through the learner's API):
     # the first time it stops early (someone sent it SIGTERM), the second time it finishes the run.
