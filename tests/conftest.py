@@ -1,7 +1,31 @@
-"""Fixtures shared by the test modules."""
+"""Fixtures shared by the test modules, and how the suite is spread over processes.
+
+``make test`` runs the suite on two worker processes (pytest-xdist, ``--dist loadgroup``). Tests
+that share a module-scoped fixture run on one worker, so that the fixture is built once; the
+tests marked ``slow`` start first, longest first, and the short ones fill in around them.
+"""
 
 import pytest
 import torch
+
+if __import__("os").environ.get("PYTEST_XDIST_WORKER"):
+    torch.set_num_threads(1)  # a core per worker: two workers of two threads each would fight over two cores
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tests of a module that use its own module-scoped fixtures form one ``xdist_group``; then
+    the order: longest first."""
+    for item in items:
+        if any(defs and defs[-1].scope == "module" and defs[-1].func.__module__ == item.module.__name__
+               for defs in item._fixtureinfo.name2fixturedefs.values()):
+            item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}-fixtures"))
+    items.sort(key=lambda item: -slow_seconds(item))  # stable: the rest keep their order
+
+
+def slow_seconds(item) -> float:
+    """The ``slow`` marker's estimate of a test's cost (seconds on a loaded 2-core machine), or 0."""
+    mark = item.get_closest_marker("slow")
+    return 0.0 if mark is None else float(mark.args[0] if mark.args else 1.0)
 
 
 @pytest.fixture(scope="module")

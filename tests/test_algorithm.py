@@ -10,6 +10,7 @@ import copy
 import numpy as np
 import pytest
 import torch
+from tolerances import assert_float32_close
 from torch import nn
 
 from bicnet.algorithm import Learner, saturation_penalty, soft_update
@@ -492,9 +493,9 @@ def test_the_policy_average_is_the_mean_of_the_actors_then_a_moving_average():
     assert learner.averaged == 6
     obs, alive = make_batch()["obs"], make_batch()["alive"]
     assert not np.array_equal(learner.act(obs, alive), learner.act(obs, alive, policy=True))
-    with torch.no_grad():
-        np.testing.assert_array_equal(learner.act(obs, alive, policy=True),
-                                      learner.actor_average(torch.as_tensor(obs), torch.as_tensor(alive)).numpy())
+    with torch.no_grad():  # act (inference mode) and a direct call (no_grad): another path, float32 rounding
+        assert_float32_close(learner.act(obs, alive, policy=True),
+                             learner.actor_average(torch.as_tensor(obs), torch.as_tensor(alive)).numpy())
 
 
 def test_the_policy_average_leaves_training_as_it_was():

@@ -244,6 +244,7 @@ def test_mlflow_accepts_its_command_and_the_service_name_as_host():
         assert not is_allowed_host_header(allowed, "evil.example:5000"), f"{allowed} lets every host in"
 
 
+@pytest.mark.slow(8)
 def test_the_compose_replay_service_starts_passes_its_healthcheck_and_snapshots_on_sigterm(tmp_path):
     """The replay service as compose runs it, a real child process: its command and environment
     (loopback binds on free ports instead of the container's), its healthcheck, and `docker compose

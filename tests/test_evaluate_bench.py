@@ -76,6 +76,7 @@ def test_eval_rejects_unknown_names_with_the_known_ones(capsys):
     assert "known policies: builtin" in capsys.readouterr().err
 
 
+@pytest.mark.slow(5)
 def test_rule_table_json_has_the_grid_and_the_difference(capsys):
     assert cli.main(["eval", "--table", "rule", "--episodes", "2", "--json"]) == 0
     table = json.loads(capsys.readouterr().out)

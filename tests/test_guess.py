@@ -8,6 +8,7 @@ from dataclasses import asdict
 import numpy as np
 import pytest
 import torch
+from tolerances import assert_float32_close
 
 from bicnet import guess, networks
 from bicnet.algorithm import Learner, ZeroOrderExploration
@@ -35,6 +36,7 @@ def bicnet_3():
     return guess.train("bicnet", 3, updates=1200, seed=0)
 
 
+@pytest.mark.slow(52)
 def test_bicnet_learns_far_better_than_a_zero_guess(references, bicnet_3):
     """The short run beats guessing 0 by a wide margin, and guessing one's own number (the best an
     agent can do without communication) too: the agents communicate. Measured with 1,200 updates:
@@ -61,6 +63,7 @@ def test_bicnet_middle_agent_learns_too(references, bicnet_3):
     assert per_agent[1] < 2 * per_agent[[0, 2]].min()
 
 
+@pytest.mark.slow(4)
 def test_sl_mlp_reaches_its_analytic_optimum(references):
     """SL-MLP sees only its own number: its optimum is to guess it, error E|sum of the others|."""
     zero, own = references[5]
@@ -185,16 +188,20 @@ def test_guess_rejects_bad_arguments(argv, capsys):
     assert "bicnet guess: error" in err and ("--jobs" in err) == ("--jobs" in argv)
 
 
+@pytest.mark.slow(20)
 def test_the_table_on_two_processes_is_the_table_on_one():
     """Child processes (spawned) give every cell, in the table's order, with the serial run's results."""
     serial = guess.table_results(updates=2, jobs=1, progress=False)
     parallel = guess.table_results(updates=2, jobs=2, progress=False)
     cells = [(m, n) for n in guess.TABLE_AGENTS for m in guess.TABLE_MODELS]
     assert [(r.model, r.agents) for r in parallel] == [(r.model, r.agents) for r in serial] == cells
-    for one, two in zip(serial, parallel, strict=True):  # equal up to float rounding in the test's matmuls
+    for one, two in zip(serial, parallel, strict=True):  # other processes: equal within float32 rounding
         a, b = asdict(one), asdict(two)
-        for key in a.keys() - {"seconds"}:
-            assert b[key] == (pytest.approx(a[key], rel=1e-9) if isinstance(a[key], float) else a[key]), key
+        for key in a.keys() - {"seconds", "mean_abs_error", "std_abs_error", "curve"}:
+            assert b[key] == a[key], key  # model, team, steps, updates, the reference errors (numpy only)
+        assert [k for k, _ in two.curve] == [k for k, _ in one.curve]
+        assert_float32_close([e for _, e in two.curve], [e for _, e in one.curve])
+        assert_float32_close([two.mean_abs_error, two.std_abs_error], [one.mean_abs_error, one.std_abs_error])
     assert len({r.mean_abs_error for r in serial}) == len(cells)  # 15 different runs, not one result 15 times
 
 
@@ -218,6 +225,7 @@ def curved_runs():
             guess.run_one("ind", 4, updates=200, progress=False, settings=guess.Settings(batch=32))]
 
 
+@pytest.mark.slow(4)
 def test_a_run_records_its_validation_curve(curved_runs):
     """One point per validation play; the run learns along it, and the returned (best) policy's test
     error is that of the curve's best point, not of its last."""
@@ -240,6 +248,7 @@ def test_the_curves_plot_a_panel_per_team_size(curved_runs, tmp_path):
     assert h1 == h2 and w2 > 1.6 * w1
 
 
+@pytest.mark.slow(4)
 def test_guess_plot_and_curve_through_the_cli(capsys, tmp_path):
     path = tmp_path / "curve.png"
     assert main(["guess", "--agents", "5", "--model", "sl_mlp", "--updates", "200", "--plot", str(path)]) == 0
@@ -287,6 +296,7 @@ def test_an_untrained_bicnet_does_not_add_up():
     assert not ADDITIVE[0] < two.coefficients[1] / two.coefficients[0] < ADDITIVE[1]
 
 
+@pytest.mark.slow(6)
 def test_guess_messages_through_the_cli(capsys, tmp_path):
     path = tmp_path / "m.png"
     assert main(["guess", "--agents", "3", "--model", "bicnet", "--updates", "100", "--messages", str(path),
@@ -304,6 +314,7 @@ def test_guess_messages_need_a_bicnet_chain_of_three(argv, capsys, tmp_path, mon
     assert "--messages draws what BiCNet's agents pass" in capsys.readouterr().err
 
 
+@pytest.mark.slow(13)
 def test_the_table_through_the_cli_prints_both_tables_and_draws_three_panels(capsys, tmp_path):
     path = tmp_path / "table.png"
     assert main(["guess", "--table", "--updates", "1", "--jobs", "2", "--plot", str(path)]) == 0

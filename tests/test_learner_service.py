@@ -66,6 +66,7 @@ def _setup(tmp_path, redis_server, mlflow_uri, **changes):
     return cfg, buffer, service, actor
 
 
+@pytest.mark.slow(5)
 def test_learner_publishes_metadata_and_versions_counts_env_steps_and_logs_to_mlflow(tmp_path, redis_server,
                                                                                     mlflow_uri):
     cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)

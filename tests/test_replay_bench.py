@@ -1,5 +1,7 @@
 """The replay benchmark runs end to end (its figures are for docs/replay.md, not asserted here)."""
 
+import pytest
+
 from replay import bench
 from replay.cli import spec_for_scenario
 
@@ -11,6 +13,7 @@ def test_the_benchmark_uses_the_shapes_of_5m_vs_5m():
     assert abs(sum(v.nbytes for v in bench.make_batch(t).values()) - 64 * 1024) < 64 * 1024 / t
 
 
+@pytest.mark.slow(7)
 def test_ingest_benchmark_measures_zmq_ingest_and_sampling_in_one_run():
     result = bench.ingest_benchmark(seconds=0.2, repeats=2, capacity=2000)
     for key in ("zmq_push_pull_mb_s", "replay_ingest_transitions_s", "replay_ingest_mb_s", "sample_minibatches_s"):

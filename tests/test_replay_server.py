@@ -439,6 +439,7 @@ def replay_service(tmp_path, ingest: int, sample: int) -> Service:
     return Service("replay", argv, ready_line="replay server ready", env=env, ready_timeout=120, stop_timeout=20)
 
 
+@pytest.mark.slow(19)
 def test_a_killed_and_restarted_replay_server_restores_its_snapshot_and_clients_reconnect(tmp_path):
     from replay.cli import spec_for_scenario
 
@@ -489,6 +490,7 @@ def test_a_killed_and_restarted_replay_server_restores_its_snapshot_and_clients_
         supervisor.stop_all()
 
 
+@pytest.mark.slow(6)
 def test_bicnet_replay_refuses_a_corrupt_snapshot_with_a_clear_error(tmp_path):
     import subprocess
 

@@ -23,6 +23,8 @@ from bicnet import coordination as co
 from bicnet.checkpoint import load_checkpoint
 from bicnet.supervisor import Service, Supervisor, free_port
 
+pytestmark = pytest.mark.slow(80)  # the module, on one cluster: its tests run in order on one worker
+
 WAIT = 120.0  # seconds any one promise may take on a loaded 2-core machine
 
 TRAIN_FLAGS = ["--scenario", "3m_vs_1sz", "--hidden", "16", "--num-envs", "4", "--max-steps", "30",

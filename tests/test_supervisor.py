@@ -79,6 +79,7 @@ def test_check_restarts_a_killed_service_until_max_restarts(tmp_path):
     sup.stop_all()
 
 
+@pytest.mark.slow(5)
 def test_a_service_that_ran_stable_after_seconds_starts_a_fresh_restart_count(tmp_path):
     sup = Supervisor(tmp_path / "logs", max_restarts=1, stable_after=1.0, echo=lambda _: None)
     sup.start(Service("worker", _python(SERVER), ready_line="worker ready"))

@@ -11,6 +11,7 @@ import re
 import numpy as np
 import pytest
 import torch
+from tolerances import assert_float32_close
 
 from bicnet import cli
 from bicnet import config as cfgmod
@@ -98,6 +99,7 @@ STABILISERS = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2, "pol
 
 # gmezo: its zero-order exploration state too; stabilisers: the twin critic, the target noise's draws, the
 # policy delay and the policy average
+@pytest.mark.slow(6)
 @pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", STABILISERS),
                                           ("bicnet", {"circular_angle": True}), ("bicnet", {"n_step": 3})],
                          ids=["bicnet", "gmezo", "stabilisers", "circular", "nstep"])
@@ -345,9 +347,9 @@ def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
     delivered = params_of(learner.actor)
     assert all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor_average), strict=True))
     assert not all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor), strict=True))
-    env = trainer.env
-    np.testing.assert_array_equal(learner.act(env.observe(), env.alive),
-                                  trainer.learner.act(env.observe(), env.alive, policy=True))
+    env = trainer.env  # the same weights (exact, above) in another module instance: equal within float32 rounding
+    assert_float32_close(learner.act(env.observe(), env.alive), trainer.learner.act(env.observe(), env.alive,
+                                                                                     policy=True))
 
 
 def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
@@ -485,6 +487,7 @@ def test_eval_refuses_an_fc_checkpoint_on_another_team_size(capsys, fc_checkpoin
 LEARN_STEPS = 20_000
 
 
+@pytest.mark.slow(184)
 def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
     """The default config on 3m_vs_1sz: 20,000 env steps (4,752 updates) take the greedy policy from
     losing every game to winning most of them, where random actions and the plain scripts win none
@@ -507,6 +510,7 @@ def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
     assert trainer.test["best"]["test_win_rate"] >= 0.4, trainer.test  # and on games it was not chosen on
 
 
+@pytest.mark.slow(4)
 def test_learning_rates_decay_linearly_to_lr_final(tmp_path):
     cfg = tiny_cfg(tmp_path, lr_final=0.25, total_steps=64)
     trainer = train(cfg, steps=32, progress=False)  # half-way: 1 - 0.75 / 2 of the start

@@ -116,6 +116,7 @@ def test_a_service_that_cannot_start_is_one_error_line_that_says_why(tmp_path, c
     assert [p.name for p in (tmp_path / "run" / "logs").iterdir()] == ["replay.log"]  # nothing after it started
 
 
+@pytest.mark.slow(110)
 def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path):
     run_dir = tmp_path / "run"
     logs = run_dir / "logs"
