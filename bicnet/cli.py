@@ -13,6 +13,7 @@ import sys
 # subcommand -> (module, one-line help)
 SUBCOMMANDS = {
     "up": ("bicnet.up", "the whole service on one machine (Redis, MLflow, replay, actors, learner), with a live view"),
+    "ui": ("bicnet.dashboard", "a run's MLflow dashboard (win-rate curves, GIFs), during the run or after it"),
     "eval": ("bicnet.evaluate", "win rate of a script or a checkpoint against the built-in AI; Table 1's rule grid"),
     "record": ("bicnet.record", "record one episode of a scenario as an animated GIF"),
     "bench": ("bicnet.bench", "benchmarks: sim (the simulator), learner (update, inference), system (the service)"),
@@ -25,19 +26,29 @@ SUBCOMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or with ``commands`` of those only: a subcommand's module (and
+    with it torch, MLflow, ...) is imported only to build its own flags, so that ``bicnet --help``
+    and a service that needs neither start fast. The others are listed with their help."""
     parser = argparse.ArgumentParser(prog="bicnet", description="BiCNet multi-agent training on Brood War combat.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        mod = importlib.import_module(module)
-        mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        if commands is None or name in commands:
+            mod = importlib.import_module(module)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
     return parser
 
 
+def _command(argv: list[str]) -> list[str]:
+    """The subcommand ``argv`` names (its first word that is one), as a list for ``build_parser``."""
+    return [word for word in argv[:1] if word in SUBCOMMANDS]
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_command(argv)).parse_args(argv)
     try:
         return int(args._run(args) or 0)
     except (ValueError, KeyError) as err:  # bad user input: a clear message, no traceback

@@ -217,12 +217,22 @@ def _normalise_key(key: Any) -> Any:
 _DEVICE_RE = re.compile(r"^(cpu|auto|mps|cuda(:\d+)?)$")
 
 
+def _is_scenario_file(name: str) -> bool:
+    """A path rather than a built-in name (the rule of ``combat.scenarios.load``)."""
+    return name.endswith(".toml") or "/" in name or bool(Path(name).suffix)
+
+
 def _check_scenario(name: str) -> str | None:
-    """None if ``name`` is a known scenario (same rules as ``combat.scenarios.load``), else the reason."""
-    if name.endswith(".toml") or "/" in name or Path(name).suffix:
-        return None if Path(name).is_file() else f"scenario file {name!r} does not exist"
+    """None if ``name`` is a known scenario or a scenario file that loads (parsed and checked now,
+    so that a typo in a file stops a run before anything starts), else the reason."""
     from combat import scenarios  # lazy: the config module stays importable without the simulator loaded
 
+    if _is_scenario_file(name):
+        try:
+            scenarios.load(name)
+        except scenarios.ScenarioError as err:
+            return str(err)
+        return None
     known = scenarios.builtin_names()
     if name in known:
         return None
@@ -266,6 +276,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     scenario_problem = _check_scenario(cfg.scenario)
     if scenario_problem:
         errors.append(scenario_problem)
+    elif _is_scenario_file(cfg.scenario):  # absolute: a run resumed from another directory still finds it
+        cfg.scenario = str(Path(cfg.scenario).resolve())
     if errors:
         raise ConfigError("invalid config: " + "; ".join(errors))
     return cfg

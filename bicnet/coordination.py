@@ -209,6 +209,19 @@ class Coordinator:
         raw = self.redis.hget(self.key("learner", "status"), "state")
         return None if raw is None else raw.decode()
 
+    # ------------------------------------------------------------------ the end of a stopped run
+    def request_final_test(self) -> None:
+        """Ask the evaluator to test the policies now, as at a run's end (``bicnet up`` at Ctrl-C,
+        once the learner has stopped and published its last weights)."""
+        self.redis.set(self.key("final_test"), 1)
+
+    def final_test_requested(self) -> bool:
+        return bool(self.redis.exists(self.key("final_test")))
+
+    def clear_final_test(self) -> None:
+        """A (resumed) learner's run goes on: an old request no longer holds."""
+        self.redis.delete(self.key("final_test"))
+
 
 def _scalar(value: Any) -> str | int | float:
     if value is None:

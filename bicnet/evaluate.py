@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from bicnet.outputs import output_file
 from combat.env import CombatEnv
 from combat.policies import POLICIES
 
@@ -178,6 +179,8 @@ def _run_checkpoint(args) -> int:
 
 
 def _run_table(args) -> int:
+    if args.png:
+        output_file(args.png, "--png", ".png")  # before the games, not after them
     if args.table == "rule":
         results = rule_table(args.episodes, args.seed, progress=not args.json)
         mad = mean_abs_difference(results)

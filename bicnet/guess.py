@@ -99,6 +99,7 @@ from torch import nn
 
 from bicnet import networks
 from bicnet.algorithm import Learner, ZeroOrderExploration
+from bicnet.outputs import output_file
 from combat.guessing import GuessingEnv
 
 SIGMA = 1.8
@@ -504,14 +505,7 @@ def plot_messages(policy: GuessPolicy, path: str | Path, seed: int = 0) -> list[
 
 def _png_path(arg: str | None, flag: str) -> Path | None:
     """A PNG path given to ``flag``, checked before any training so that a long run cannot end on a bad path."""
-    if arg is None:
-        return None
-    path = Path(arg)
-    if path.suffix.lower() != ".png":
-        raise ValueError(f"{flag} writes a PNG: give a path ending in .png, got {arg!r}")
-    if not path.parent.is_dir():
-        raise ValueError(f"{flag}: the directory {str(path.parent)!r} does not exist")
-    return path
+    return None if arg is None else output_file(arg, flag, ".png")
 
 
 def _reached(r: GuessResult) -> str:

@@ -19,6 +19,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from bicnet.outputs import output_file
 from combat import policies
 from combat.engine import Combat
 from combat.env import CombatEnv
@@ -68,26 +69,27 @@ def play_and_record(scenario: str, policy: str, seed: int, out: str | Path, *, m
 
     ``act``: a learned policy's ``act(obs, alive)`` (greedy) plays instead, and ``policy`` only
     names it. The GIF's first frame is the start, its last the terminal state; with ``png`` the
-    last frame is also written beside the GIF (same name, ``.png``). Parent folders of ``out`` are
-    created.
+    last frame is also written beside the GIF (same name, ``.png``). ``out`` is checked before the
+    episode is played (``outputs.output_file``): its folder must exist.
     """
     if act is None:
         policies.get(policy)  # an unknown name fails here, before any work, with the known names
+    out = output_file(out, "--out", ".gif")
     env = CombatEnv(scenario, 1, seed=seed, frame_skip=frame_skip, max_steps=max_steps, auto_reset=False)
     recorder = Recorder(scale=scale, max_frames=max_frames)
-    recorder.capture(env.combat, 0)
+    recorder.capture(env.combat, 0, step=0)
     obs, alive = env.observe(), env.alive
     with _progress(progress) as bar:
         task = bar.add_task(env.scenario.name, total=env.max_steps)
+        step = 0
         while True:
             result = env.step_policy(policy) if act is None else env.step(act(obs, alive))
+            step += 1
             bar.advance(task)
-            recorder.capture(env.combat, 0)  # after the last step: the terminal state
+            recorder.capture(env.combat, 0, step=step)  # after the last step: the terminal state
             if result.done[0]:
                 break
             obs, alive = result.obs, result.alive
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     recorder.save_gif(out, fps=fps)
     png_path = recorder.save_png(out.with_suffix(".png")) if png else None
     return EpisodeResult(env.scenario.name, policy, seed, int(result.length[0]), bool(result.won[0]),
@@ -118,6 +120,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.max_steps is not None and args.max_steps < 1:
         raise ValueError(f"--max-steps must be at least 1, got {args.max_steps}")
+    output_file(args.out, "--out", ".gif")  # before a checkpoint is loaded or an episode played
     if args.checkpoint:
         from bicnet.evaluate import load_policy
 

@@ -243,7 +243,7 @@ def http_ok(url: str) -> bool:
         return response.status == 200
 
 
-def mlflow_service(store_dir: Path, port: int | None = None) -> tuple[Service, str]:
+def mlflow_service(store_dir: Path, port: int | None = None, name: str = "mlflow") -> tuple[Service, str]:
     """An MLflow tracking server on a SQLite store (and artifacts) under ``store_dir``; and its URI."""
     port = port or free_port()
     store_dir.mkdir(parents=True, exist_ok=True)
@@ -254,4 +254,4 @@ def mlflow_service(store_dir: Path, port: int | None = None) -> tuple[Service, s
     # No background job workers (about ten huey processes, for features training does not use)
     # and no usage telemetry (it would try to reach MLflow's servers).
     env = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TELEMETRY": "true"}
-    return Service("mlflow", argv, probe=lambda: http_ok(f"{uri}/health"), env=env, ready_timeout=180.0), uri
+    return Service(name, argv, probe=lambda: http_ok(f"{uri}/health"), env=env, ready_timeout=180.0), uri

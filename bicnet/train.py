@@ -32,7 +32,9 @@ from bicnet.algorithm import Learner, ZeroOrderExploration
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.noise import OUNoise, linear_schedule
 from bicnet.nstep import NStepTransitions
+from bicnet.outputs import output_dir
 from bicnet.replay_buffer import ReplaySpec, UniformReplay
+from bicnet.report import summary_lines
 from combat.env import CombatEnv
 
 EVAL_SEED = 1_000_000  # the evaluations' combats (keys 1,000,000 on, far above any actor's): they pick the best
@@ -163,6 +165,7 @@ class SerialTrainer:
         self.evaluations: list[dict] = []  # env_steps, win_rate
         self.best = BestPolicy(Path(cfg.run_dir) / BEST_POLICY)  # the policy of the best evaluation so far
         self.test: dict | None = None  # the held-out test of the final and the best policy, once the run is done
+        self.stopped_early = False  # by Ctrl-C
         self.obs, self.alive = self.env.observe(), self.env.alive
 
     # ------------------------------------------------------------------ one iteration
@@ -261,33 +264,55 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     start, start_steps, start_updates = time.perf_counter(), trainer.env_steps, trainer.learner.updates
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
-    with Progress(*columns, disable=not progress) as bar:
-        task = bar.add_task(f"train {cfg.model} on {cfg.scenario}", total=total, completed=trainer.env_steps, info="")
-        metrics = None
-        while trainer.env_steps < total:
-            metrics = trainer.step() or metrics
-            if trainer.env_steps >= next_eval or trainer.env_steps >= total:
-                win = evaluate_policy(trainer.learner, cfg, cfg.eval_episodes)
-                trainer.evaluations.append({"env_steps": trainer.env_steps, "win_rate": win})
-                if cfg.keep_best:
-                    trainer.best.offer(win, trainer.env_steps, cfg, trainer.learner.policy)
-                next_eval += cfg.eval_every
-                plot_curve(trainer, run_dir / "win_rate.png")
-                (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
-            if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
-                save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
-                next_ckpt += cfg.checkpoint_every
-            elapsed = max(time.perf_counter() - start, 1e-9)
-            recent = trainer.recent_win_rate()
-            last_eval = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else None
-            bar.update(task, completed=trainer.env_steps, info=(
-                f"{(trainer.env_steps - start_steps) / elapsed:,.0f} steps/s  "
-                f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
-                f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
-                f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}  " + _learning_info(metrics)))
-    if cfg.keep_best and trainer.best.record is not None and trainer.env_steps >= total:
-        trainer.test = held_out_test(cfg, trainer.learner, trainer.evaluations[-1], trainer.best, run_dir)
+    try:
+        with Progress(*columns, disable=not progress) as bar:
+            task = bar.add_task(f"train {cfg.model} on {cfg.scenario}", total=total, completed=trainer.env_steps,
+                                info="")
+            metrics = None
+            while trainer.env_steps < total:
+                metrics = trainer.step() or metrics
+                if trainer.env_steps >= next_eval or trainer.env_steps >= total:
+                    _evaluate(trainer, run_dir)
+                    next_eval += cfg.eval_every
+                if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
+                    save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
+                    next_ckpt += cfg.checkpoint_every
+                elapsed = max(time.perf_counter() - start, 1e-9)
+                recent = trainer.recent_win_rate()
+                last_eval = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else None
+                bar.update(task, completed=trainer.env_steps, info=(
+                    f"{(trainer.env_steps - start_steps) / elapsed:,.0f} steps/s  "
+                    f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
+                    f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
+                    f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}  " + _learning_info(metrics)))
+    except KeyboardInterrupt:  # Ctrl-C: what was trained so far is evaluated, kept and tested, as at the end
+        trainer.stopped_early = True
+        print(f"stopping at {trainer.env_steps:,} env steps: evaluating the policy so far, a checkpoint, the held-out "
+              "test (Ctrl-C again to skip them) ...", flush=True)
+        try:
+            if not trainer.evaluations or trainer.evaluations[-1]["env_steps"] != trainer.env_steps:
+                _evaluate(trainer, run_dir)
+            save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
+        except KeyboardInterrupt:
+            print("stopped at once: the last checkpoint is the one saved before", flush=True)
+            return trainer
+    if cfg.keep_best and trainer.best.record is not None and (trainer.env_steps >= total or trainer.stopped_early):
+        try:
+            trainer.test = held_out_test(cfg, trainer.learner, trainer.evaluations[-1], trainer.best, run_dir)
+        except KeyboardInterrupt:
+            print("stopped without the held-out test", flush=True)
     return trainer
+
+
+def _evaluate(trainer: SerialTrainer, run_dir: Path) -> None:
+    """An evaluation of the delivered policy now: recorded, offered as the best, drawn and written."""
+    cfg = trainer.cfg
+    win = evaluate_policy(trainer.learner, cfg, cfg.eval_episodes)
+    trainer.evaluations.append({"env_steps": trainer.env_steps, "win_rate": win})
+    if cfg.keep_best:
+        trainer.best.offer(win, trainer.env_steps, cfg, trainer.learner.policy)
+    plot_curve(trainer, run_dir / "win_rate.png")
+    (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
 
 
 BEST_POLICY = "best_policy.pt"
@@ -465,14 +490,15 @@ def run(args) -> int:
         raise ValueError(f"--steps must be a positive number of env steps, got {args.steps}")
     cfg = cfgmod.from_args(args)
     cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: stop here, not in the first update
+    output_dir(cfg.run_dir, "--run-dir")
+    started = time.time()
     trainer = train(cfg, steps=args.steps, resume=args.resume)
-    last = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else float("nan")
-    print(f"{cfg.model} on {cfg.scenario}: {trainer.env_steps} env steps, {trainer.learner.updates} updates, "
-          f"greedy win rate {last:.2f} over {cfg.eval_episodes} games -> {cfg.run_dir}")
-    if trainer.test is not None:
-        final, best = trainer.test["final"], trainer.test["best"]
-        print(f"on {trainer.test['episodes']} held-out test games: final policy {final['test_win_rate']:.2f}, best "
-              f"evaluated policy (at {best['env_steps']} env steps, {best['evaluation_win_rate']:.2f} in its "
-              f"evaluation) {best['test_win_rate']:.2f}, the built-in AI {trainer.test['builtin_win_rate']:.2f} "
-              f"-> {Path(cfg.run_dir) / BEST_POLICY}")
+    run_dir = Path(cfg.run_dir)
+    lines = summary_lines(model=cfg.model, scenario=cfg.scenario, env_steps=trainer.env_steps,
+                          total_steps=args.steps or cfg.total_steps, updates=trainer.learner.updates,
+                          seconds=time.time() - started, test=trainer.test, best_path=run_dir / BEST_POLICY,
+                          again=f"the curve {run_dir / 'win_rate.png'}, the evaluations {run_dir / 'evaluations.json'}",
+                          resume=f"add --resume {run_dir / 'checkpoint.pt'} to the same command")
+    for line in lines:
+        print(line)
     return 0

@@ -26,6 +26,7 @@ then stopped in that order.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import time
@@ -34,8 +35,10 @@ from pathlib import Path
 
 from bicnet import config as cfgmod
 from bicnet import coordination as co
-from bicnet.checkpoint import load_checkpoint
-from bicnet.live import status_number, watch
+from bicnet import dashboard
+from bicnet.live import watch
+from bicnet.outputs import output_dir
+from bicnet.report import summary_lines
 from bicnet.supervisor import Service, ServiceError, Supervisor, free_port, http_ok, mlflow_service, redis_service
 
 STOP_ORDER = ("actors", "evaluator", "learner", "replay", "mlflow", "redis")
@@ -50,7 +53,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mlflow-uri", help="log to this MLflow tracking URI instead of starting an MLflow server")
     p.add_argument("--no-live", action="store_true", help="print a status line every 10 s instead of a live view")
     p.add_argument("--keep-dashboard", action="store_true",
-                   help="when training ends, keep the MLflow dashboard up until Ctrl-C")
+                   help="when training ends, keep the MLflow dashboard up until Ctrl-C (later: bicnet ui RUN_DIR)")
+    p.add_argument("--dashboard-port", type=int, default=None,
+                   help="serve the MLflow dashboard on this port (kept for the run); default: the run's own port, "
+                        "chosen at its first start")
 
 
 def run_config(args: argparse.Namespace) -> cfgmod.TrainConfig:
@@ -141,6 +147,7 @@ def check_given_services(redis_url: str | None, mlflow_uri: str | None) -> None:
 def check_checkpoint(cfg) -> str | None:
     """Before anything starts, the run directory's checkpoint (if any): refused if it is of another
     run, before ``config.toml`` is written over; a line saying so if it already has ``total_steps``."""
+    from bicnet.checkpoint import load_checkpoint  # torch: only when there is a checkpoint to read
     from learner.service import check_same_run
 
     path = Path(cfg.run_dir) / "checkpoint.pt"
@@ -159,57 +166,65 @@ def check_checkpoint(cfg) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    started = time.time()
     cfg = run_config(args)
     cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: say so before anything starts
     check_given_services(args.redis_url, args.mlflow_uri)
+    run_dir = output_dir(cfg.run_dir, "--run-dir")
     done = check_checkpoint(cfg)
     if done:
         print(f"bicnet up: {done}", flush=True)
-        _summary(cfg, None)
+        _summary(cfg, _saved_status(cfg), started)
         return 0
-    run_dir = Path(cfg.run_dir)
+    port = None if args.mlflow_uri else dashboard.dashboard_port(run_dir, args.dashboard_port)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfgmod.save(cfg, run_dir / "config.toml")
     supervisor = Supervisor(run_dir / "logs", echo=lambda line: print(f"bicnet up: {line}", flush=True))
     previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
-    dashboard, failure = None, None
+    failure, status, redis_url, evaluating, dashboard_uri = None, None, args.redis_url, False, None
     try:
-        redis_url = args.redis_url or _start(supervisor, *redis_service(run_dir / "redis"))
+        redis_url = redis_url or _start(supervisor, *redis_service(run_dir / "redis"))
+        _clear_final_test(redis_url)  # a stopped part's request, kept by Redis: this part goes on
         if args.mlflow_uri:
             mlflow_uri = args.mlflow_uri
         else:
-            service, mlflow_uri = mlflow_service(run_dir / "mlflow")
+            service, mlflow_uri = mlflow_service(dashboard.store_dir(run_dir), port)
             supervisor.start(service, wait=False)  # it takes a while: start the rest meanwhile
-            dashboard = mlflow_uri
         parts = services(cfg, num_actors=args.num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri)
         supervisor.start(parts["replay"])
         supervisor.start(parts["actors"], wait=False)
         supervisor.start(parts["evaluator"], wait=False)
-        if dashboard:
+        if port is not None:
             supervisor.wait_ready("mlflow")
-            print(f"bicnet up: MLflow dashboard at {dashboard} (run dir {run_dir})", flush=True)
+            dashboard_uri = mlflow_uri
+            print(f"bicnet up: MLflow dashboard at {dashboard_uri} (run dir {run_dir})", flush=True)
         supervisor.start(parts["learner"])
         supervisor.wait_ready("actors")
         supervisor.wait_ready("evaluator")
+        evaluating = True
         status = watch(supervisor, redis_url, cfg, num_actors=args.num_actors, live=not args.no_live,
-                       dashboard=dashboard)
-        if dashboard and args.keep_dashboard:
-            print(f"bicnet up: training finished; the dashboard stays at {dashboard} until Ctrl-C", flush=True)
+                       dashboard=dashboard_uri)
+        _stop(supervisor, ["actors"])
+        _await_final_test(supervisor, cfg)
+        if dashboard_uri and args.keep_dashboard:
             _stop(supervisor, [n for n in STOP_ORDER if n not in ("mlflow", "redis")])
+            _summary(cfg, status, started, dashboard=dashboard_uri)
+            print(f"bicnet up: training finished; the dashboard stays at {dashboard_uri} until Ctrl-C", flush=True)
             while True:
                 time.sleep(1)
     except KeyboardInterrupt:
-        print("\nbicnet up: stopping (the learner writes a final checkpoint) ...", flush=True)
-        status = None
+        if status is not None:  # the Ctrl-C that ends --keep-dashboard: all is said
+            return 0
+        status = _stop_early(supervisor, redis_url, cfg, evaluating=evaluating)
     except ServiceError as err:  # a service could not start or kept dying: its log's end says why
-        failure, status = err, None
+        failure = err
     finally:
         _stop(supervisor, STOP_ORDER)
         signal.signal(signal.SIGTERM, previous)
     if failure is not None:
         print(f"bicnet up: error: {failure}", file=sys.stderr, flush=True)
         return 1
-    _summary(cfg, status)
+    _summary(cfg, status, started)
     return 0
 
 
@@ -225,14 +240,83 @@ def _stop(supervisor: Supervisor, names) -> None:
             print(f"bicnet up: {name} exited with code {code} (log: {supervisor.log_dir / (name + '.log')})")
 
 
-def _summary(cfg, status: dict | None) -> None:
+def _await_final_test(supervisor: Supervisor, cfg) -> None:
+    """Wait for the evaluator: it evaluates the learner's last weights, then tests them and the best
+    policy on ``test_episodes`` held-out games and exits."""
+    if not supervisor.alive("evaluator"):
+        return
+    print(f"bicnet up: the evaluator tests the final and the best policy on {cfg.test_episodes} held-out games ...",
+          flush=True)
+    while supervisor.alive("evaluator"):
+        time.sleep(0.5)
+
+
+def _stop_early(supervisor: Supervisor, redis_url: str | None, cfg, *, evaluating: bool) -> dict | None:
+    """Ctrl-C: the actors stop, the learner writes its final checkpoint and publishes its last
+    weights, and the evaluator (if it was ready) tests them and the best policy; a second Ctrl-C
+    skips the test. Returns the learner's last status, if it can be read."""
+    print("\nbicnet up: stopping: the learner writes a final checkpoint, then the evaluator tests the policy so far "
+          "(Ctrl-C again to skip the test) ...", flush=True)
+    status = None
+    try:
+        _stop(supervisor, ["actors", "learner"])
+        if redis_url is None:
+            return None
+        coord = co.Coordinator(redis_url, timeout=2.0)
+        try:
+            status = coord.status() or None
+            if evaluating and supervisor.alive("evaluator"):
+                coord.request_final_test()
+        except co.REDIS_ERRORS:
+            evaluating = False
+        finally:
+            coord.close()
+        if evaluating:
+            _await_final_test(supervisor, cfg)
+    except KeyboardInterrupt:
+        print("\nbicnet up: stopping at once, without the held-out test", flush=True)
+    return status
+
+
+def _clear_final_test(redis_url: str) -> None:
+    coord = co.Coordinator(redis_url, timeout=5.0)
+    try:
+        coord.clear_final_test()
+    finally:
+        coord.close()
+
+
+def _saved_status(cfg) -> dict | None:
+    """A finished run's numbers from its checkpoint (nothing runs to report them)."""
+    from bicnet.checkpoint import load_checkpoint
+
+    payload = load_checkpoint(Path(cfg.run_dir) / "checkpoint.pt", expect_model=cfg.model)
+    state = payload.get("state") or {}
+    updates = ((state.get("learner") or {}).get("updates"))
+    return {"env_steps": state.get("env_steps", 0), "updates": updates if isinstance(updates, int) else 0}
+
+
+def _summary(cfg, status: dict | None, started: float, dashboard: str | None = None) -> None:
+    """What the user needs at the end (``report.summary_lines``), and where the rest is. ``started``:
+    ``time.time()`` when this command began; a held-out test older than that is another part's."""
+    from bicnet.train import BEST_POLICY, TEST_RESULT
+
     run_dir = Path(cfg.run_dir)
-    if status:
-        print(f"bicnet up: {cfg.model} on {cfg.scenario}: {status.get('env_steps', '?')} env steps, "
-              f"{status.get('updates', '?')} updates, evaluation win rate "
-              f"{status_number(status, 'eval_win_rate', '.2f')}")
-    print(f"bicnet up: checkpoint {run_dir / 'checkpoint.pt'}, logs {run_dir / 'logs'}")
-    store = run_dir / "mlflow" / "mlflow.db"
-    if store.exists():  # the private MLflow's store (not there with --mlflow-uri)
-        mlflow = Path(sys.executable).parent / "mlflow"  # this environment's, whether or not it is on PATH
-        print(f"bicnet up: browse the run again with: {mlflow} ui --backend-store-uri sqlite:///{store}")
+    test_path = run_dir / "eval" / TEST_RESULT
+    fresh = test_path.exists() and test_path.stat().st_mtime >= started
+    again = dashboard or (f"bicnet ui {run_dir}" if (run_dir / "mlflow" / "mlflow.db").exists() else None)
+    lines = summary_lines(model=cfg.model, scenario=cfg.scenario, env_steps=_count(status, "env_steps"),
+                          total_steps=cfg.total_steps, updates=_count(status, "updates"),
+                          seconds=time.time() - started, test=json.loads(test_path.read_text()) if fresh else None,
+                          best_path=run_dir / "eval" / BEST_POLICY, again=again)
+    for line in lines:
+        print(f"bicnet up: {line}", flush=True)
+    print(f"bicnet up: checkpoint {run_dir / 'checkpoint.pt'}, logs {run_dir / 'logs'}", flush=True)
+
+
+def _count(status: dict | None, key: str) -> int:
+    """A count of the learner's status (Redis hands back strings); 0 if it has none."""
+    try:
+        return int(float((status or {})[key]))
+    except (KeyError, ValueError, TypeError):
+        return 0

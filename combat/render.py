@@ -11,7 +11,9 @@ A frame shows one combat slot of a ``Combat`` as the map seen from above, one ma
 - units riding in a transport are not drawn; the transport shows ``+n`` riders instead;
 - dead units are a faint X where they fell;
 - optional aimed points (an agent's continuous action) as small crosses tied to their unit;
-- a caption: scenario, engine frame and how many units of each side are alive.
+- a caption: scenario, env step (when the recorder is told it) and engine frame, and how many
+  units of each side are alive;
+- a legend along the bottom: which colour is whose, what the lines, crosses, X marks and bars are.
 
 Drawing uses a small fixed set of colours, so the GIF's palette is the same in every frame:
 no flicker, and frames that differ little compress well.
@@ -71,12 +73,12 @@ def glyph(type_name: str) -> str:
     return GLYPHS.get(type_name, type_name[:2].capitalize())
 
 
-def render_frame(combat: Combat, index: int = 0, *, scale: float = 1.0,
-                 aims: np.ndarray | None = None) -> Image.Image:
+def render_frame(combat: Combat, index: int = 0, *, scale: float = 1.0, aims: np.ndarray | None = None,
+                 step: int | None = None, legend: bool = True) -> Image.Image:
     """Combat slot ``index`` as an RGB image of the map's size times ``scale``.
 
     ``aims`` is an optional (k, 2) array of aimed map points for units 0..k-1 (ours come first,
-    so an agents' array fits); a row of NaN draws no aim.
+    so an agents' array fits); a row of NaN draws no aim. ``step``: the env step, for the caption.
     """
     size = (max(1, round(combat.scenario.width * scale)), max(1, round(combat.scenario.height * scale)))
     image = Image.new("RGB", size, BACKGROUND)
@@ -91,7 +93,9 @@ def render_frame(combat: Combat, index: int = 0, *, scale: float = 1.0,
         pen.unit(state, u)
     if aims is not None:
         pen.aims(state, np.asarray(aims, np.float32))
-    pen.caption(_caption(combat, index))
+    pen.caption(_caption(combat, index, step))
+    if legend:
+        pen.legend(size, aims is not None)
     return image
 
 
@@ -203,6 +207,43 @@ class _Pen:
         self.draw.rectangle((0, 0, right + 4, bottom + 3), fill=CAPTION_BAND)
         self.draw.text((4, 3), text, fill=TEXT, font=font)
 
+    def legend(self, size, aims: bool) -> None:
+        """One band along the bottom: a swatch and a word for each mark the frame may hold."""
+        font = _font(max(8, round(10 * min(self.s, 2.0))))
+        h = self.draw.textbbox((0, 0), "Xg", font=font)[3] + 4
+        top, x = size[1] - h, 4.0
+        self.draw.rectangle((0, top, size[0], size[1]), fill=CAPTION_BAND)
+        mid, k = top + h / 2, max(3.0, h / 2 - 2)
+
+        def word(text: str) -> None:
+            nonlocal x
+            self.draw.text((x, mid), text, fill=TEXT, font=font, anchor="lm")
+            x = self.draw.textbbox((x, mid), text, font=font, anchor="lm")[2] + 8
+
+        for team, name in ((0, "ours"), (1, "enemy")):
+            self.draw.rectangle((x, mid - k, x + 2 * k, mid + k), fill=TEAM_FILL[team], outline=TEAM_EDGE[team])
+            x += 2 * k + 3
+            word(name)
+        for team in (0, 1):
+            self.draw.line([(x, mid + k), (x + 3 * k, mid - k)], fill=TEAM_SHOT[team], width=self.thin)
+            x += 3 * k + 2
+        word("shot at")
+        if aims:
+            self.draw.line([(x, mid), (x + 2 * k, mid)], fill=AIM, width=self.thin)
+            self.draw.line([(x + k, mid - k), (x + k, mid + k)], fill=AIM, width=self.thin)
+            x += 2 * k + 3
+            word("aimed point")
+        self.draw.line([(x, mid - k), (x + 2 * k, mid + k)], fill=DEAD[0], width=self.thin)
+        self.draw.line([(x, mid + k), (x + 2 * k, mid - k)], fill=DEAD[0], width=self.thin)
+        x += 2 * k + 3
+        word("dead")
+        self.draw.rectangle((x, mid - 2, x + 3 * k, mid + 1), fill=HP_COLOURS[0][1])
+        x += 3 * k + 3
+        word("hit points")
+        self.draw.rectangle((x, mid - 2, x + 3 * k, mid + 1), fill=SHIELD)
+        x += 3 * k + 3
+        word("shields")
+
 
 def _label_size(text: str, box, scale: float) -> int:
     """A font size at which ``text`` fits inside ``box``, and never larger than 14 map px."""
@@ -217,10 +258,11 @@ def _hp_colour(fraction: float) -> Colour:
     return HP_COLOURS[-1][1]
 
 
-def _caption(combat: Combat, index: int) -> str:
+def _caption(combat: Combat, index: int, step: int | None = None) -> str:
     team, alive = combat.table.team, combat.alive[index]
     ours, theirs = int(alive[team == 0].sum()), int(alive[team == 1].sum())
-    return (f"{combat.scenario.name}   frame {int(combat.frame[index])}   "
+    when = f"frame {int(combat.frame[index])}" if step is None else f"step {step} (frame {int(combat.frame[index])})"
+    return (f"{combat.scenario.name}   {when}   "
             f"ours {ours}/{int((team == 0).sum())}   enemy {theirs}/{int((team == 1).sum())}")
 
 
@@ -271,9 +313,10 @@ class Recorder:
         self._latest: Image.Image | None = None
         self._latest_kept = False
 
-    def capture(self, combat: Combat, index: int = 0, aims: np.ndarray | None = None) -> None:
-        """Render combat slot ``index`` now (call it after each env step)."""
-        frame = to_palette(render_frame(combat, index, scale=self.scale, aims=aims))
+    def capture(self, combat: Combat, index: int = 0, aims: np.ndarray | None = None,
+                step: int | None = None) -> None:
+        """Render combat slot ``index`` now (call it after each env step; ``step``: which one)."""
+        frame = to_palette(render_frame(combat, index, scale=self.scale, aims=aims, step=step))
         keep = self.captures % self.stride == 0
         self.captures += 1
         self._latest, self._latest_kept = frame, keep

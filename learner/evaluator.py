@@ -10,9 +10,10 @@ to MLflow as an artifact of the run (``eval/``) directly from here, when a track
 
 Like the serial trainer it keeps the best policy it has evaluated (``keep_best``):
 ``OUT_DIR/best_policy.pt`` (also to MLflow, ``best/``), which a restarted evaluator of the same run
-picks up again; and once the learner has finished and its last weights are evaluated, it tests the
-final and the best policy on held-out games (``test.json``; MLflow metrics ``test_win_rate_final``
-and ``test_win_rate_best``), as ``bicnet train --serial`` does.
+picks up again; and once the learner has finished (or ``bicnet up`` stopped the run), it evaluates
+the last weights the learner published, whether or not a version was due, then tests that final
+and the best policy on held-out games (``test.json``; MLflow metrics ``test_win_rate_final`` and
+``test_win_rate_best``), as ``bicnet train --serial`` does.
 """
 
 from __future__ import annotations
@@ -145,11 +146,26 @@ class Evaluator:
         """Evaluate the latest weights if a due version was announced; the result, or None."""
         if not self.due(watcher.poll()):
             return None
+        return self.evaluate_latest(due_only=True)
+
+    def evaluate_latest(self, *, due_only: bool = False) -> dict | None:
+        """Evaluate the latest published weights unless they are evaluated already (or, with
+        ``due_only``, not ``every`` versions past the last evaluation); the result, or None."""
         info, weights = self.coord.weights_info(), self.coord.fetch_weights()
-        if weights is None or not self.due(weights.version):
+        if weights is None or (self.last_version is not None and weights.version <= self.last_version):
+            return None
+        if due_only and not self.due(weights.version):
             return None
         # info and weights are read apart: env_steps belongs to the version info names, close enough if newer
         return self.evaluate(weights, info["env_steps"] if info else 0)
+
+    def run_is_over(self) -> str | None:
+        """Why the final test is due: the learner finished the run, or ``bicnet up`` stopped it (Ctrl-C)."""
+        if self.coord.learner_state() == "finished":
+            return "the learner finished the run"
+        if self.coord.final_test_requested():
+            return "the run was stopped"
+        return None
 
     def run(self, stop: threading.Event, poll: float = 0.2) -> None:
         watcher = self.coord.watch_weights()
@@ -158,8 +174,12 @@ class Evaluator:
             if backoff.ready():
                 try:
                     self.poll(watcher)
-                    if self.coord.learner_state() == "finished" and not self.due(self.coord.weights_version()):
-                        log.info("the learner finished the run and its last weights are evaluated")
+                    why = self.run_is_over()
+                    if why:
+                        self.evaluate_latest()  # the final weights, whether or not a version was due
+                        last = self.results[-1] if self.results else None
+                        log.info("%s; its last weights%s are evaluated", why,
+                                 f" (version {last['version']}, {last['env_steps']} env steps)" if last else "")
                         self.finish()
                         break
                     backoff.succeeded()

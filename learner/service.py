@@ -90,6 +90,7 @@ class LearnerService:
         self.evaluations: list[dict] = []  # env_steps, win_rate, version
         self.cursors = {"episodes": "0-0", "evals": "0-0"}  # Redis stream positions read so far
         self._latest: proto.Weights | None = None  # the last weights this process published
+        self._latest_updates = -1  # the updates they had seen
         self._announced = False  # metadata and weights are in Redis
         self._counters: dict[str, float] = {}
         self._counters_at = -1.0
@@ -128,6 +129,7 @@ class LearnerService:
         """Write the run metadata and publish the weights (again, after a Redis outage: Redis may have
         come back empty). Versions go on from the highest one stored, which after a restart may be
         past this checkpoint's."""
+        self.coord.clear_final_test()
         self.coord.publish_run(self.metadata())
         if self._latest is None:
             published = self.coord.weights_version()
@@ -150,8 +152,15 @@ class LearnerService:
             return False
         self.coord.publish_weights(weights, env_steps=self.env_steps, updates=self.learner.updates)
         self.version = weights.version
-        self._latest = weights
+        self._latest, self._latest_updates = weights, self.learner.updates
         return True
+
+    def _publish_final(self) -> None:
+        try:
+            self.publish()
+        except co.REDIS_ERRORS as err:
+            log.warning("the last weights (update %d) are not published: redis unreachable (%s)",
+                        self.learner.updates, err)
 
     # ------------------------------------------------------------------ the loop
     def step(self) -> bool:
@@ -372,6 +381,8 @@ class LearnerService:
     def stop(self) -> None:
         """Final checkpoint, status and numbers; the final model and curve to MLflow when finished."""
         self.stopping = True
+        if self._latest is not None and self._latest_updates != self.learner.updates:
+            self._publish_final()  # the evaluator tests exactly the weights of the final checkpoint
         self._talk_to_redis()
         self.log_metrics()
         path = self.checkpoint()

@@ -20,6 +20,35 @@ from bicnet.coordination import Backoff
 log = logging.getLogger("bicnet.tracking")
 
 EXPERIMENT = "bicnet"
+# MLflow 3's UI shows an experiment of no declared kind as a GenAI app's (evaluation runs, an
+# assistant panel); this tag makes it the model-training view
+EXPERIMENT_TAGS = {"mlflow.experimentKind": "custom_model_development"}
+
+# The run's description on its MLflow page (the tag MLflow shows as the run's notes): what each metric is.
+RUN_DESCRIPTION = """\
+Training of a multiagent policy on a combat scenario; every metric's step is env steps.
+
+**The result**
+- `eval_win_rate`: win rate of the greedy policy against the built-in AI over the evaluation games (100 by default),
+  for each evaluated weights version. The curve to watch.
+- `test_win_rate_best`, `test_win_rate_final`: at the run's end, the best evaluated and the final policy on
+  held-out games (`test_episodes`); artifacts `best/best_policy.pt` and `eval/test.json`.
+
+**Training**
+- `train_win_rate`, `episode_return`, `episode_length`: the actors' training episodes (with exploration noise),
+  over the last 100.
+- `critic_loss`, `actor_loss`, `mean_q`, `critic_grad_norm`, `actor_grad_norm`: the learner's updates since the
+  last point (means); a mean Q that runs away shows here first.
+
+**The service**
+- `env_steps_s`, `updates_s`: rates since the last point; `updates`, `weights_version`: counters.
+- `replay_size`: transitions in the replay server; `replay_wait_share`: the learner's time spent waiting for it.
+- `actors_alive`, `weights_lag`: actors heard from, and how many versions behind the learner they act.
+- `nonfinite_refused`: weights versions not published because a tensor was not finite (should stay 0).
+
+Artifacts: `eval/` one GIF per evaluation and the held-out test, `best/` the best policy, `checkpoints/`,
+`model/` the final checkpoint, `win_rate.png` the curve.
+"""
 
 # MLflow's usage telemetry would try to reach MLflow's servers from every training process (and
 # flush at exit, which holds a stopping service up); a user who wants it sets the variable to false.
@@ -56,9 +85,13 @@ class Tracker:
 
     def _experiment_id(self) -> str:
         found = self.client.get_experiment_by_name(self.experiment)
-        if found is not None:
-            return found.experiment_id
-        return self.client.create_experiment(self.experiment, artifact_location=artifact_location(self.uri))
+        if found is None:
+            return self.client.create_experiment(self.experiment, artifact_location=artifact_location(self.uri),
+                                                 tags=EXPERIMENT_TAGS)
+        for key, value in EXPERIMENT_TAGS.items():  # an experiment made before the tags existed
+            if found.tags.get(key) != value:
+                self.client.set_experiment_tag(found.experiment_id, key, value)
+        return found.experiment_id
 
     def start(self, *, params: dict[str, Any], name: str, run_id: str | None = None) -> str:
         """Open a new run with ``params``, or (``run_id``) resume that run; returns the run id."""
@@ -67,7 +100,8 @@ class Tracker:
             self.client.update_run(run_id, status="RUNNING")
             self.run_id = run_id
             return run_id
-        run = self.client.create_run(self._experiment_id(), run_name=name, tags={"bicnet.service": "learner"})
+        run = self.client.create_run(self._experiment_id(), run_name=name,
+                                     tags={"bicnet.service": "learner", "mlflow.note.content": RUN_DESCRIPTION})
         self.run_id = run.info.run_id
         from mlflow.entities import Param
 

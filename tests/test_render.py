@@ -64,7 +64,7 @@ def test_dead_units_and_riders_have_no_body():
     combat.carrier[0, 2] = 0  # the first Siege Tank rides in the first Dropship
     combat.alive[0, 4] = False  # the Ultralisk is dead
     combat.hp[0, 4] = 0
-    image = render.render_frame(combat)
+    image = render.render_frame(combat, legend=False)  # the legend's swatches hold every team colour
     assert pixel(image, body_point(combat, 2), 1) in (render.BACKGROUND, render.GRID)
     assert pixel(image, body_point(combat, 4), 1) != render.TEAM_FILL[1]
     assert render.DEAD[1] in {c for _, c in image.getcolors(1 << 16)}  # its X is there
@@ -149,6 +149,7 @@ def test_an_empty_recorder_says_so(tmp_path):
 # ------------------------------------------------------------------------------------------ commands
 def test_replay_writes_the_gif_and_prints_the_result(tmp_path, capsys):
     out = tmp_path / "sub" / "replay.gif"
+    out.parent.mkdir()  # the folder must exist (tests/test_bad_paths.py)
     assert cli.main(["record", "--out", str(out), "--png", "--seed", "2"]) == 0
     line = RESULT_LINE.search(capsys.readouterr().out)
     assert line is not None
@@ -169,15 +170,28 @@ def test_the_last_frame_is_the_terminal_state(tmp_path):
     assert step.done[0] and int(step.length[0]) == result.steps and bool(step.won[0]) == result.won
     assert int(step.next_alive[0].sum()) == result.ours_alive
     assert plain.finished[0] and (plain.combat.step_shots[0] >= 0).any()  # the killing blow was shot
-    expected = render.to_palette(render.render_frame(plain.combat)).convert("RGB")
+    expected = render.to_palette(render.render_frame(plain.combat, step=result.steps)).convert("RGB")
     with Image.open(result.png) as im:
         assert np.array_equal(np.asarray(im.convert("RGB")), np.asarray(expected))
     assert (result.ours_alive == 0) != (result.enemies_alive == 0)  # one side was wiped out
-    with Image.open(result.png) as im:
-        colours = {c for _, c in im.convert("RGB").getcolors(1 << 16)}
+    map_only = render.render_frame(plain.combat, legend=False)  # the legend's swatches hold every team colour
+    colours = {c for _, c in map_only.getcolors(1 << 16)}
     loser = 1 if result.won else 0
     assert render.TEAM_FILL[loser] not in colours  # no loser left standing, unlike the start
     assert render.TEAM_FILL[1 - loser] in colours
+
+
+def test_a_frame_has_a_legend_and_a_caption_with_the_env_step():
+    """Which colour is whose and what the marks are, along the bottom; the env step in the caption."""
+    env = CombatEnv("5m_vs_5m", 1, seed=0)
+    for _ in range(3):
+        env.step_policy("builtin")
+    with_legend, bare = render.render_frame(env.combat, step=3), render.render_frame(env.combat, legend=False)
+    bottom = np.asarray(with_legend)[-12:]
+    colours = {tuple(int(v) for v in c) for c in bottom.reshape(-1, 3)}
+    assert {*render.TEAM_FILL, render.SHIELD, render.HP_COLOURS[0][1]} <= colours
+    assert not np.array_equal(np.asarray(bare)[-12:], bottom)
+    assert render._caption(env.combat, 0, step=3).startswith("5m_vs_5m   step 3 (frame 6)")
 
 
 def test_replay_max_steps_ends_the_episode(tmp_path, capsys):

@@ -11,6 +11,7 @@ import re
 import numpy as np
 import pytest
 import torch
+from summaries import assert_summary
 from tolerances import assert_float32_close
 
 from bicnet import cli
@@ -279,16 +280,13 @@ def cli_run(tmp_path_factory):
 def test_train_command_writes_the_run(cli_run):
     run_dir, code, out = cli_run
     assert code == 0
-    summary = re.search(r"bicnet on 3m_vs_1sz: 64 env steps, 50 updates, greedy win rate (\d\.\d\d) over 4 games "
-                        r"-> (\S+)", out)
-    assert summary, out
-    assert summary.group(2) == str(run_dir)
+    assert re.search(r"^bicnet on 3m_vs_1sz: 64 env steps, 50 updates in \d+ s$", out, re.M), out
+    assert f"look at the run again: the curve {run_dir / 'win_rate.png'}" in out
     for name in ("checkpoint.pt", "config.toml", "win_rate.png", "evaluations.json", BEST_POLICY, "test.json"):
         assert (run_dir / name).is_file(), name
     assert (run_dir / "win_rate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     evaluations = json.loads((run_dir / "evaluations.json").read_text())
     assert [e["env_steps"] for e in evaluations] == [64]
-    assert evaluations[0]["win_rate"] == pytest.approx(float(summary.group(1)), abs=0.005)
     assert 0.0 <= evaluations[0]["win_rate"] <= 1.0
     cfg = cfgmod.load_toml(run_dir / "config.toml")
     assert (cfg.model, cfg.scenario, cfg.hidden, cfg.num_envs, cfg.run_dir) == ("bicnet", "3m_vs_1sz", 16, 2,
@@ -422,13 +420,8 @@ def test_train_reports_the_held_out_test_and_refuses_to_resume_from_a_policy(cap
     run_dir, code, out = cli_run
     assert code == 0
     test = json.loads((run_dir / "test.json").read_text())
-    line = re.search(r"on 4 held-out test games: final policy (\d\.\d\d), best evaluated policy \(at 64 env steps, "
-                     r"(\d\.\d\d) in its evaluation\) (\d\.\d\d), the built-in AI (\d\.\d\d) -> (\S+)", out)
-    assert line, out
-    assert float(line.group(1)) == pytest.approx(test["final"]["test_win_rate"], abs=0.005)
-    assert float(line.group(3)) == pytest.approx(test["best"]["test_win_rate"], abs=0.005)
-    assert float(line.group(4)) == pytest.approx(test["builtin_win_rate"], abs=0.005)
-    assert line.group(5) == str(run_dir / BEST_POLICY)
+    assert test["episodes"] == 4 and test["best"]["env_steps"] == test["final"]["env_steps"] == 64
+    assert_summary(out, test, run_dir / BEST_POLICY)
     code, out, err = run_cli(capsys, "train", "--serial", *TINY_FLAGS, "--steps", "96", "--run-dir", tmp_path / "on",
                              "--resume", run_dir / BEST_POLICY)
     assert code == 2

@@ -7,14 +7,17 @@ MLflow run, and finishes its step budget by itself.
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import pytest
+from summaries import assert_summary
 
 SCENARIO = "3m_vs_1sz"
 SMALL = ["--hidden", "16", "--num-envs", "4", "--learning-starts", "64", "--eval-episodes", "8", "--test-episodes", "8",
@@ -116,7 +119,7 @@ def test_a_service_that_cannot_start_is_one_error_line_that_says_why(tmp_path, c
     assert [p.name for p in (tmp_path / "run" / "logs").iterdir()] == ["replay.log"]  # nothing after it started
 
 
-@pytest.mark.slow(110)
+@pytest.mark.slow(130)
 def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path):
     run_dir = tmp_path / "run"
     logs = run_dir / "logs"
@@ -127,22 +130,32 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     first.send_signal(signal.SIGINT)
     out, _ = first.communicate(timeout=240)
     assert first.returncode == 0, out
-    assert "stopping (the learner writes a final checkpoint)" in out
+    assert "stopping: the learner writes a final checkpoint" in out
     stopped_at = int(re.findall(r"checkpoint at (\d+) env steps", (logs / "learner.log").read_text())[-1])
     assert stopped_at > 0 and (run_dir / "checkpoint.pt").exists()
     assert "replay snapshot" in (logs / "replay.log").read_text()  # the replay server stopped cleanly too
+    # the summary of a stopped run: how far it got, the policy so far tested on held-out games, how to go on
+    assert re.search(rf"stopped at {stopped_at:,} of 1,000,000 env steps", out), out
+    assert "the run was stopped; its last weights (version" in (logs / "evaluator.log").read_text()
+    _assert_summary(out, run_dir, episodes=8)
+    assert "run the same command again to resume" in out
+    port = _dashboard_port(out)
     _, run = _mlflow_run(run_dir)
     first_run_id = run.info.run_id
 
     second = _up(run_dir, steps=stopped_at + 400)
     out, _ = second.communicate(timeout=400)
     assert second.returncode == 0, out
+    assert _dashboard_port(out) == port  # the run keeps its dashboard's port
     learner_log = (logs / "learner.log").read_text()
     assert re.search(rf"learner ready: .*MLflow run {first_run_id}\b.*, {stopped_at} env steps", learner_log), \
         learner_log[-2000:]
-    finished = re.search(r"bicnet up: bicnet on 3m_vs_1sz: (\d+) env steps, (\d+) updates", out)
+    finished = re.search(r"bicnet up: bicnet on 3m_vs_1sz: ([\d,]+) env steps, ([\d,]+) updates in ", out)
     assert finished, out
-    assert int(finished.group(1)) >= stopped_at + 400 and int(finished.group(2)) > 0
+    assert int(finished.group(1).replace(",", "")) >= stopped_at + 400 and int(finished.group(2).replace(",", "")) > 0
+    test = _assert_summary(out, run_dir, episodes=8)
+    assert test["final"]["env_steps"] >= stopped_at + 400  # the final policy: the last weights, not the last evaluated
+    assert "the learner finished the run; its last weights (version" in (logs / "evaluator.log").read_text()
 
     again = _up(run_dir, steps=stopped_at + 400)  # nothing left to train: said at once, no service started
     out, _ = again.communicate(timeout=120)
@@ -157,8 +170,51 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     client, run = _mlflow_run(run_dir)  # still the one run
     assert run.info.run_id == first_run_id
     assert run.data.params["scenario"] == SCENARIO and run.data.params["hidden"] == "16"
+    assert "eval_win_rate" in run.data.tags["mlflow.note.content"]  # the run's description says what is what
+    assert client.get_experiment(run.info.experiment_id).tags["mlflow.experimentKind"] == "custom_model_development"
     steps = [m.step for m in client.get_metric_history(first_run_id, "env_steps_s")]
     assert steps and max(steps) > stopped_at, "metrics of the resumed part are logged with env steps as step"
+
+    _assert_the_dashboard_serves_the_runs_gifs(run_dir, port, first_run_id)
+
+
+def _assert_summary(out: str, run_dir: Path, episodes: int) -> dict:
+    """The summary agrees with the evaluator's test.json and says how to look at the run again."""
+    test = json.loads((run_dir / "eval" / "test.json").read_text())
+    assert test["episodes"] == episodes
+    assert_summary(out, test, run_dir / "eval" / "best_policy.pt", prefix="bicnet up: ")
+    assert f"look at the run again: bicnet ui {run_dir}" in out
+    return test
+
+
+def _dashboard_port(out: str) -> int:
+    found = re.search(r"MLflow dashboard at http://127\.0\.0\.1:(\d+)", out)
+    assert found, out
+    return int(found.group(1))
+
+
+def _assert_the_dashboard_serves_the_runs_gifs(run_dir: Path, port: int, run_id: str) -> None:
+    """``bicnet ui RUN_DIR`` after the run: on the run's port, with its artifacts (the GIFs), and a
+    second one on the same port is refused with a clear error."""
+    ui = subprocess.Popen([sys.executable, "-m", "bicnet.cli", "ui", str(run_dir)], stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    try:
+        line = ""
+        deadline = time.monotonic() + 180
+        while "the MLflow dashboard of" not in line and time.monotonic() < deadline and ui.poll() is None:
+            line = ui.stdout.readline()
+        assert f"at http://127.0.0.1:{port}" in line, line
+        url = f"http://127.0.0.1:{port}/api/2.0/mlflow/artifacts/list?run_id={run_id}&path=eval"
+        with urllib.request.urlopen(url, timeout=30) as response:
+            files = [f["path"] for f in json.load(response).get("files", [])]
+        assert any(f.endswith(".gif") for f in files) and "eval/test.json" in files, files
+        taken = subprocess.run([sys.executable, "-m", "bicnet.cli", "ui", str(run_dir)], capture_output=True,
+                               text=True, timeout=120)
+        assert taken.returncode == 2 and f"port {port} (the dashboard port of" in taken.stderr, taken.stderr
+    finally:
+        ui.send_signal(signal.SIGINT)
+        ui.communicate(timeout=60)
+    assert ui.returncode == 0
 
 
 def test_a_learner_stopped_before_the_end_is_restarted_and_the_watch_ends_when_it_has_finished(tmp_path,
