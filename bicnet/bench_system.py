@@ -126,9 +126,11 @@ def _measure(coord, stats_client, supervisor, num_actors, seconds, mlflow_uri, p
 def _median_metric(uri: str, key: str, *, since: float) -> float | None:
     from mlflow.tracking import MlflowClient
 
+    from learner.tracking import mlflow_name
+
     client = MlflowClient(uri)
     runs = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]
-    values = [m.value for r in runs for m in client.get_metric_history(r.info.run_id, key)
+    values = [m.value for r in runs for m in client.get_metric_history(r.info.run_id, mlflow_name(key))
               if m.timestamp / 1000 >= since]
     return statistics.median(values) if values else None
 

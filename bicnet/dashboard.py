@@ -63,6 +63,31 @@ def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
     return True
 
 
+def run_page(base: str, experiment_id: str, run_id: str) -> str:
+    """A run's page in MLflow 3's model-training view: the URL says so, since its default (kept by
+    the browser) is the GenAI view, which shows a training run as an "evaluation run"."""
+    return f"{base}/#/experiments/{experiment_id}/runs/{run_id}/model-metrics?workflowType=machine_learning"
+
+
+def run_pages(base: str) -> list[tuple[str, str]]:
+    """``(run name, page)`` of every run the MLflow server at ``base`` holds, through its REST API."""
+    experiments = _post(base, "experiments/search", {"max_results": 1000}).get("experiments", [])
+    ids = [e["experiment_id"] for e in experiments]
+    runs = _post(base, "runs/search", {"experiment_ids": ids, "max_results": 1000}).get("runs", []) if ids else []
+    return [(r["info"].get("run_name", r["info"]["run_id"]), run_page(base, r["info"]["experiment_id"],
+                                                                      r["info"]["run_id"])) for r in runs]
+
+
+def _post(base: str, endpoint: str, body: dict) -> dict:
+    import json
+    import urllib.request
+
+    request = urllib.request.Request(f"{base}/api/2.0/mlflow/{endpoint}", data=json.dumps(body).encode(),
+                                     headers={"Content-Type": "application/json"}, method="POST")
+    with urllib.request.urlopen(request, timeout=30) as response:  # noqa: S310 (a loopback URL we built)
+        return json.load(response)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", nargs="?", default=None,
                    help="a run directory of bicnet up (default: the only one under runs/)")
@@ -95,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         supervisor.start(service)
         print(f"bicnet ui: the MLflow dashboard of {run_dir} at {uri} (Ctrl-C to stop it)", flush=True)
+        for name, page in run_pages(uri):
+            print(f"bicnet ui: run {name}: {page}", flush=True)
         while supervisor.alive("dashboard"):
             threading.Event().wait(1.0)
         print(f"bicnet ui: the dashboard stopped (log: {supervisor.log_dir / 'dashboard.log'})", file=sys.stderr)

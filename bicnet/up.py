@@ -199,6 +199,8 @@ def run(args: argparse.Namespace) -> int:
             dashboard_uri = mlflow_uri
             print(f"bicnet up: MLflow dashboard at {dashboard_uri} (run dir {run_dir})", flush=True)
         supervisor.start(parts["learner"])
+        if dashboard_uri:
+            _print_run_page(dashboard_uri)
         supervisor.wait_ready("actors")
         supervisor.wait_ready("evaluator")
         evaluating = True
@@ -276,6 +278,15 @@ def _stop_early(supervisor: Supervisor, redis_url: str | None, cfg, *, evaluatin
     except KeyboardInterrupt:
         print("\nbicnet up: stopping at once, without the held-out test", flush=True)
     return status
+
+
+def _print_run_page(dashboard_uri: str) -> None:
+    """The learner has opened (or resumed) the run: the link to its page."""
+    try:
+        for _, page in dashboard.run_pages(dashboard_uri):
+            print(f"bicnet up: the run's page: {page}", flush=True)
+    except OSError as err:  # the dashboard is not needed for training: say so and go on
+        print(f"bicnet up: the run's page is not known ({err})", flush=True)
 
 
 def _clear_final_test(redis_url: str) -> None:

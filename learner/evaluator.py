@@ -176,7 +176,10 @@ class Evaluator:
                     self.poll(watcher)
                     why = self.run_is_over()
                     if why:
-                        self.evaluate_latest()  # the final weights, whether or not a version was due
+                        final = self.evaluate_latest()  # the final weights, whether or not a version was due
+                        tracker = self._tracker()
+                        if final is not None and tracker is not None:  # the learner, gone, logs no more
+                            tracker.log_metrics({"eval_win_rate": final["win_rate"]}, step=final["env_steps"])
                         last = self.results[-1] if self.results else None
                         log.info("%s; its last weights%s are evaluated", why,
                                  f" (version {last['version']}, {last['env_steps']} env steps)" if last else "")

@@ -24,29 +24,44 @@ EXPERIMENT = "bicnet"
 # assistant panel); this tag makes it the model-training view
 EXPERIMENT_TAGS = {"mlflow.experimentKind": "custom_model_development"}
 
+# MLflow's run page groups the charts into sections by the part of a metric's name before "/", the
+# sections in alphabetical order and the charts of each too: these names put the evaluation's win
+# rate first. The processes report the names on the left (the learner's status in Redis uses them too).
+METRIC_NAMES = {
+    "eval_win_rate": "eval/win_rate",
+    "test_win_rate_best": "held_out/best_win_rate", "test_win_rate_final": "held_out/final_win_rate",
+    **{k: f"learner/{k}" for k in ("critic_loss", "actor_loss", "mean_q", "critic_grad_norm", "actor_grad_norm")},
+    **{k: f"service/{k}" for k in ("env_steps_s", "updates_s", "updates", "weights_version", "replay_size",
+                                   "replay_wait_share", "actors_alive", "weights_lag", "nonfinite_refused")},
+    "train_win_rate": "training/win_rate", "episode_return": "training/episode_return",
+    "episode_length": "training/episode_length",
+}
+
+
+def mlflow_name(key: str) -> str:
+    """The name under which a reported metric ``key`` is logged to MLflow (``METRIC_NAMES``)."""
+    return METRIC_NAMES.get(key, key)
+
+
 # The run's description on its MLflow page (the tag MLflow shows as the run's notes): what each metric is.
 RUN_DESCRIPTION = """\
 Training of a multiagent policy on a combat scenario; every metric's step is env steps.
 
-**The result**
-- `eval_win_rate`: win rate of the greedy policy against the built-in AI over the evaluation games (100 by default),
-  for each evaluated weights version. The curve to watch.
-- `test_win_rate_best`, `test_win_rate_final`: at the run's end, the best evaluated and the final policy on
-  held-out games (`test_episodes`); artifacts `best/best_policy.pt` and `eval/test.json`.
+- `eval/win_rate`: win rate of the greedy policy against the built-in AI over the evaluation games (100 by
+  default), for each evaluated weights version. The curve to watch.
+- `held_out/best_win_rate`, `held_out/final_win_rate`: at the run's end (or when it is stopped), the best
+  evaluated and the final policy on held-out games (`test_episodes`); artifacts `best/best_policy.pt` and
+  `eval/test.json`.
+- `learner/`: `critic_loss`, `actor_loss`, `mean_q`, `critic_grad_norm`, `actor_grad_norm`, means over the
+  updates since the last point; a mean Q that runs away shows here first.
+- `service/`: `env_steps_s`, `updates_s` (rates since the last point), `updates`, `weights_version`
+  (counters), `replay_size` (transitions in the replay server), `replay_wait_share` (the learner's time
+  waiting for it), `actors_alive`, `weights_lag` (versions the actors act behind the learner),
+  `nonfinite_refused` (weights versions not published because a tensor was not finite: should stay 0).
+- `training/`: `win_rate`, `episode_return`, `episode_length` of the actors' training episodes (with
+  exploration noise), over the last 100.
 
-**Training**
-- `train_win_rate`, `episode_return`, `episode_length`: the actors' training episodes (with exploration noise),
-  over the last 100.
-- `critic_loss`, `actor_loss`, `mean_q`, `critic_grad_norm`, `actor_grad_norm`: the learner's updates since the
-  last point (means); a mean Q that runs away shows here first.
-
-**The service**
-- `env_steps_s`, `updates_s`: rates since the last point; `updates`, `weights_version`: counters.
-- `replay_size`: transitions in the replay server; `replay_wait_share`: the learner's time spent waiting for it.
-- `actors_alive`, `weights_lag`: actors heard from, and how many versions behind the learner they act.
-- `nonfinite_refused`: weights versions not published because a tensor was not finite (should stay 0).
-
-Artifacts: `eval/` one GIF per evaluation and the held-out test, `best/` the best policy, `checkpoints/`,
+Artifacts: `eval/` a GIF per evaluation and the held-out test, `best/` the best policy, `checkpoints/`,
 `model/` the final checkpoint, `win_rate.png` the curve.
 """
 
@@ -111,11 +126,12 @@ class Tracker:
         return self.run_id
 
     def log_metrics(self, metrics: dict[str, float | None], step: int) -> None:
-        """Log the finite numbers of ``metrics`` at ``step`` (env steps); None and NaN are left out."""
+        """Log the finite numbers of ``metrics`` at ``step`` (env steps), under their MLflow names
+        (``mlflow_name``); None and NaN are left out."""
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        items = [Metric(k, float(v), now, int(step)) for k, v in metrics.items()
+        items = [Metric(mlflow_name(k), float(v), now, int(step)) for k, v in metrics.items()
                  if v is not None and math.isfinite(float(v))]
         if items:
             self._call(self.client.log_batch, self.run_id, metrics=items)

@@ -19,7 +19,7 @@ from bicnet.checkpoint import CheckpointError, load_checkpoint
 from bicnet.replay_buffer import ReplaySpec, UniformReplay
 from learner.evaluator import Evaluator
 from learner.service import LearnerService, Settings
-from learner.tracking import Tracker
+from learner.tracking import Tracker, mlflow_name
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -92,10 +92,10 @@ def test_learner_publishes_metadata_and_versions_counts_env_steps_and_logs_to_ml
     assert set(cfgmod.FIELD_NAMES) <= set(run.data.params)  # the whole config
     for name in ("critic_loss", "actor_loss", "mean_q", "train_win_rate", "replay_size", "updates_s",
                  "env_steps_s", "weights_lag", "episode_return"):
-        history = client.get_metric_history(service.mlflow_run_id, name)
+        history = client.get_metric_history(service.mlflow_run_id, mlflow_name(name))
         steps = [m.step for m in history]
         assert steps[-1] == service.env_steps and steps == sorted(steps), name  # step = env steps
-    assert client.get_metric_history(service.mlflow_run_id, "updates")[-1].value == 20
+    assert client.get_metric_history(service.mlflow_run_id, "service/updates")[-1].value == 20
 
 
 def test_restarted_learner_resumes_its_run_counters_and_versions(tmp_path, redis_server, mlflow_uri):
@@ -162,7 +162,7 @@ def test_evaluator_scores_a_version_records_a_gif_and_the_learner_logs_it(tmp_pa
     service._talk_to_redis()
     assert [e["version"] for e in service.evaluations] == [0, 2]
     client = MlflowClient(mlflow_uri)
-    assert len(client.get_metric_history(service.mlflow_run_id, "eval_win_rate")) == 2
+    assert len(client.get_metric_history(service.mlflow_run_id, "eval/win_rate")) == 2
     gifs = [a.path for a in client.list_artifacts(service.mlflow_run_id, "eval")]
     assert gifs == ["eval/eval_v00000.gif", "eval/eval_v00002.gif"]
 
@@ -207,8 +207,8 @@ def test_evaluator_keeps_its_best_policy_across_a_restart_and_tests_it_at_the_en
     assert test["final"]["test_win_rate"] == evaluate_policy(evaluator.policy, cfg, 4, seed=TEST_SEED)
     client = MlflowClient(mlflow_uri)
     run = client.get_run(service.mlflow_run_id)
-    assert run.data.metrics["test_win_rate_best"] == test["best"]["test_win_rate"]
-    assert run.data.metrics["test_win_rate_final"] == test["final"]["test_win_rate"]
+    assert run.data.metrics["held_out/best_win_rate"] == test["best"]["test_win_rate"]
+    assert run.data.metrics["held_out/final_win_rate"] == test["final"]["test_win_rate"]
     assert [a.path for a in client.list_artifacts(service.mlflow_run_id, "best")] == ["best/best_policy.pt"]
     assert "eval/test.json" in [a.path for a in client.list_artifacts(service.mlflow_run_id, "eval")]
 

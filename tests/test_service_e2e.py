@@ -22,6 +22,7 @@ from mlflow.tracking import MlflowClient
 from bicnet import coordination as co
 from bicnet.checkpoint import load_checkpoint
 from bicnet.supervisor import Service, Supervisor, free_port
+from learner.tracking import mlflow_name
 
 pytestmark = pytest.mark.slow(80)  # the module, on one cluster: its tests run in order on one worker
 
@@ -129,12 +130,12 @@ def test_transitions_flow_versions_rise_actors_follow_and_metrics_land_in_mlflow
     assert evals[0]["episodes"] == 10 and os.path.exists(evals[0]["gif"])
 
     client = MlflowClient(c.mlflow_uri)
-    until(lambda: client.get_metric_history(meta.mlflow_run_id, "critic_loss"), "losses in MLflow")
-    until(lambda: client.get_metric_history(meta.mlflow_run_id, "eval_win_rate"), "eval win rate in MLflow")
+    until(lambda: client.get_metric_history(meta.mlflow_run_id, "learner/critic_loss"), "losses in MLflow")
+    until(lambda: client.get_metric_history(meta.mlflow_run_id, "eval/win_rate"), "eval win rate in MLflow")
     run = client.get_run(meta.mlflow_run_id)
     assert run.data.params["scenario"] == "3m_vs_1sz" and run.data.params["hidden"] == "16"
     for name in ("train_win_rate", "env_steps_s", "updates_s", "replay_size", "mean_q", "weights_lag"):
-        history = client.get_metric_history(meta.mlflow_run_id, name)
+        history = client.get_metric_history(meta.mlflow_run_id, mlflow_name(name))
         assert history and all(0 <= m.step <= int(c.status()["env_steps"]) for m in history), name
 
 

@@ -170,9 +170,9 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     client, run = _mlflow_run(run_dir)  # still the one run
     assert run.info.run_id == first_run_id
     assert run.data.params["scenario"] == SCENARIO and run.data.params["hidden"] == "16"
-    assert "eval_win_rate" in run.data.tags["mlflow.note.content"]  # the run's description says what is what
+    assert "eval/win_rate" in run.data.tags["mlflow.note.content"]  # the run's description says what is what
     assert client.get_experiment(run.info.experiment_id).tags["mlflow.experimentKind"] == "custom_model_development"
-    steps = [m.step for m in client.get_metric_history(first_run_id, "env_steps_s")]
+    steps = [m.step for m in client.get_metric_history(first_run_id, "service/env_steps_s")]
     assert steps and max(steps) > stopped_at, "metrics of the resumed part are logged with env steps as step"
 
     _assert_the_dashboard_serves_the_runs_gifs(run_dir, port, first_run_id)
