@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(_command(argv)).parse_args(argv)
     try:
         return int(args._run(args) or 0)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one a command does not handle itself
+        print(f"bicnet {args.command}: interrupted", file=sys.stderr)
+        return 130
     except (ValueError, KeyError) as err:  # bad user input: a clear message, no traceback
         message = err.args[0] if err.args else str(err)
         print(f"bicnet {args.command}: error: {message}", file=sys.stderr)

@@ -16,8 +16,11 @@ buffer and actor processes in place of the loop's acting half.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
+import signal
+import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -264,44 +267,61 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     start, start_steps, start_updates = time.perf_counter(), trainer.env_steps, trainer.learner.updates
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
+    with _stop_at_a_step_boundary() as stop, Progress(*columns, disable=not progress) as bar:
+        task = bar.add_task(f"train {cfg.model} on {cfg.scenario}", total=total, completed=trainer.env_steps,
+                            info="")
+        metrics = None
+        while trainer.env_steps < total and not stop.is_set():
+            metrics = trainer.step() or metrics
+            if trainer.env_steps >= next_eval or trainer.env_steps >= total:
+                _evaluate(trainer, run_dir)
+                next_eval += cfg.eval_every
+            if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
+                save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
+                next_ckpt += cfg.checkpoint_every
+            elapsed = max(time.perf_counter() - start, 1e-9)
+            recent = trainer.recent_win_rate()
+            last_eval = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else None
+            bar.update(task, completed=trainer.env_steps, info=(
+                f"{(trainer.env_steps - start_steps) / elapsed:,.0f} steps/s  "
+                f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
+                f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
+                f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}  " + _learning_info(metrics)))
+    trainer.stopped_early = trainer.env_steps < total
     try:
-        with Progress(*columns, disable=not progress) as bar:
-            task = bar.add_task(f"train {cfg.model} on {cfg.scenario}", total=total, completed=trainer.env_steps,
-                                info="")
-            metrics = None
-            while trainer.env_steps < total:
-                metrics = trainer.step() or metrics
-                if trainer.env_steps >= next_eval or trainer.env_steps >= total:
-                    _evaluate(trainer, run_dir)
-                    next_eval += cfg.eval_every
-                if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
-                    save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
-                    next_ckpt += cfg.checkpoint_every
-                elapsed = max(time.perf_counter() - start, 1e-9)
-                recent = trainer.recent_win_rate()
-                last_eval = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else None
-                bar.update(task, completed=trainer.env_steps, info=(
-                    f"{(trainer.env_steps - start_steps) / elapsed:,.0f} steps/s  "
-                    f"{(trainer.learner.updates - start_updates) / elapsed:,.0f} updates/s  "
-                    f"win (train) {'-' if recent is None else f'{recent:.2f}'}  "
-                    f"win (eval) {'-' if last_eval is None else f'{last_eval:.2f}'}  " + _learning_info(metrics)))
-    except KeyboardInterrupt:  # Ctrl-C: what was trained so far is evaluated, kept and tested, as at the end
-        trainer.stopped_early = True
-        print(f"stopping at {trainer.env_steps:,} env steps: evaluating the policy so far, a checkpoint, the held-out "
-              "test (Ctrl-C again to skip them) ...", flush=True)
-        try:
+        if trainer.stopped_early:  # Ctrl-C: what was trained so far is evaluated, kept and tested, as at the end
+            print(f"stopping at {trainer.env_steps:,} env steps: evaluating the policy so far, a checkpoint, the "
+                  "held-out test (Ctrl-C again to skip them) ...", flush=True)
             if not trainer.evaluations or trainer.evaluations[-1]["env_steps"] != trainer.env_steps:
                 _evaluate(trainer, run_dir)
             save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
-        except KeyboardInterrupt:
-            print("stopped at once: the last checkpoint is the one saved before", flush=True)
-            return trainer
-    if cfg.keep_best and trainer.best.record is not None and (trainer.env_steps >= total or trainer.stopped_early):
-        try:
+        if cfg.keep_best and trainer.best.record is not None:
             trainer.test = held_out_test(cfg, trainer.learner, trainer.evaluations[-1], trainer.best, run_dir)
-        except KeyboardInterrupt:
-            print("stopped without the held-out test", flush=True)
+    except KeyboardInterrupt:
+        print("stopped at once: no held-out test; the last checkpoint is the one saved before", flush=True)
     return trainer
+
+
+@contextlib.contextmanager
+def _stop_at_a_step_boundary():
+    """A first Ctrl-C (SIGINT) sets the event the loop checks between iterations, so that nothing is
+    left half-updated (a soft update, an Adam step); a second one raises KeyboardInterrupt at once.
+    Outside the main thread (where signals cannot be caught) the event is never set."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _evaluate(trainer: SerialTrainer, run_dir: Path) -> None:

@@ -512,3 +512,32 @@ def test_learning_rates_decay_linearly_to_lr_final(tmp_path):
     assert trainer.learner.critic_opt.param_groups[0]["lr"] == pytest.approx(cfg.critic_lr * 0.625)
     trainer = train(cfg, steps=96, resume=str(tmp_path / "checkpoint.pt"), progress=False)  # past total_steps
     assert trainer.learner.actor_opt.param_groups[0]["lr"] == pytest.approx(cfg.actor_lr * 0.25)
+
+
+def test_ctrl_c_stops_a_serial_run_with_its_policy_evaluated_kept_and_tested(tmp_path):
+    """Ctrl-C: what was trained so far is evaluated, checkpointed and tested on held-out games, and
+    the summary says how far the run got and how to resume it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run_dir = tmp_path / "run"
+    argv = [sys.executable, "-m", "bicnet.cli", "train", "--serial", *TINY_FLAGS, "--steps", "1000000",
+            "--run-dir", str(run_dir)]
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while not (run_dir / "config.toml").exists() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    time.sleep(3.0)  # it trains a while
+    process.send_signal(signal.SIGINT)
+    out, _ = process.communicate(timeout=120)
+    assert process.returncode == 0, out
+    payload = load_checkpoint(run_dir / "checkpoint.pt", expect_model="bicnet")
+    steps = payload["state"]["env_steps"]
+    assert steps > 0 and payload["state"]["evaluations"][-1]["env_steps"] == steps  # evaluated where it stopped
+    assert re.search(rf"^bicnet on 3m_vs_1sz: stopped at {steps:,} of 1,000,000 env steps \(0%\)", out, re.M), out
+    test = json.loads((run_dir / "test.json").read_text())
+    assert test["final"]["env_steps"] == steps
+    assert_summary(out, test, run_dir / BEST_POLICY)
+    assert f"add --resume {run_dir / 'checkpoint.pt'} to the same command to resume" in out
