@@ -27,11 +27,11 @@ from dataclasses import replace
 import numpy as np
 
 import proto
-from bicnet.coordination import REDIS_ERRORS, Backoff, Coordinator, load_weights
 from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
-from bicnet.replay_buffer import Batch
-from bicnet.train import action_noise_sigma, build_env, build_learner, explore  # noqa: F401 (explore: API)
+from control.coordination import REDIS_ERRORS, Backoff, Coordinator, load_weights
+from experiments.train import action_noise_sigma, build_env, build_learner, explore  # noqa: F401 (explore: API)
+from proto.transitions import Batch
 
 log = logging.getLogger("bicnet.actor")
 

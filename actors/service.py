@@ -20,7 +20,7 @@ import os
 import threading
 import time
 
-from bicnet import coordination as co
+from control import coordination as co
 
 log = logging.getLogger("bicnet.actors")
 

@@ -12,13 +12,15 @@ import sys
 
 # subcommand -> (module, one-line help)
 SUBCOMMANDS = {
-    "up": ("bicnet.up", "the whole service on one machine (Redis, MLflow, replay, actors, learner), with a live view"),
-    "ui": ("bicnet.dashboard", "a run's MLflow dashboard (win-rate curves, GIFs), during the run or after it"),
-    "eval": ("bicnet.evaluate", "win rate of a script or a checkpoint against the built-in AI; Table 1's rule grid"),
-    "record": ("bicnet.record", "record one episode of a scenario as an animated GIF"),
-    "bench": ("bicnet.bench", "benchmarks: sim (the simulator), learner (update, inference), system (the service)"),
-    "train": ("bicnet.train", "train BiCNet or a baseline (--serial: in this one process)"),
-    "guess": ("bicnet.guess", "the paper's guessing game (Table 2): train and test a model"),
+    "up": ("control.up", "the whole service on one machine (Redis, MLflow, replay, actors, learner), with a live view"),
+    "ui": ("control.dashboard", "a run's MLflow dashboard (win-rate curves, GIFs), during the run or after it"),
+    "eval": ("experiments.evaluate",
+             "win rate of a script or a checkpoint against the built-in AI; Table 1's rule grid"),
+    "record": ("experiments.record", "record one episode of a scenario as an animated GIF"),
+    "bench": ("experiments.bench",
+              "benchmarks: sim (the simulator), learner (update, inference), system (the service)"),
+    "train": ("experiments.train", "train BiCNet or a baseline (--serial: in this one process)"),
+    "guess": ("experiments.guess", "the paper's guessing game (Table 2): train and test a model"),
     "replay": ("replay.cli", "the replay server: actors' transitions in, learners' minibatches out (ZeroMQ)"),
     "learner": ("learner.service", "the learner service: trains from the replay server, publishes weights, MLflow"),
     "actors": ("actors.service", "N actor processes: combats with the current policy -> the replay server"),

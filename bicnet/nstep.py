@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from bicnet.replay_buffer import Batch
+from proto.transitions import Batch
 
 
 class NStepTransitions:

@@ -30,11 +30,13 @@ RUN pip install "$TORCH_SPEC" --index-url "$TORCH_INDEX"
 # Every package of pyproject.toml's [tool.setuptools.packages.find] include list (the test checks it).
 COPY pyproject.toml README.md ./
 COPY combat combat
+COPY proto proto
 COPY bicnet bicnet
+COPY control control
 COPY actors actors
 COPY replay replay
 COPY learner learner
-COPY proto proto
+COPY experiments experiments
 COPY configs configs
 RUN pip install .
 

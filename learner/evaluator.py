@@ -4,7 +4,7 @@ A process of its own, so that training never waits for evaluation. It reads the 
 Redis, then whenever a weights version at least ``--every`` versions past the last one it evaluated
 is announced (it always takes the latest, skipping versions published while it was busy), it
 plays ``eval_episodes`` greedy games (100 by default, the paper's count) with
-``bicnet.train.evaluate_policy``, records one more greedy episode as a GIF, and writes the result
+``experiments.train.evaluate_policy``, records one more greedy episode as a GIF, and writes the result
 to the Redis ``evals`` stream, from which the learner logs ``eval_win_rate`` to MLflow. The GIF goes
 to MLflow as an artifact of the run (``eval/``) directly from here, when a tracking URI is known.
 
@@ -26,9 +26,9 @@ from pathlib import Path
 
 import proto
 from bicnet import config as cfgmod
-from bicnet import coordination as co
 from bicnet.checkpoint import CheckpointError
-from bicnet.train import (
+from control import coordination as co
+from experiments.train import (
     BEST_POLICY,
     EVAL_SEED,
     TEST_RESULT,
@@ -44,7 +44,7 @@ log = logging.getLogger("bicnet.evaluator")
 
 def record_greedy_episode(policy, cfg, path: str | Path, *, seed: int = EVAL_SEED, scale: float = 0.6) -> Path:
     """Play one greedy episode of ``cfg.scenario`` with ``policy.act`` and write it as a GIF."""
-    from bicnet.record import play_and_record
+    from experiments.record import play_and_record
 
     return play_and_record(cfg.scenario, cfg.model, seed, path, max_steps=cfg.max_steps, frame_skip=cfg.frame_skip,
                            scale=scale, max_frames=150, act=policy.act, progress=False).gif

@@ -38,7 +38,7 @@ import numpy as np
 
 import proto
 from bicnet import config as cfgmod
-from bicnet import coordination as co
+from control import coordination as co
 
 log = logging.getLogger("bicnet.learner")
 
@@ -70,7 +70,7 @@ class LearnerService:
     def __init__(self, cfg, coord: co.Coordinator, replay, tracker, settings: Settings | None = None):
         import torch
 
-        from bicnet.train import build_env, build_learner, lr_fraction, zero_order_exploration
+        from experiments.train import build_env, build_learner, lr_fraction, zero_order_exploration
 
         self.cfg, self.coord, self.replay, self.tracker = cfg, coord, replay, tracker
         self.settings = settings or Settings()
@@ -350,7 +350,7 @@ class LearnerService:
     def checkpoint(self) -> Path:
         """Write the checkpoint atomically, and the curve PNG; both also go to MLflow."""
         from bicnet.checkpoint import save_checkpoint
-        from bicnet.train import plot_curve
+        from experiments.train import plot_curve
 
         save_checkpoint(self.checkpoint_path, {"model": self.cfg.model, "config": cfgmod.to_dict(self.cfg),
                                                "state": self.state_dict()})

@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from bicnet.replay_buffer import ReplaySpec
+from proto.transitions import ReplaySpec
 from proto.wire import ProtocolError, join, pack, split, unpack
 
 # transition field -> (dtype, dimensions), from the replay buffer's own spec; the scenario's sizes are

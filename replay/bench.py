@@ -31,7 +31,7 @@ SCENARIO_SPEC = (5, 227, 3)  # 5m_vs_5m: agents, obs features, action dims (chec
 
 
 def _spec():
-    from bicnet.replay_buffer import ReplaySpec
+    from proto.transitions import ReplaySpec
 
     return ReplaySpec(*SCENARIO_SPEC)
 
@@ -134,7 +134,7 @@ def raw_zmq(seconds: float, repeats: int, nbytes: int, warmup: float = 0.5) -> l
 
 def _serve(spec_args, capacity: int, endpoints) -> None:
     """A replay server in its own process, as in production; its endpoints go back through ``endpoints``."""
-    from bicnet.replay_buffer import ReplaySpec
+    from proto.transitions import ReplaySpec
     from replay.server import ReplayServer
 
     server = ReplayServer(ReplaySpec(*spec_args), capacity, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*")

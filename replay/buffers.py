@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from bicnet.replay_buffer import Batch, ReplaySpec, UniformReplay, check_batch
+from bicnet.replay_buffer import UniformReplay
+from proto.transitions import Batch, ReplaySpec, check_batch
 
 
 class RingReplay(UniformReplay):

@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import threading
 
-from bicnet.coordination import env_default, ready, setup_logging, stop_on_signals
-from bicnet.replay_buffer import ReplaySpec
+from control.coordination import env_default, ready, setup_logging, stop_on_signals
+from proto.transitions import ReplaySpec
 
 DEFAULT_INGEST_BIND = "tcp://*:5555"
 DEFAULT_SAMPLE_BIND = "tcp://*:5556"

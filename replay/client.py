@@ -32,7 +32,6 @@ from typing import Any
 import numpy as np
 import zmq
 
-from bicnet.replay_buffer import Batch
 from proto import (
     Ack,
     Error,
@@ -46,6 +45,7 @@ from proto import (
     check_transitions,
     encode,
 )
+from proto.transitions import Batch
 from proto.wire import ALIGN
 from replay.connection import Link
 

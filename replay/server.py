@@ -35,7 +35,6 @@ from typing import Any
 import numpy as np
 import zmq
 
-from bicnet.replay_buffer import ReplaySpec
 from proto import (
     Ack,
     Error,
@@ -51,6 +50,7 @@ from proto import (
     decode,
     encode,
 )
+from proto.transitions import ReplaySpec
 from replay import snapshot
 from replay.buffers import PrioritizedReplay, make_table
 from replay.ratelimit import RateLimiter

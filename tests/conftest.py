@@ -50,14 +50,14 @@ class RedisProcess:
     """
 
     def __init__(self, data_dir):
-        from bicnet.supervisor import Supervisor, free_port
+        from control.supervisor import Supervisor, free_port
 
         self.data_dir, self.port = data_dir, free_port()
         self.url = f"redis://127.0.0.1:{self.port}/0"
         self.supervisor = Supervisor(data_dir / "logs", max_restarts=0)
 
     def start(self):
-        from bicnet.supervisor import redis_service
+        from control.supervisor import redis_service
 
         service, _ = redis_service(self.data_dir, self.port)
         service.ready_timeout = 30

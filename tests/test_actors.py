@@ -11,10 +11,11 @@ import torch
 import proto
 from actors.actor import Actor, explore, noise_scale
 from bicnet import config as cfgmod
-from bicnet import coordination as co
 from bicnet.noise import OUNoise
-from bicnet.replay_buffer import ReplaySpec, UniformReplay, check_batch
-from bicnet.train import build_env
+from bicnet.replay_buffer import UniformReplay
+from control import coordination as co
+from experiments.train import build_env
+from proto.transitions import ReplaySpec, check_batch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -171,7 +172,7 @@ def test_bad_flags_are_refused_with_a_clear_message(capsys):
 def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
     import threading
 
-    from bicnet.supervisor import free_port
+    from control.supervisor import free_port
     from replay.client import ReplayAdder
     from replay.server import ReplayServer
 
@@ -205,7 +206,7 @@ def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
 
 
 def test_an_actor_sends_chunks_of_several_steps_and_hands_over_the_rest_at_close():
-    from bicnet.supervisor import free_port
+    from control.supervisor import free_port
     from replay.client import ReplayAdder
     from replay.server import ReplayServer
 

@@ -25,12 +25,12 @@ def fails(capsys, *argv) -> str:
 @pytest.fixture
 def no_episode(monkeypatch):
     """The episode must not start: a bad output path is found before the simulation."""
-    import bicnet.record
+    import experiments.record
 
     def refuse(*args, **kwargs):
         raise AssertionError("the episode started before the output path was checked")
 
-    monkeypatch.setattr(bicnet.record, "CombatEnv", refuse)
+    monkeypatch.setattr(experiments.record, "CombatEnv", refuse)
 
 
 def test_record_refuses_a_directory(tmp_path, capsys, no_episode):
@@ -63,9 +63,9 @@ def test_record_of_a_checkpoint_checks_the_output_before_loading_it(tmp_path, ca
 
 
 def test_eval_table_checks_its_png_before_the_games(tmp_path, capsys, monkeypatch):
-    import bicnet.evaluate
+    import experiments.evaluate
 
-    monkeypatch.setattr(bicnet.evaluate, "rule_table", lambda *a, **k: pytest.fail("the games started"))
+    monkeypatch.setattr(experiments.evaluate, "rule_table", lambda *a, **k: pytest.fail("the games started"))
     err = fails(capsys, "eval", "--table", "rule", "--png", tmp_path / "missing" / "grid.png")
     assert "--png" in err and "does not exist" in err and not (tmp_path / "missing").exists()
 

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from bicnet import cli
-from bicnet.bench import bench_learner
+from experiments.bench import bench_learner
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -13,7 +13,8 @@ from bicnet import checkpoint as ckpt
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.config import TrainConfig, to_dict
 from bicnet.noise import OUNoise
-from bicnet.replay_buffer import ReplaySpec, UniformReplay
+from bicnet.replay_buffer import UniformReplay
+from proto.transitions import ReplaySpec
 
 
 def trained_module_and_adam(seed: int = 0):

@@ -1,4 +1,4 @@
-"""bicnet.coordination against a real redis-server: metadata, weights, registry, streams, outages."""
+"""control.coordination against a real redis-server: metadata, weights, registry, streams, outages."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import proto
-from bicnet import coordination as co
+from control import coordination as co
 
 
 def _meta(run_id="r1"):

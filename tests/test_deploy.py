@@ -251,7 +251,7 @@ def test_the_compose_replay_service_starts_passes_its_healthcheck_and_snapshots_
     stop` (SIGTERM: the snapshot on the volume, exit 0)."""
     if "replay" not in cli.SUBCOMMANDS:
         pytest.skip("`bicnet replay` is not written yet: no 'replay' in bicnet.cli.SUBCOMMANDS")
-    from bicnet.supervisor import Service, Supervisor, free_port
+    from control.supervisor import Service, Supervisor, free_port
 
     service = load_compose()["services"]["replay"]
     ingest, sample = free_port(), free_port()
@@ -380,7 +380,7 @@ def _named(name: str, source: str) -> bool:
 
 
 def test_every_variable_set_is_one_that_something_reads():
-    source = _source("bicnet", "actors", "learner", "replay", "proto")
+    source = _source("bicnet", "control", "experiments", "actors", "learner", "replay", "proto")
     # the contract's names for a subcommand not written yet cannot be in the source yet
     unwritten = set().union(*(names for s, names in READS.items() if s not in cli.SUBCOMMANDS))
     for where, service, env in _all_env():
@@ -402,10 +402,11 @@ def test_the_cli_reads_the_variables_the_files_set(subcommand):
     if subcommand not in cli.SUBCOMMANDS:
         pytest.skip(f"`bicnet {subcommand}` is not written yet: no {subcommand!r} in bicnet.cli.SUBCOMMANDS")
     package = cli.SUBCOMMANDS[subcommand][0].split(".")[0]
-    source = _source(*{package, "bicnet"})
+    source = _source(*{package, "bicnet", "control"})  # control/: the flags every service shares
     for name in sorted(READS[subcommand] - set(LIBRARY_ENV)):
         assert _named(name, source), \
-            f"`bicnet {subcommand}` ({package}/, bicnet/) never names {name}: a container setting it is ignored"
+            f"`bicnet {subcommand}` ({package}/, bicnet/, control/) never names {name}: a container setting it is " \
+            "ignored"
 
 
 def _listen_ports(argv: list[str], env: dict[str, str], image: str) -> set[int]:

@@ -10,9 +10,10 @@ import pytest
 import torch
 from tolerances import assert_float32_close
 
-from bicnet import guess, networks
+from bicnet import networks
 from bicnet.algorithm import Learner, ZeroOrderExploration
 from bicnet.cli import main
+from experiments import guess
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

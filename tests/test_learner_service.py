@@ -14,12 +14,13 @@ from mlflow.tracking import MlflowClient
 
 from actors.actor import Actor
 from bicnet import config as cfgmod
-from bicnet import coordination as co
 from bicnet.checkpoint import CheckpointError, load_checkpoint
-from bicnet.replay_buffer import ReplaySpec, UniformReplay
+from bicnet.replay_buffer import UniformReplay
+from control import coordination as co
 from learner.evaluator import Evaluator
 from learner.service import LearnerService, Settings
 from learner.tracking import Tracker, mlflow_name
+from proto.transitions import ReplaySpec
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -169,8 +170,8 @@ def test_evaluator_scores_a_version_records_a_gif_and_the_learner_logs_it(tmp_pa
 
 def test_evaluator_keeps_its_best_policy_across_a_restart_and_tests_it_at_the_end(tmp_path, redis_server,
                                                                                    mlflow_uri):
-    from bicnet.evaluate import load_policy
-    from bicnet.train import TEST_SEED, evaluate_policy
+    from experiments.evaluate import load_policy
+    from experiments.train import TEST_SEED, evaluate_policy
 
     cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
     coord = co.Coordinator(redis_server.url)
@@ -233,7 +234,7 @@ def test_learner_finishes_at_total_steps_with_final_model_and_curve(tmp_path, re
 
 
 def test_learner_trains_from_a_prioritised_replay_server_and_sends_priorities(tmp_path, redis_server, mlflow_uri):
-    from bicnet.supervisor import free_port
+    from control.supervisor import free_port
     from replay.client import RemoteReplay, ReplayAdder
     from replay.server import ReplayServer
 

@@ -8,7 +8,7 @@ import pytest
 from actors.actor import Actor
 from bicnet import config as cfgmod
 from bicnet.nstep import NStepTransitions
-from bicnet.train import build_env, build_learner
+from experiments.train import build_env, build_learner
 
 G = 0.9
 

@@ -8,7 +8,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import proto
-from bicnet.replay_buffer import FIELDS
 from proto import (
     PROTOCOL_VERSION,
     Ack,
@@ -28,6 +27,7 @@ from proto import (
     encode,
     encode_bytes,
 )
+from proto.transitions import FIELDS
 from proto.wire import MAGIC, pack
 
 

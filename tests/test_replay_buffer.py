@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bicnet.replay_buffer import FIELDS, Replay, ReplaySpec, UniformReplay
+from bicnet.replay_buffer import Replay, UniformReplay
+from proto.transitions import FIELDS, ReplaySpec
 
 SPEC = ReplaySpec(n_agents=3, obs_dim=4, action_dim=2)
 

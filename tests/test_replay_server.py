@@ -14,8 +14,7 @@ import pytest
 import zmq
 from test_replay_tables import SPEC, make_batch
 
-from bicnet.replay_buffer import ReplaySpec
-from bicnet.supervisor import Service, Supervisor, free_port
+from control.supervisor import Service, Supervisor, free_port
 from proto import (
     PROTOCOL_VERSION,
     Error,
@@ -28,6 +27,7 @@ from proto import (
     decode,
     encode,
 )
+from proto.transitions import ReplaySpec
 from replay import snapshot
 from replay.client import RemoteReplay, ReplayAdder, ReplayRefused
 from replay.server import ReplayServer

@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bicnet.replay_buffer import Replay, ReplaySpec, UniformReplay
+from bicnet.replay_buffer import Replay, UniformReplay
+from proto.transitions import ReplaySpec
 from replay import snapshot
 from replay.buffers import PrioritizedReplay, RingReplay, SegmentTree
 from replay.ratelimit import RateLimiter

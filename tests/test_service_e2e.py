@@ -19,9 +19,9 @@ import time
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bicnet import coordination as co
 from bicnet.checkpoint import load_checkpoint
-from bicnet.supervisor import Service, Supervisor, free_port
+from control import coordination as co
+from control.supervisor import Service, Supervisor, free_port
 from learner.tracking import mlflow_name
 
 pytestmark = pytest.mark.slow(80)  # the module, on one cluster: its tests run in order on one worker

@@ -1,4 +1,4 @@
-"""bicnet.supervisor: real child processes, a real redis-server."""
+"""control.supervisor: real child processes, a real redis-server."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import time
 import pytest
 import redis
 
-from bicnet.supervisor import Service, ServiceError, Supervisor, free_port, redis_service
+from control.supervisor import Service, ServiceError, Supervisor, free_port, redis_service
 
 
 def _python(code: str) -> list[str]:
@@ -175,7 +175,7 @@ def test_services_die_with_a_killed_supervisor(tmp_path):
     child = SERVER.replace('print("worker ready", flush=True)',
                            f'open({str(pid_file)!r}, "w").write(str(os.getpid())); print("worker ready", flush=True)')
     child = child.replace("import signal, sys, time", "import os, signal, sys, time")
-    parent_code = (f"from bicnet.supervisor import Service, Supervisor\n"
+    parent_code = (f"from control.supervisor import Service, Supervisor\n"
                    f"import sys, time\n"
                    f"sup = Supervisor({str(tmp_path / 'logs')!r})\n"
                    f"sup.start(Service('worker', {_python(child)!r}, ready_line='worker ready'))\n"

@@ -17,7 +17,7 @@ from tolerances import assert_float32_close
 from bicnet import cli
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
-from bicnet.train import (
+from experiments.train import (
     BEST_POLICY,
     TEST_SEED,
     BestPolicy,
@@ -82,7 +82,7 @@ def run_cli(capsys, *argv):
 
 # ---------------------------------------------------------------------------- exploration noise
 def test_exploration_noise_wraps_the_circular_angle_and_clips_the_rest():
-    from bicnet.train import add_noise
+    from experiments.train import add_noise
 
     low, high = np.array([0.0, -1.0, 0.0], np.float32), np.array([1.0, 1.0, 1.0], np.float32)
     action = np.array([[[0.9, 0.9, 0.9]]], np.float32)
@@ -305,7 +305,7 @@ def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
     result = json.loads(out)
     assert (result["scenario"], result["model"], result["episodes"]) == ("5m_vs_5m", "bicnet", 2)
     assert result["wins"] in (0, 1, 2) and result["win_rate"] == result["wins"] / 2
-    from bicnet.evaluate import play  # the bar: the built-in AI on exactly these games
+    from experiments.evaluate import play  # the bar: the built-in AI on exactly these games
 
     assert result["builtin_win_rate"] == play("5m_vs_5m", "builtin", 2, seed=0, frame_skip=2, max_steps=30).win_rate
 
@@ -313,8 +313,8 @@ def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
 def test_record_plays_a_checkpoints_greedy_policy_into_a_gif(capsys, cli_run, tmp_path):
     from PIL import Image
 
-    from bicnet.evaluate import load_policy
     from combat.env import CombatEnv
+    from experiments.evaluate import load_policy
 
     run_dir, code, _ = cli_run
     assert code == 0
@@ -337,7 +337,7 @@ def test_record_plays_a_checkpoints_greedy_policy_into_a_gif(capsys, cli_run, tm
 def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
     """eval and record play the run's policy average, not the last actor; the serial trainer's
     evaluations played it too."""
-    from bicnet.evaluate import load_policy
+    from experiments.evaluate import load_policy
 
     trainer = train(tiny_cfg(tmp_path, policy_average=0.05), steps=64, progress=False)
     learner, cfg = load_policy(tmp_path / "checkpoint.pt")
@@ -353,7 +353,7 @@ def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
 def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
     """A worse evaluation leaves best_policy.pt alone, a tie or a better one replaces it; what it
     holds is the delivered policy (the average) of that moment, which ``bicnet eval`` plays."""
-    from bicnet.evaluate import load_policy
+    from experiments.evaluate import load_policy
 
     trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05))
     path = tmp_path / BEST_POLICY
@@ -390,7 +390,7 @@ def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
 
 
 def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
-    from bicnet.evaluate import play
+    from experiments.evaluate import play
 
     trainer = SerialTrainer(tiny_cfg(tmp_path, test_episodes=3))
     for _ in range(20):
@@ -407,7 +407,7 @@ def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
     assert result["best"]["env_steps"] == 40 and result["best"]["evaluation_win_rate"] == 1.0
     cfg = trainer.cfg
     assert result["final"]["test_win_rate"] == evaluate_policy(trainer.learner, cfg, 3, seed=TEST_SEED)
-    from bicnet.evaluate import load_policy
+    from experiments.evaluate import load_policy
 
     best = load_policy(tmp_path / BEST_POLICY)[0]
     assert result["best"]["test_win_rate"] == evaluate_policy(best, cfg, 3, seed=TEST_SEED)
@@ -435,8 +435,8 @@ def load_checkpoint_roundtrip(state, path):
 
 
 def test_the_built_in_ai_bar_is_played_on_the_evaluations_own_games():
-    from bicnet.evaluate import play
-    from bicnet.train import EVAL_SEED, builtin_win_rate
+    from experiments.evaluate import play
+    from experiments.train import EVAL_SEED, builtin_win_rate
 
     cfg = cfgmod.from_dict({"scenario": "5m_vs_5m", "frame_skip": 2, "max_steps": 800})
     bar = builtin_win_rate(cfg, 20)

@@ -79,7 +79,7 @@ def test_up_refuses_servers_that_do_not_answer_and_a_missing_gpu_before_starting
     import torch
 
     from bicnet import cli
-    from bicnet.supervisor import free_port
+    from control.supervisor import free_port
 
     nobody = free_port()  # nothing listens there
     refused = {
@@ -97,9 +97,9 @@ def test_up_refuses_servers_that_do_not_answer_and_a_missing_gpu_before_starting
 
 def test_a_service_that_cannot_start_is_one_error_line_that_says_why(tmp_path, capsys, monkeypatch, redis_server,
                                                                      mlflow_uri):
-    from bicnet import up
     from bicnet.cli import build_parser
-    from bicnet.supervisor import Service
+    from control import up
+    from control.supervisor import Service
 
     def broken_replay(cfg, **kwargs):
         parts = real_services(cfg, **kwargs)
@@ -222,12 +222,12 @@ def test_a_learner_stopped_before_the_end_is_restarted_and_the_watch_ends_when_i
     # A learner stand-in (a real child process, talking to a real Redis through the learner's API):
     # the first time it stops early (someone sent it SIGTERM), the second time it finishes the run.
     from bicnet import config as cfgmod
-    from bicnet.live import watch
-    from bicnet.supervisor import Service, Supervisor
+    from control.live import watch
+    from control.supervisor import Service, Supervisor
 
     learner = f"""
 import redis
-from bicnet.coordination import Coordinator
+from control.coordination import Coordinator
 starts = redis.Redis.from_url({redis_server.url!r}).incr("test:starts")
 state, steps = ("stopped", 400) if starts == 1 else ("finished", 1000)
 Coordinator({redis_server.url!r}).set_status({{"state": state, "env_steps": steps, "eval_win_rate": 0.5}})

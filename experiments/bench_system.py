@@ -30,8 +30,8 @@ from rich.progress import Progress
 from rich.table import Table
 
 from bicnet import config as cfgmod
-from bicnet.coordination import Coordinator
-from bicnet.supervisor import Supervisor, redis_service
+from control.coordination import Coordinator
+from control.supervisor import Supervisor, redis_service
 
 HEARTBEAT = 0.05  # seconds between actor heartbeats during the benchmark
 POLL = 0.01  # seconds between polls of Redis for versions and heartbeats
@@ -46,7 +46,7 @@ def bench_config(scenario: str, run_dir: Path) -> cfgmod.TrainConfig:
 def end_to_end(num_actors: int, *, scenario: str = "5m_vs_5m", seconds: float = 20.0, work_dir: Path,
                progress=None) -> dict:
     """One measurement with ``num_actors`` actor processes (see the module docstring)."""
-    from bicnet.up import services
+    from control.up import services
     from replay.client import RemoteReplay
 
     run_dir = work_dir / f"actors-{num_actors}"

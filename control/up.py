@@ -34,12 +34,12 @@ from dataclasses import replace
 from pathlib import Path
 
 from bicnet import config as cfgmod
-from bicnet import coordination as co
-from bicnet import dashboard
-from bicnet.live import watch
 from bicnet.outputs import output_dir
 from bicnet.report import summary_lines
-from bicnet.supervisor import Service, ServiceError, Supervisor, free_port, http_ok, mlflow_service, redis_service
+from control import coordination as co
+from control import dashboard
+from control.live import watch
+from control.supervisor import Service, ServiceError, Supervisor, free_port, http_ok, mlflow_service, redis_service
 
 STOP_ORDER = ("actors", "evaluator", "learner", "replay", "mlflow", "redis")
 LEARNER_STOP_TIMEOUT = 120.0  # its final checkpoint and MLflow artifacts take a while on a busy machine
@@ -310,7 +310,7 @@ def _saved_status(cfg) -> dict | None:
 def _summary(cfg, status: dict | None, started: float, dashboard: str | None = None) -> None:
     """What the user needs at the end (``report.summary_lines``), and where the rest is. ``started``:
     ``time.time()`` when this command began; a held-out test older than that is another part's."""
-    from bicnet.train import BEST_POLICY, TEST_RESULT
+    from experiments.train import BEST_POLICY, TEST_RESULT
 
     run_dir = Path(cfg.run_dir)
     test_path = run_dir / "eval" / TEST_RESULT

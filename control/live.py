@@ -13,8 +13,8 @@ from rich.live import Live
 from rich.progress_bar import ProgressBar
 from rich.table import Table
 
-from bicnet.coordination import REDIS_ERRORS, Coordinator
-from bicnet.supervisor import Supervisor
+from control.coordination import REDIS_ERRORS, Coordinator
+from control.supervisor import Supervisor
 
 PRINT_EVERY = 10.0  # seconds between status lines without a live view
 

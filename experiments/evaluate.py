@@ -139,7 +139,7 @@ def load_policy(checkpoint: str, scenario: str | None = None):
 
     from bicnet import config as cfgmod
     from bicnet.checkpoint import load_checkpoint
-    from bicnet.train import build_env, build_learner
+    from experiments.train import build_env, build_learner
 
     payload = load_checkpoint(checkpoint)
     cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), payload["config"])
@@ -163,7 +163,7 @@ def load_policy(checkpoint: str, scenario: str | None = None):
 def _run_checkpoint(args) -> int:
     """A trained policy's greedy win rate, on its own scenario or another, beside the built-in AI's
     own on the same games (a set of games is a sample: compare on the same one)."""
-    from bicnet.train import builtin_win_rate, evaluate_policy
+    from experiments.train import builtin_win_rate, evaluate_policy
 
     learner, cfg = load_policy(args.checkpoint, args.scenario)
     win = evaluate_policy(learner, cfg, args.episodes, seed=args.seed)

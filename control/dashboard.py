@@ -27,7 +27,7 @@ def dashboard_port(run_dir: str | Path, requested: int | None = None) -> int:
     """The run's dashboard port: ``requested`` (then kept for the run), else the one the run keeps,
     else a free one chosen now and kept. ValueError, naming the port and where it is kept, if
     something else listens there."""
-    from bicnet.supervisor import free_port
+    from control.supervisor import free_port
 
     path = store_dir(run_dir) / PORT_FILE
     if requested is not None and not 1 <= requested <= 65535:
@@ -111,7 +111,7 @@ def find_run_dir(given: str | None, runs: Path = Path("runs")) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bicnet.supervisor import Supervisor, mlflow_service
+    from control.supervisor import Supervisor, mlflow_service
 
     run_dir = find_run_dir(args.run_dir).resolve()
     port = dashboard_port(run_dir, args.port)

@@ -77,7 +77,7 @@ def bench_learner(model: str = "bicnet", scenario: str = "5m_vs_5m", batch: int 
     import torch
 
     from bicnet.config import TrainConfig
-    from bicnet.train import build_learner
+    from experiments.train import build_learner
 
     cfg = TrainConfig(scenario=scenario, model=model, **({} if hidden is None else {"hidden": hidden}))
     env = CombatEnv(scenario, infer_batch, seed=0, stochastic_attack=cfg.stochastic_attack)
@@ -147,7 +147,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     if args.what == "system":
-        from bicnet import bench_system
+        from experiments import bench_system
 
         counts = tuple(args.actors or (1, 2, 4))
         _check_positive(**{f"actors ({n})": n for n in counts})

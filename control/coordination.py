@@ -50,7 +50,7 @@ NAMESPACE = "bicnet:"
 STREAM_MAXLEN = 100_000
 REDIS_ERRORS = (redis.ConnectionError, redis.TimeoutError, ConnectionRefusedError, OSError)
 
-log = logging.getLogger("bicnet.coordination")
+log = logging.getLogger("control.coordination")
 
 
 # ---------------------------------------------------------------------- message <-> Redis value

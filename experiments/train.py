@@ -36,9 +36,10 @@ from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.noise import OUNoise, linear_schedule
 from bicnet.nstep import NStepTransitions
 from bicnet.outputs import output_dir
-from bicnet.replay_buffer import ReplaySpec, UniformReplay
+from bicnet.replay_buffer import UniformReplay
 from bicnet.report import summary_lines
 from combat.env import CombatEnv
+from proto.transitions import ReplaySpec
 
 EVAL_SEED = 1_000_000  # the evaluations' combats (keys 1,000,000 on, far above any actor's): they pick the best
 TEST_SEED = 2_000_000  # held-out test combats: they judge the best and the final policy
@@ -84,7 +85,7 @@ def evaluate_policy(learner: Learner, cfg, episodes: int, seed: int = EVAL_SEED,
 
 @functools.lru_cache(maxsize=16)
 def _builtin_win_rate(scenario: str, frame_skip: int, max_steps: int, episodes: int, seed: int) -> float:
-    from bicnet.evaluate import play
+    from experiments.evaluate import play
 
     return play(scenario, "builtin", episodes, seed=seed, frame_skip=frame_skip, max_steps=max_steps).win_rate
 
@@ -389,7 +390,7 @@ def held_out_test(cfg, final_learner: Learner, final: dict, best: BestPolicy, ou
     """The final policy (``final_learner``, evaluated as ``final``) and the kept ``best`` one on
     ``episodes`` (default ``test_episodes``) held-out test games: the result, also written to
     ``out_dir/test.json``."""
-    from bicnet.evaluate import load_policy
+    from experiments.evaluate import load_policy
 
     episodes = episodes or cfg.test_episodes
     final_test = evaluate_policy(final_learner, cfg, episodes, seed=TEST_SEED)

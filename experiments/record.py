@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-steps must be at least 1, got {args.max_steps}")
     output_file(args.out, "--out", ".gif")  # before a checkpoint is loaded or an episode played
     if args.checkpoint:
-        from bicnet.evaluate import load_policy
+        from experiments.evaluate import load_policy
 
         learner, cfg = load_policy(args.checkpoint, args.scenario)
         result = play_and_record(cfg.scenario, f"{cfg.model} from {args.checkpoint}", args.seed, args.out,

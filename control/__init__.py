@@ -1,0 +1,1 @@
+"""The control plane: the Redis coordination of a run, process supervision, and `bicnet up` / `bicnet ui`."""
