@@ -1,10 +1,12 @@
 """One actor: a batch of combats stepped with the current policy plus its own OU noise.
 
-``Actor.step()`` is one batched env step: pick up a newer weights version if one was announced,
-act, send the transitions (n-step ones with ``n_step > 1``: ``bicnet/nstep.py``) to the replay (any
-object with ``.add(batch)``: a ``replay.client.ReplayAdder`` or, serially in one process, an
-in-process buffer's adder), report finished episodes and, when due, a heartbeat. The same class
-runs inside ``bicnet actors``' child processes and, in tests and debugging, directly in one process.
+``ActorWorker.step()`` is one batched env step: pick up a newer weights version if one was
+announced, then the acting loop every actor and the serial trainer share (``bicnet.exploration.
+Explorer``: act, step, send the transitions, n-step ones with ``n_step > 1``, to the replay through
+the adder, any object with ``.add(batch)``: a ``replay.client.ReplayAdder`` or, serially in one
+process, an in-process buffer's adder), then report finished episodes and, when due, a heartbeat.
+The same class runs inside ``bicnet actors``' child processes and, in tests and debugging,
+directly in one process.
 
 Exploration is spread across actors as Ape-X spreads its epsilons: actor i of N scales the run's
 scheduled OU sigma by ``spread ** (i / (N - 1))``, so actor 0 explores with the full sigma and the
@@ -24,13 +26,13 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import replace
 
-import numpy as np
-
 import proto
+from bicnet.agent import build_env, build_policy
+from bicnet.exploration import Explorer, action_noise_sigma
 from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
-from control.coordination import REDIS_ERRORS, Backoff, Coordinator, load_weights
-from experiments.train import action_noise_sigma, build_env, build_learner, explore  # noqa: F401 (explore: API)
+from control.coordination import REDIS_ERRORS, Coordinator, load_weights
+from control.process import Backoff
 from proto.transitions import Batch
 
 log = logging.getLogger("bicnet.actor")
@@ -52,7 +54,7 @@ def noise_scale(actor_id: int, num_actors: int, spread: float) -> float:
     return 1.0 if num_actors == 1 else float(spread ** (actor_id / (num_actors - 1)))
 
 
-class Actor:
+class ActorWorker:
     """See the module docstring. ``coord`` may be None (no weights updates, no reports: a bare actor);
     ``stop`` (a threading.Event) ends a wait for the replay server."""
 
@@ -68,11 +70,11 @@ class Actor:
         self.seed = actor_seed(cfg.seed, actor_id)
         torch.manual_seed(self.seed)
         self.env = build_env(self.cfg, self.cfg.num_envs, seed=self.seed, stochastic_attack=self.cfg.stochastic_attack)
-        self.policy = build_learner(self.cfg, self.env)  # only its actor network is used
+        self.policy = build_policy(self.cfg, self.env)  # the actor network alone: the published weights go in
         shape = (self.cfg.num_envs, self.env.n_agents, self.env.action_space.size)
-        self.noise = OUNoise(shape, theta=self.cfg.ou_theta, sigma=self.cfg.ou_sigma, seed=self.seed)
-        self.n_step = NStepTransitions(self.cfg.n_step, self.cfg.gamma)
-        self.obs, self.alive = self.env.observe(), self.env.alive
+        noise = OUNoise(shape, theta=self.cfg.ou_theta, sigma=self.cfg.ou_sigma, seed=self.seed)
+        self.explorer = Explorer(self.env, self.policy, noise, self.send, NStepTransitions(self.cfg.n_step,
+                                                                                          self.cfg.gamma))
         self.weights_version = -1  # -1: the network's random initialisation, never published
         self.env_steps = 0
         self.episodes = 0
@@ -89,7 +91,7 @@ class Actor:
 
     # ------------------------------------------------------------------ weights
     def load(self, weights: proto.Weights) -> None:
-        load_weights(self.policy.actor, weights, model=self.cfg.model)
+        load_weights(self.policy.network, weights, model=self.cfg.model)
         self.weights_version = weights.version
 
     def refresh_weights(self) -> bool:
@@ -127,18 +129,13 @@ class Actor:
         """One batched env step (see the module docstring); returns its one-step transition batch (what
         is sent: the same, or with ``n_step > 1`` the n-step transitions that became complete)."""
         self.refresh_weights()
-        self.noise.sigma = self.sigma()
-        r, batch = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.actor.periodic)
-        ready = self.n_step.push(batch, r.done)
-        if ready is not None:
-            self.send(ready)
-        self.obs, self.alive = r.obs, r.alive
+        _, batch, finished = self.explorer.step(self.sigma())
         self.env_steps += self.cfg.num_envs
-        for slot in np.flatnonzero(r.done):
+        for episode in finished:
             self.episodes += 1
             self.pending.append(proto.EpisodeResult(
-                actor_id=self.actor_id, won=bool(r.won[slot]), return_=float(r.episode_return[slot]),
-                length=int(r.length[slot]), weights_version=max(self.weights_version, 0), env_steps=self.env_steps))
+                actor_id=self.actor_id, won=episode.won, return_=episode.return_, length=episode.length,
+                weights_version=max(self.weights_version, 0), env_steps=self.env_steps))
         self.report()
         return batch
 

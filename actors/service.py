@@ -21,6 +21,7 @@ import threading
 import time
 
 from control import coordination as co
+from control import process
 
 log = logging.getLogger("bicnet.actors")
 
@@ -32,8 +33,8 @@ DEFAULT_CHUNK_KB = 256  # transitions gathered per message: a few env steps' wor
 # ---------------------------------------------------------------------- one child
 def actor_main(actor_id: int, num_actors: int, options: dict) -> None:
     """The body of one actor child process (a spawn target: plain arguments only)."""
-    co.setup_logging(f"actor {actor_id}")
-    stop = co.stop_on_signals()  # first: a SIGTERM during the slow imports below still stops cleanly
+    process.setup_logging(f"actor {actor_id}")
+    stop = process.stop_on_signals()  # first: a SIGTERM during the slow imports below still stops cleanly
     import torch
 
     torch.set_num_threads(1)  # many actors share the cores; tiny networks gain nothing from threads
@@ -63,7 +64,7 @@ def actor_main(actor_id: int, num_actors: int, options: dict) -> None:
     finally:
         actor.close()
         coord.close()
-    co.skip_exit_gc()
+    process.skip_exit_gc()
 
 
 # ---------------------------------------------------------------------- the pool
@@ -135,15 +136,15 @@ class ActorPool:
 
 # ---------------------------------------------------------------------- the command
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--num-actors", type=int, default=co.env_default("NUM_ACTORS", 1),
+    p.add_argument("--num-actors", type=int, default=process.env_default("NUM_ACTORS", 1),
                    help="actor processes to run (env NUM_ACTORS; default: %(default)s)")
     co.add_redis_flag(p)
-    p.add_argument("--replay-ingest", default=co.env_default("BICNET_REPLAY_INGEST", DEFAULT_INGEST),
+    p.add_argument("--replay-ingest", default=process.env_default("BICNET_REPLAY_INGEST", DEFAULT_INGEST),
                    help="the replay server's ingest endpoint (env BICNET_REPLAY_INGEST; default: %(default)s)")
-    p.add_argument("--noise-spread", type=float, default=co.env_default("BICNET_NOISE_SPREAD", 0.2),
+    p.add_argument("--noise-spread", type=float, default=process.env_default("BICNET_NOISE_SPREAD", 0.2),
                    help="actor i of N scales the OU sigma by spread^(i/(N-1)) (env BICNET_NOISE_SPREAD; "
                         "default: %(default)s)")
-    p.add_argument("--chunk-kb", type=float, default=co.env_default("BICNET_ACTOR_CHUNK_KB", DEFAULT_CHUNK_KB),
+    p.add_argument("--chunk-kb", type=float, default=process.env_default("BICNET_ACTOR_CHUNK_KB", DEFAULT_CHUNK_KB),
                    help="transitions are sent in messages of about this many KB, several env steps each; 0 sends "
                         "every step alone (env BICNET_ACTOR_CHUNK_KB; default: %(default)s)")
     p.add_argument("--chunk-delay", type=float, default=0.2,
@@ -162,14 +163,14 @@ def run(args) -> int:
     if args.heartbeat_ttl <= args.heartbeat_every:
         raise ValueError(f"--heartbeat-ttl ({args.heartbeat_ttl}) must be longer than --heartbeat-every "
                          f"({args.heartbeat_every})")
-    co.setup_logging("actors")
+    process.setup_logging("actors")
     options = {"redis_url": args.redis_url, "namespace": args.namespace, "ingest": args.replay_ingest,
                "noise_spread": args.noise_spread, "heartbeat_every": args.heartbeat_every,
                "heartbeat_ttl": args.heartbeat_ttl, "chunk_kb": args.chunk_kb, "chunk_delay": args.chunk_delay}
     pool = ActorPool(args.num_actors, options)
-    stop = co.stop_on_signals()
+    stop = process.stop_on_signals()
     pool.start_all()
-    co.ready(f"actors ready: {args.num_actors} actor process(es), pids "
+    process.ready(f"actors ready: {args.num_actors} actor process(es), pids "
              f"{' '.join(str(p.pid) for p in pool.procs.values())}, redis {args.redis_url}, "
              f"replay {args.replay_ingest}")
     return supervise(pool, stop)
@@ -183,5 +184,5 @@ def supervise(pool: ActorPool, stop: threading.Event, every: float = 0.5) -> int
     finally:
         pool.stop()
     log.info("all actors stopped (restarts: %s)", ", ".join(f"{i}: {n}" for i, n in pool.restarts.items()))
-    co.skip_exit_gc()
+    process.skip_exit_gc()
     return 0

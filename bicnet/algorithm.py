@@ -32,6 +32,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from bicnet.policy import Policy
+
 
 @dataclass
 class UpdateMetrics:
@@ -147,13 +149,20 @@ class Learner:
         ``policy_average`` is on, else the actor."""
         return self.actor if self.actor_average is None else self.actor_average
 
-    @torch.inference_mode()  # cheaper than no_grad: no version counters or views tracked
     def act(self, obs: np.ndarray, alive: np.ndarray, *, policy: bool = False) -> np.ndarray:
         """Greedy actions (B, N, A) for observations (B, N, D), as numpy: the actor's, which
         exploration adds noise to, or with ``policy`` those of the delivered ``policy``."""
-        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        m = torch.as_tensor(alive, dtype=torch.bool, device=self.device)
-        return (self.policy if policy else self.actor)(o, m).cpu().numpy()
+        return (self.delivered if policy else self.exploring).act(obs, alive)
+
+    @property
+    def exploring(self) -> Policy:
+        """The actor as a ``Policy``: what exploration acts with (and adds noise to)."""
+        return Policy(self.actor, self.device)
+
+    @property
+    def delivered(self) -> Policy:
+        """The delivered ``policy`` as a ``Policy``: what evaluations play."""
+        return Policy(self.policy, self.device)
 
     # ------------------------------------------------------------------ learning
     def _tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:

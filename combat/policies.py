@@ -19,6 +19,7 @@ import numpy as np
 
 from combat import kernels
 from combat.engine import ATTACK, ATTACK_MOVE, HOLD, IDLE, MOVE, Combat, Commands, order_in
+from combat.scenarios import POLICY_NAMES
 
 HELP_RADIUS = 96.0  # px: allies this close to a unit that is hit join the fight [openbw]
 _INF = np.float32(np.inf)
@@ -141,6 +142,8 @@ def hold(combat: Combat, team: int) -> Commands:
 
 
 POLICIES = {"builtin": builtin, "weakest": weakest, "closest": closest, "hit_and_run": hit_and_run, "hold": hold}
+if tuple(POLICIES) != POLICY_NAMES:  # the names a scenario file may give
+    raise ImportError(f"combat.policies.POLICIES {tuple(POLICIES)} and scenarios.POLICY_NAMES {POLICY_NAMES} differ")
 
 
 def get(name: str):

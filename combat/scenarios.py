@@ -15,6 +15,10 @@ from pathlib import Path
 
 from combat.units import TYPE_NAMES, UNIT_TYPES
 
+#: The scripted policies a team may play (``combat.policies.POLICIES``, which the engine's policies
+#: module checks against this list: it imports the engine, which imports this module).
+POLICY_NAMES = ("builtin", "weakest", "closest", "hit_and_run", "hold")
+
 FORMATIONS = ("line", "column", "grid")
 START_ORDERS = ("attack", "guard")
 
@@ -170,14 +174,12 @@ class _Reader:
         return Scenario(data["name"], description, width, height, ours, enemy, frame_skip, max_steps)
 
     def team(self, data, path: str, width: float, height: float) -> Team:
-        from combat.policies import POLICIES  # late import: policies depend on the engine
-
         data = self.table(data, path, {"groups", "policy", "start"}, {"groups"})
         groups = data["groups"]
         if not isinstance(groups, list) or not groups:
             self.fail(f"{path}.groups", "must be a non-empty array of tables ([[" + path + ".groups]])")
         parsed = tuple(self.group(g, f"{path}.groups[{i}]", width, height) for i, g in enumerate(groups))
-        policy = self.choice(data, "policy", path, tuple(POLICIES), default="builtin")
+        policy = self.choice(data, "policy", path, POLICY_NAMES, default="builtin")
         start = self.choice(data, "start", path, START_ORDERS, default="attack")
         return Team(parsed, policy, start)
 

@@ -83,9 +83,7 @@ def _bicnet(*argv: str) -> list[str]:
 def versions_between_evaluations(cfg) -> int:
     """Weights versions per ``eval_every`` env steps: the learner publishes every ``publish_every``
     updates and makes ``updates_per_step`` updates per ``num_envs`` env steps (its default limit)."""
-    from learner.service import Settings
-
-    steps_per_version = Settings.publish_every * cfg.num_envs / cfg.updates_per_step
+    steps_per_version = co.PUBLISH_EVERY * cfg.num_envs / cfg.updates_per_step
     return max(1, round(cfg.eval_every / steps_per_version))
 
 
@@ -147,8 +145,8 @@ def check_given_services(redis_url: str | None, mlflow_uri: str | None) -> None:
 def check_checkpoint(cfg) -> str | None:
     """Before anything starts, the run directory's checkpoint (if any): refused if it is of another
     run, before ``config.toml`` is written over; a line saying so if it already has ``total_steps``."""
+    from bicnet.agent import check_same_run
     from bicnet.checkpoint import load_checkpoint  # torch: only when there is a checkpoint to read
-    from learner.service import check_same_run
 
     path = Path(cfg.run_dir) / "checkpoint.pt"
     if not path.exists():
@@ -310,7 +308,7 @@ def _saved_status(cfg) -> dict | None:
 def _summary(cfg, status: dict | None, started: float, dashboard: str | None = None) -> None:
     """What the user needs at the end (``report.summary_lines``), and where the rest is. ``started``:
     ``time.time()`` when this command began; a held-out test older than that is another part's."""
-    from experiments.train import BEST_POLICY, TEST_RESULT
+    from bicnet.evaluation import BEST_POLICY, TEST_RESULT
 
     run_dir = Path(cfg.run_dir)
     test_path = run_dir / "eval" / TEST_RESULT

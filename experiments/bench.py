@@ -76,8 +76,8 @@ def bench_learner(model: str = "bicnet", scenario: str = "5m_vs_5m", batch: int 
     """
     import torch
 
+    from bicnet.agent import build_learner
     from bicnet.config import TrainConfig
-    from experiments.train import build_learner
 
     cfg = TrainConfig(scenario=scenario, model=model, **({} if hidden is None else {"hidden": hidden}))
     env = CombatEnv(scenario, infer_batch, seed=0, stochastic_attack=cfg.stochastic_attack)

@@ -1,22 +1,18 @@
-"""``bicnet eval``: win rates against the built-in AI, and the paper's rule-based Table 1.
-
-Episode ``e`` of an evaluation seeded ``s`` is the combat keyed ``s + e`` whatever the batch
-size, so a win rate is reproducible and the same with ``--batch 1`` or ``--batch 100``.
-"""
+"""``bicnet eval``: win rates against the built-in AI (``bicnet.evaluation``), and the paper's
+rule-based Table 1."""
 
 from __future__ import annotations
 
 import json
-import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from bicnet.evaluation import RULES, WinRate, builtin_win_rate, evaluate_policy, load_policy, play, wilson_interval
 from bicnet.outputs import output_file
-from combat.env import CombatEnv
 from combat.policies import POLICIES
 
 # Table 1 of the paper: win rates of the rule-based scripts against the built-in AI.
@@ -27,67 +23,14 @@ PAPER_RULES = {
     "10m_vs_13z": {"builtin": 0.550, "weakest": 0.230, "closest": 0.410},
     "15w_vs_17w": {"builtin": 0.440, "weakest": 0.000, "closest": 0.300},
 }
-RULES = ("builtin", "weakest", "closest")
-#: Env steps between two decisions of a rule script: 4 steps of 2 frames = 8 frames, TorchCraft's
-#: usual frame skip (7 to 9), which the paper's rule baselines ran under (see docs/calibration.md).
-SCRIPT_INTERVAL = 4
 EASY = ("2m_vs_1sz", "3m_vs_1sz", "3m_vs_1zl", "4d_vs_1u")
 EASY_POLICIES = ("builtin", "weakest", "closest", "hit_and_run")
 
 
-@dataclass
-class WinRate:
-    scenario: str
-    policy: str
-    episodes: int
-    wins: int
-    win_rate: float
-    ci_low: float
-    ci_high: float
-    mean_length: float
-
-    def line(self) -> str:
-        return (f"{self.scenario}, policy {self.policy}: win rate {self.win_rate:.3f} "
-                f"(95% CI {self.ci_low:.3f}-{self.ci_high:.3f}) over {self.episodes} episodes, "
-                f"mean length {self.mean_length:.0f} steps")
 
 
-def wilson_interval(wins: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """The Wilson score interval for a binomial proportion (better than p ± z·se near 0 and 1)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = wins / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def play(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batch: int = 100,
-         interval: int | None = None, on_episode=None, **env_kwargs) -> WinRate:
-    """Play ``episodes`` combats with our side scripted by ``policy``; the enemy plays its own policy.
-
-    ``interval``: env steps between the script's decisions; by default ``SCRIPT_INTERVAL`` for the
-    paper's rule scripts and 1 (every step) for the others, such as the hit-and-run script.
-    """
-    if interval is None:
-        interval = SCRIPT_INTERVAL if policy in RULES else 1
-    if policy not in POLICIES:
-        raise KeyError(f"unknown policy {policy!r}; known policies: {', '.join(POLICIES)}")
-    if episodes < 1:
-        raise ValueError(f"--episodes must be at least 1, got {episodes}")
-    env = CombatEnv(scenario, min(batch, episodes), seed=seed, **env_kwargs)
-    won = np.full(episodes, -1, np.int8)
-    length = np.zeros(episodes, np.int64)
-    while (won < 0).any():
-        episode = env.episode.copy()
-        r = env.step_policy(policy, interval)
-        for slot in np.flatnonzero(r.done & (episode < episodes)):
-            won[episode[slot]], length[episode[slot]] = r.won[slot], r.length[slot]
-            if on_episode:
-                on_episode()
-    wins = int(won.sum())
-    low, high = wilson_interval(wins, episodes)
-    return WinRate(env.scenario.name, policy, episodes, wins, wins / episodes, low, high, float(length.mean()))
 
 
 def rule_table(episodes: int = 100, seed: int = 0, scenarios=tuple(PAPER_RULES), policies=RULES,
@@ -131,42 +74,13 @@ def run(args) -> int:
     return 0
 
 
-def load_policy(checkpoint: str, scenario: str | None = None):
-    """``(learner, cfg)``: the greedy policy of a training checkpoint, on its own scenario or on
-    ``scenario`` (parameter sharing lets a BiCNet trained on 5 Marines command 15); ValueError
-    naming the checkpoint when it cannot."""
-    from dataclasses import replace
-
-    from bicnet import config as cfgmod
-    from bicnet.checkpoint import load_checkpoint
-    from experiments.train import build_env, build_learner
-
-    payload = load_checkpoint(checkpoint)
-    cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), payload["config"])
-    if cfg.model != payload["model"]:
-        raise ValueError(f"checkpoint {checkpoint}: its config says model {cfg.model!r} but it holds "
-                         f"{payload['model']!r}")
-    trained_on = cfg.scenario
-    # the delivered policy (the weight average where the run kept one) becomes this learner's actor
-    saved = payload["state"]["learner"]
-    delivered = saved.get("actor_average", saved["actor"])
-    cfg = replace(cfg, scenario=scenario or cfg.scenario, device="cpu", policy_average=0.0)
-    learner = build_learner(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
-    try:
-        learner.actor.load_state_dict(delivered)
-    except RuntimeError as err:  # e.g. fc, whose size is tied to the team it was trained on
-        raise ValueError(f"checkpoint {checkpoint} ({cfg.model}, trained on {trained_on}) cannot command "
-                         f"{cfg.scenario}: {str(err).splitlines()[0]}") from None
-    return learner, cfg
 
 
 def _run_checkpoint(args) -> int:
     """A trained policy's greedy win rate, on its own scenario or another, beside the built-in AI's
     own on the same games (a set of games is a sample: compare on the same one)."""
-    from experiments.train import builtin_win_rate, evaluate_policy
-
-    learner, cfg = load_policy(args.checkpoint, args.scenario)
-    win = evaluate_policy(learner, cfg, args.episodes, seed=args.seed)
+    policy, cfg = load_policy(args.checkpoint, args.scenario)
+    win = evaluate_policy(policy, cfg, args.episodes, seed=args.seed)
     wins = round(win * args.episodes)
     low, high = wilson_interval(wins, args.episodes)
     builtin = builtin_win_rate(cfg, args.episodes, args.seed)

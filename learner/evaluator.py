@@ -4,7 +4,7 @@ A process of its own, so that training never waits for evaluation. It reads the 
 Redis, then whenever a weights version at least ``--every`` versions past the last one it evaluated
 is announced (it always takes the latest, skipping versions published while it was busy), it
 plays ``eval_episodes`` greedy games (100 by default, the paper's count) with
-``experiments.train.evaluate_policy``, records one more greedy episode as a GIF, and writes the result
+``bicnet.evaluation.evaluate_policy``, records one more greedy episode as a GIF, and writes the result
 to the Redis ``evals`` stream, from which the learner logs ``eval_win_rate`` to MLflow. The GIF goes
 to MLflow as an artifact of the run (``eval/``) directly from here, when a tracking URI is known.
 
@@ -26,25 +26,18 @@ from pathlib import Path
 
 import proto
 from bicnet import config as cfgmod
+from bicnet.agent import build_env, build_policy
 from bicnet.checkpoint import CheckpointError
+from bicnet.evaluation import BEST_POLICY, EVAL_SEED, TEST_RESULT, BestPolicy, evaluate_policy, held_out_test
 from control import coordination as co
-from experiments.train import (
-    BEST_POLICY,
-    EVAL_SEED,
-    TEST_RESULT,
-    BestPolicy,
-    build_env,
-    build_learner,
-    evaluate_policy,
-    held_out_test,
-)
+from control import process
 
 log = logging.getLogger("bicnet.evaluator")
 
 
 def record_greedy_episode(policy, cfg, path: str | Path, *, seed: int = EVAL_SEED, scale: float = 0.6) -> Path:
     """Play one greedy episode of ``cfg.scenario`` with ``policy.act`` and write it as a GIF."""
-    from experiments.record import play_and_record
+    from bicnet.recording import play_and_record
 
     return play_and_record(cfg.scenario, cfg.model, seed, path, max_steps=cfg.max_steps, frame_skip=cfg.frame_skip,
                            scale=scale, max_frames=150, act=policy.act, progress=False).gif
@@ -59,7 +52,7 @@ class Evaluator:
         self.cfg = replace(cfg, device="cpu", policy_average=0.0)
         self.coord, self.out_dir, self.every, self.tracker, self.gif = coord, Path(out_dir), every, tracker, gif
         self.episodes = episodes or cfg.eval_episodes
-        self.policy = build_learner(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
+        self.policy = build_policy(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
         self.mlflow: tuple[str | None, str | None] = (None, None)  # (URI or None: the learner's, run id)
         self.last_version: int | None = None
         self.results: list[dict] = []
@@ -101,7 +94,7 @@ class Evaluator:
 
     def evaluate(self, weights: proto.Weights, env_steps: int) -> dict:
         """Play the games, record the GIF, write the result to Redis (and the GIF to MLflow)."""
-        co.load_weights(self.policy.actor, weights, model=self.cfg.model, delivered=True)
+        co.load_weights(self.policy.network, weights, model=self.cfg.model, delivered=True)
         win = evaluate_policy(self.policy, self.cfg, self.episodes)
         gif = ""
         if self.gif:
@@ -122,7 +115,8 @@ class Evaluator:
         return result
 
     def _keep_if_best(self, win: float, env_steps: int, version: int) -> None:
-        if self.best.offer(win, env_steps, self.cfg, self.policy.actor, run_id=self.run_id, weights_version=version):
+        if self.best.offer(win, env_steps, self.cfg, self.policy.network, run_id=self.run_id,
+                           weights_version=version):
             tracker = self._tracker()
             if tracker is not None:
                 tracker.log_artifact(self.best.path, "best")
@@ -169,7 +163,7 @@ class Evaluator:
 
     def run(self, stop: threading.Event, poll: float = 0.2) -> None:
         watcher = self.coord.watch_weights()
-        backoff = co.Backoff("evaluator: redis", logger=log)
+        backoff = process.Backoff("evaluator: redis", logger=log)
         while not stop.is_set():
             if backoff.ready():
                 try:
@@ -194,15 +188,15 @@ class Evaluator:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     co.add_redis_flag(p)
-    p.add_argument("--every", type=int, default=co.env_default("BICNET_EVAL_EVERY", 1),
+    p.add_argument("--every", type=int, default=process.env_default("BICNET_EVAL_EVERY", 1),
                    help="evaluate every this many weights versions, the latest one each time "
                         "(env BICNET_EVAL_EVERY; default: %(default)s)")
     p.add_argument("--episodes", type=int, default=None,
                    help="greedy games per evaluation (default: the run's eval_episodes, 100)")
-    p.add_argument("--mlflow-uri", default=co.env_default("MLFLOW_TRACKING_URI", None),
+    p.add_argument("--mlflow-uri", default=process.env_default("MLFLOW_TRACKING_URI", None),
                    help="MLflow tracking URI for the GIFs (env MLFLOW_TRACKING_URI; default: the learner's, "
                         "from its status in Redis)")
-    p.add_argument("--out-dir", default=co.env_default("BICNET_EVAL_DIR", None),
+    p.add_argument("--out-dir", default=process.env_default("BICNET_EVAL_DIR", None),
                    help="where the GIFs go (env BICNET_EVAL_DIR; default: RUN_DIR/eval)")
     p.add_argument("--no-gif", action="store_true", help="do not record an evaluation episode")
 
@@ -212,11 +206,11 @@ def run(args) -> int:
         raise ValueError(f"--every must be at least 1, got {args.every}")
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    co.setup_logging("evaluator")
+    process.setup_logging("evaluator")
     import torch
 
     torch.set_num_threads(1)
-    stop = co.stop_on_signals()
+    stop = process.stop_on_signals()
     coord = co.Coordinator(args.redis_url, namespace=args.namespace)
     meta = coord.wait_run_metadata(stop)
     if meta is None:
@@ -225,9 +219,9 @@ def run(args) -> int:
     evaluator = Evaluator(cfg, coord, args.out_dir or Path(cfg.run_dir) / "eval", every=args.every,
                           episodes=args.episodes, gif=not args.no_gif, run_id=meta.run_id)
     evaluator.mlflow = (args.mlflow_uri, meta.mlflow_run_id)
-    co.ready(f"evaluator ready: run {meta.run_id} ({cfg.model} on {cfg.scenario}), {evaluator.episodes} games "
+    process.ready(f"evaluator ready: run {meta.run_id} ({cfg.model} on {cfg.scenario}), {evaluator.episodes} games "
              f"every {args.every} weights version(s), redis {args.redis_url}")
     evaluator.run(stop)
     coord.close()
-    co.skip_exit_gc()
+    process.skip_exit_gc()
     return 0

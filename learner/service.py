@@ -38,23 +38,23 @@ import numpy as np
 
 import proto
 from bicnet import config as cfgmod
+from bicnet.exploration import TRAIN_WINDOW
 from control import coordination as co
+from control import process
 
 log = logging.getLogger("bicnet.learner")
 
 DEFAULT_SAMPLE = "tcp://127.0.0.1:5556"
-SHAPE_KEYS = ("scenario", "model", "hidden", "rnn")  # what a checkpoint's networks are tied to
-TRAIN_WINDOW = 100  # episodes in the running training win rate
 SAMPLE_TIMEOUT = 5.0  # seconds a minibatch may take before the learner logs and goes on
 RATE_WINDOW = 5.0  # seconds over which the status hash's rates are measured
 STATS_TIMEOUT = 1.0  # seconds for the replay's counters: the server answers them at once when it is up
 
 
 @dataclass
-class Settings:
+class LearnerSettings:
     """The learner service's own settings (the algorithm's are TrainConfig's)."""
 
-    publish_every: int = 20
+    publish_every: int = co.PUBLISH_EVERY
     """updates between weight publications"""
     updates_per_insert: float | None = None
     """most updates per transition inserted (None: updates_per_step / num_envs; 0: no limit)"""
@@ -67,18 +67,19 @@ class Settings:
 class LearnerService:
     """The learner's state and loop; ``run(stop)`` is the service, ``step()`` one iteration of it."""
 
-    def __init__(self, cfg, coord: co.Coordinator, replay, tracker, settings: Settings | None = None):
+    def __init__(self, cfg, coord: co.Coordinator, replay, tracker, settings: LearnerSettings | None = None):
         import torch
 
-        from experiments.train import build_env, build_learner, lr_fraction, zero_order_exploration
+        from bicnet.agent import build_env, build_learner
+        from bicnet.learning import UpdateLoop
 
         self.cfg, self.coord, self.replay, self.tracker = cfg, coord, replay, tracker
-        self.settings = settings or Settings()
+        self.settings = settings or LearnerSettings()
         torch.manual_seed(cfg.seed)
         self.learner = build_learner(cfg, build_env(cfg, 1, seed=cfg.seed, stochastic_attack=False))
-        self.zero_order = zero_order_exploration(cfg, self.learner)  # GMEZO: rounds of the actors' episodes
-        self.lr_fraction = lambda env_steps: lr_fraction(cfg, env_steps)  # the learning rates' schedule
-        self.rng = np.random.default_rng(cfg.seed)
+        # the update loop the serial trainer runs too, on the replay server, publishing every publish_every updates
+        self.updates = UpdateLoop(cfg, self.learner, replay, prioritized=lambda: bool(self._replay_counter(
+            "prioritized")), publish=self._publish_if_redis, publish_every=self.settings.publish_every)
         self.run_dir = Path(cfg.run_dir)
         self.checkpoint_path = self.run_dir / "checkpoint.pt"
         self.run_id = uuid.uuid4().hex[:12]
@@ -94,8 +95,8 @@ class LearnerService:
         self._announced = False  # metadata and weights are in Redis
         self._counters: dict[str, float] = {}
         self._counters_at = -1.0
-        self.redis_backoff = co.Backoff("learner: redis", logger=log)
-        self.replay_backoff = co.Backoff("learner: replay server", logger=log)
+        self.redis_backoff = process.Backoff("learner: redis", logger=log)
+        self.replay_backoff = process.Backoff("learner: replay server", logger=log)
         self._window = _Window()  # between MLflow logs
         self._status_window = _Window()  # for the live rates in the status hash
         self._rates: dict = {"env_steps_s": None, "updates_s": None}
@@ -205,20 +206,17 @@ class LearnerService:
                 return False
         if not self._may_update():
             return False
-        batch, indices = self.replay.sample(cfg.batch_size, self.rng)
-        prioritized = self._replay_counter("prioritized")
-        # a prioritised replay's importance weights correct the bias of its sampling (all 1 when uniform)
-        weights = getattr(self.replay, "last_weights", None) if prioritized else None
-        self.learner.scale_lr(self.lr_fraction(self.env_steps))
-        self._window.add(dataclasses.asdict(self.learner.update(batch, weights)))
-        if prioritized:
-            self.replay.update_priorities(indices, td_priorities(self.learner, batch))
-        if self.learner.updates % self.settings.publish_every == 0 and self.redis_backoff.ready():
-            try:
-                self.publish()
-            except co.REDIS_ERRORS as err:
-                self.redis_backoff.failed(err)
+        self._window.add(dataclasses.asdict(self.updates.update(self.env_steps)))
         return True
+
+    def _publish_if_redis(self) -> None:
+        """The update loop's publish hook: the weights to Redis, unless Redis is away (then later)."""
+        if not self.redis_backoff.ready():
+            return
+        try:
+            self.publish()
+        except co.REDIS_ERRORS as err:
+            self.redis_backoff.failed(err)
 
     def _may_update(self) -> bool:
         ratio = self.settings.updates_per_insert
@@ -260,8 +258,7 @@ class LearnerService:
             self.env_steps += r.length
             self.episodes.append({"won": r.won, "return": r.return_, "length": r.length, "env_steps": self.env_steps,
                                   "actor_id": r.actor_id, "weights_version": r.weights_version})
-            if self.zero_order is not None:
-                self.zero_order.episode_finished(r.return_)
+            self.updates.episode_finished(r.return_)
         evals, self.cursors["evals"] = self.coord.read_evals(self.cursors["evals"])
         for e in evals:
             self.evaluations.append({"env_steps": e["env_steps"], "win_rate": e["win_rate"], "version": e["version"]})
@@ -324,33 +321,28 @@ class LearnerService:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
-        import torch
-
-        return {"learner": self.learner.state_dict(), "rng": self.rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(), "env_steps": self.env_steps, "version": self.version,
+        return {**self.updates.state_dict(), "env_steps": self.env_steps, "version": self.version,
                 "nonfinite_refused": self.nonfinite_refused, "episodes": self.episodes,
                 "evaluations": self.evaluations, "cursors": dict(self.cursors), "run_id": self.run_id,
-                "mlflow_run_id": self.mlflow_run_id,
-                "zero_order": self.zero_order.state_dict() if self.zero_order is not None else None}
+                "mlflow_run_id": self.mlflow_run_id}
 
     def load_state_dict(self, state: dict) -> None:
-        import torch
-
-        self.learner.load_state_dict(state["learner"])
-        self.rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
+        self.updates.load_state_dict(state)
         self.env_steps, self.version = int(state["env_steps"]), int(state["version"])
         self.nonfinite_refused = int(state["nonfinite_refused"])
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
         self.cursors = dict(state["cursors"])
         self.run_id, self.mlflow_run_id = state["run_id"], state["mlflow_run_id"]
-        if self.zero_order is not None and state.get("zero_order") is not None:  # older checkpoints: a fresh round
-            self.zero_order.load_state_dict(state["zero_order"])
+
+    @property
+    def zero_order(self):
+        """GMEZO's zero-order exploration (the update loop's), or None."""
+        return self.updates.zero_order
 
     def checkpoint(self) -> Path:
         """Write the checkpoint atomically, and the curve PNG; both also go to MLflow."""
         from bicnet.checkpoint import save_checkpoint
-        from experiments.train import plot_curve
+        from bicnet.plots import plot_curve
 
         save_checkpoint(self.checkpoint_path, {"model": self.cfg.model, "config": cfgmod.to_dict(self.cfg),
                                                "state": self.state_dict()})
@@ -366,6 +358,8 @@ class LearnerService:
         from bicnet.checkpoint import load_checkpoint
 
         payload = load_checkpoint(self.checkpoint_path, expect_model=self.cfg.model)
+        from bicnet.agent import check_same_run
+
         check_same_run(payload, self.cfg, self.checkpoint_path)
         self.load_state_dict(payload["state"])
         self.mlflow_run_id = self.tracker.start(params={}, name="", run_id=self.mlflow_run_id)
@@ -391,31 +385,6 @@ class LearnerService:
         self.tracker.finish("FINISHED" if self.finished else "KILLED")
         log.info("%s at %d env steps, %d updates, weights version %d",
                  "finished" if self.finished else "stopped", self.env_steps, self.learner.updates, self.version)
-
-
-def check_same_run(payload: dict, cfg, path) -> None:
-    """CheckpointError unless the checkpoint ``payload`` (at ``path``) holds networks of ``cfg``'s shape."""
-    from bicnet.checkpoint import CheckpointError
-
-    saved = payload.get("config") or {}
-    differ = [f"{k} {saved[k]!r} (this run: {getattr(cfg, k)!r})" for k in SHAPE_KEYS
-              if k in saved and saved[k] != getattr(cfg, k)]
-    if differ:
-        raise CheckpointError(f"checkpoint {str(path)!r} belongs to another run: it was saved with "
-                              f"{', '.join(differ)}; use another --run-dir")
-
-
-def td_priorities(learner, batch: dict[str, np.ndarray], eps: float = 1e-3) -> np.ndarray:
-    """Each transition's |TD error| (mean over the agents alive in it, after the update), plus ``eps``
-    so that no transition stops being sampled: the priorities of a prioritised replay."""
-    import torch
-
-    with torch.no_grad():
-        b = learner._tensors(batch)
-        error = (learner.critic(b["obs"], b["action"], b["alive"]) - learner.critic_targets(b)).abs()
-        alive = b["alive"].float()
-        per_transition = (error * alive).sum(1) / alive.sum(1).clamp(min=1.0)
-    return per_transition.cpu().numpy().astype(np.float32) + eps
 
 
 class _Window:
@@ -448,7 +417,7 @@ class _Window:
         return out
 
 
-def _params(cfg, settings: Settings) -> dict:
+def _params(cfg, settings: LearnerSettings) -> dict:
     return {**cfgmod.to_dict(cfg), **{f"service.{k}": v for k, v in dataclasses.asdict(settings).items()}}
 
 
@@ -456,21 +425,21 @@ def _params(cfg, settings: Settings) -> dict:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     cfgmod.add_cli_flags(p)
     co.add_redis_flag(p)
-    p.add_argument("--replay-sample", default=co.env_default("BICNET_REPLAY_SAMPLE", DEFAULT_SAMPLE),
+    p.add_argument("--replay-sample", default=process.env_default("BICNET_REPLAY_SAMPLE", DEFAULT_SAMPLE),
                    help="the replay server's sample endpoint (env BICNET_REPLAY_SAMPLE; default: %(default)s)")
-    p.add_argument("--mlflow-uri", default=co.env_default("MLFLOW_TRACKING_URI", None),
+    p.add_argument("--mlflow-uri", default=process.env_default("MLFLOW_TRACKING_URI", None),
                    help="MLflow tracking URI (env MLFLOW_TRACKING_URI; default: a SQLite store in the run dir)")
-    p.add_argument("--experiment", default=co.env_default("BICNET_EXPERIMENT", "bicnet"),
+    p.add_argument("--experiment", default=process.env_default("BICNET_EXPERIMENT", "bicnet"),
                    help="MLflow experiment name (env BICNET_EXPERIMENT; default: %(default)s)")
-    p.add_argument("--publish-every", type=int, default=Settings.publish_every,
+    p.add_argument("--publish-every", type=int, default=LearnerSettings.publish_every,
                    help="updates between weight publications (default: %(default)s)")
     p.add_argument("--updates-per-insert", type=float, default=None,
                    help="most updates per transition inserted (default: updates_per_step / num_envs; 0: no limit)")
     p.add_argument("--prefetch", type=int, default=4, help="minibatches the replay client prefetches (default: 4)")
-    p.add_argument("--torch-threads", type=int, default=co.env_default("BICNET_TORCH_THREADS", 1),
+    p.add_argument("--torch-threads", type=int, default=process.env_default("BICNET_TORCH_THREADS", 1),
                    help="CPU threads of torch (env BICNET_TORCH_THREADS; default: %(default)s: the networks are small "
                         "and the cores are shared with actors, where more threads make updates slower, not faster)")
-    p.add_argument("--log-every", type=float, default=Settings.log_every,
+    p.add_argument("--log-every", type=float, default=LearnerSettings.log_every,
                    help="seconds between MLflow metric logs (default: %(default)s)")
 
 
@@ -488,29 +457,29 @@ def run(args) -> int:
         raise ValueError(f"--torch-threads must be at least 1, got {args.torch_threads}")
     cfg = config_from_args(args)
     cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: one error line, before anything starts
-    co.setup_logging("learner")
+    process.setup_logging("learner")
     import torch
 
     torch.set_num_threads(args.torch_threads)
-    stop = co.stop_on_signals()
+    stop = process.stop_on_signals()
     from learner.tracking import Tracker, default_uri
     from replay.client import RemoteReplay
 
     Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
     tracker = Tracker(args.mlflow_uri or default_uri(cfg.run_dir), args.experiment)
-    settings = Settings(publish_every=args.publish_every, updates_per_insert=args.updates_per_insert,
+    settings = LearnerSettings(publish_every=args.publish_every, updates_per_insert=args.updates_per_insert,
                         log_every=args.log_every)
     coord = co.Coordinator(args.redis_url, namespace=args.namespace)
     replay = RemoteReplay(args.replay_sample, prefetch=args.prefetch, timeout=SAMPLE_TIMEOUT)
     service = LearnerService(cfg, coord, replay, tracker, settings)
     try:
         service.start()
-        co.ready(f"learner ready: run {service.run_id} ({cfg.model} on {cfg.scenario}), MLflow run "
+        process.ready(f"learner ready: run {service.run_id} ({cfg.model} on {cfg.scenario}), MLflow run "
                  f"{service.mlflow_run_id} at {tracker.uri}, {service.env_steps} env steps, weights version "
                  f"{service.version}, redis {args.redis_url}, replay {args.replay_sample}")
         service.run(stop)
     finally:
         replay.close()
         coord.close()
-    co.skip_exit_gc()
+    process.skip_exit_gc()
     return 0

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from control.coordination import Backoff
+from control.process import Backoff
 
 log = logging.getLogger("bicnet.tracking")
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import threading
 
-from control.coordination import env_default, ready, setup_logging, stop_on_signals
+from control.process import env_default, ready, setup_logging, stop_on_signals
 from proto.transitions import ReplaySpec
 
 DEFAULT_INGEST_BIND = "tcp://*:5555"

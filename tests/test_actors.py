@@ -9,12 +9,13 @@ import pytest
 import torch
 
 import proto
-from actors.actor import Actor, explore, noise_scale
+from actors.actor import ActorWorker, noise_scale
 from bicnet import config as cfgmod
+from bicnet.agent import build_env
+from bicnet.exploration import explore
 from bicnet.noise import OUNoise
 from bicnet.replay_buffer import UniformReplay
 from control import coordination as co
-from experiments.train import build_env
 from proto.transitions import ReplaySpec, check_batch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -34,7 +35,7 @@ class BufferAdder:
 
 def _actor(coord=None, **kw):
     env = build_env(CFG, 1, seed=0, stochastic_attack=False)
-    return Actor(CFG, kw.pop("actor_id", 0), BufferAdder(env), coord, **kw)
+    return ActorWorker(CFG, kw.pop("actor_id", 0), BufferAdder(env), coord, **kw)
 
 
 def test_noise_spread_runs_from_full_sigma_down_to_the_spread():
@@ -74,10 +75,10 @@ def test_actor_waits_for_weights_then_picks_up_each_new_version_and_reports(redi
     threading.Timer(0.5, stop.set).start()
     assert not actor.wait_for_weights(stop, poll=0.05)  # nothing published: it waits until stopped
     assert coord.actors()[1].weights_version == -1  # registered while waiting
-    source = _actor().policy.actor
+    source = _actor().policy.network
     coord.publish_weights(co.weights_message(source, version=0, model="bicnet"), env_steps=0, updates=0)
     assert actor.wait_for_weights(threading.Event()) and actor.weights_version == 0
-    for a, b in zip(actor.policy.actor.parameters(), source.parameters(), strict=True):
+    for a, b in zip(actor.policy.network.parameters(), source.parameters(), strict=True):
         assert torch.equal(a, b)
     actor.step()
     assert len(actor.adder.replay) == CFG.num_envs and actor.env_steps == CFG.num_envs
@@ -90,7 +91,7 @@ def test_actor_waits_for_weights_then_picks_up_each_new_version_and_reports(redi
     while actor.weights_version != 1 and time.monotonic() < deadline:
         actor.step()  # the new version is loaded between steps
     assert actor.weights_version == 1
-    for a, b in zip(actor.policy.actor.parameters(), source.parameters(), strict=True):
+    for a, b in zip(actor.policy.network.parameters(), source.parameters(), strict=True):
         assert torch.equal(a, b)
 
     while actor.episodes < CFG.num_envs:
@@ -108,7 +109,7 @@ def test_actor_waits_for_weights_then_picks_up_each_new_version_and_reports(redi
 def test_actors_have_their_own_seeds_and_stop_when_the_run_is_finished(redis_server):
     coord = co.Coordinator(redis_server.url)
     a, b = (_actor(coord, actor_id=i, num_actors=2, heartbeat_every=0.0) for i in (0, 1))
-    assert a.seed != b.seed and not np.array_equal(a.obs, b.obs)
+    assert a.seed != b.seed and not np.array_equal(a.explorer.obs, b.explorer.obs)
     a.step()
     assert not a.stopped
     coord.set_status({"state": "finished"})
@@ -128,7 +129,7 @@ def test_actor_keeps_acting_through_a_redis_crash_and_reports_afterwards(redis_s
     assert len(actor.adder.replay) == 21 * CFG.num_envs  # the transitions kept flowing
     assert actor.redis_backoff.down and len(actor.pending) == actor.episodes > 0
     redis_server.start()  # back, and empty
-    coord.publish_weights(co.weights_message(_actor().policy.actor, version=5, model="bicnet"), env_steps=0,
+    coord.publish_weights(co.weights_message(_actor().policy.network, version=5, model="bicnet"), env_steps=0,
                           updates=0)
     deadline = time.monotonic() + 10
     while (actor.pending or actor.weights_version != 5) and time.monotonic() < deadline:
@@ -180,7 +181,7 @@ def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
     spec = ReplaySpec(3, 227, 3)
     server = ReplayServer(spec, 1_000, ingest, sample).start()
     adder = ReplayAdder(ingest, 0, timeout=0.5)
-    actor = Actor(CFG, 0, adder, stop=threading.Event())
+    actor = ActorWorker(CFG, 0, adder, stop=threading.Event())
     try:
         actor.step()
         adder.flush(10)
@@ -214,7 +215,7 @@ def test_an_actor_sends_chunks_of_several_steps_and_hands_over_the_rest_at_close
     server = ReplayServer(spec, 1_000, f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}").start()
     step_bytes = CFG.num_envs * sum(int(np.prod(shape)) * dtype.itemsize for shape, dtype in spec.fields().values())
     adder = ReplayAdder(server.ingest_endpoint, 0, timeout=10, chunk_bytes=3 * step_bytes, max_delay=60)
-    actor = Actor(CFG, 0, adder)
+    actor = ActorWorker(CFG, 0, adder)
     try:
         for _ in range(10):
             actor.step()

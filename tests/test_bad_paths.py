@@ -25,12 +25,12 @@ def fails(capsys, *argv) -> str:
 @pytest.fixture
 def no_episode(monkeypatch):
     """The episode must not start: a bad output path is found before the simulation."""
-    import experiments.record
+    import bicnet.recording
 
     def refuse(*args, **kwargs):
         raise AssertionError("the episode started before the output path was checked")
 
-    monkeypatch.setattr(experiments.record, "CombatEnv", refuse)
+    monkeypatch.setattr(bicnet.recording, "CombatEnv", refuse)
 
 
 def test_record_refuses_a_directory(tmp_path, capsys, no_episode):

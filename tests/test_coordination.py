@@ -12,6 +12,7 @@ import torch
 
 import proto
 from control import coordination as co
+from control import process
 
 
 def _meta(run_id="r1"):
@@ -161,7 +162,7 @@ def test_weights_carry_the_policy_average_which_only_the_delivered_load_takes():
 
 def test_backoff_doubles_up_to_the_cap_and_logs_each_outage_once(caplog):
     now = [0.0]
-    backoff = co.Backoff("thing", initial=0.5, max_delay=2.0, clock=lambda: now[0])
+    backoff = process.Backoff("thing", initial=0.5, max_delay=2.0, clock=lambda: now[0])
     with caplog.at_level(logging.WARNING):
         delays = []
         for _ in range(5):

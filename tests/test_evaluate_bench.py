@@ -7,7 +7,8 @@ import json
 import pytest
 
 from bicnet import cli
-from experiments.evaluate import PAPER_RULES, mean_abs_difference, play, wilson_interval
+from bicnet.evaluation import play, wilson_interval
+from experiments.evaluate import PAPER_RULES, mean_abs_difference
 
 
 def test_wilson_interval_against_hand_computed_values():

@@ -12,13 +12,13 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from actors.actor import Actor
+from actors.actor import ActorWorker
 from bicnet import config as cfgmod
 from bicnet.checkpoint import CheckpointError, load_checkpoint
 from bicnet.replay_buffer import UniformReplay
 from control import coordination as co
 from learner.evaluator import Evaluator
-from learner.service import LearnerService, Settings
+from learner.service import LearnerService, LearnerSettings
 from learner.tracking import Tracker, mlflow_name
 from proto.transitions import ReplaySpec
 
@@ -44,7 +44,7 @@ def _cfg(tmp_path, **changes):
 
 
 def _service(cfg, redis_server, mlflow_uri, buffer, **settings):
-    settings = Settings(**{"publish_every": 5, "status_every": 0.0, "log_every": 1e9, **settings})
+    settings = LearnerSettings(**{"publish_every": 5, "status_every": 0.0, "log_every": 1e9, **settings})
     return LearnerService(cfg, co.Coordinator(redis_server.url), buffer.replay, Tracker(mlflow_uri), settings)
 
 
@@ -63,7 +63,7 @@ def _setup(tmp_path, redis_server, mlflow_uri, **changes):
     buffer = SharedBuffer(cfg)
     service = _service(cfg, redis_server, mlflow_uri, buffer)
     service.start()
-    actor = Actor(cfg, 0, buffer, co.Coordinator(redis_server.url), heartbeat_every=0.0)
+    actor = ActorWorker(cfg, 0, buffer, co.Coordinator(redis_server.url), heartbeat_every=0.0)
     return cfg, buffer, service, actor
 
 
@@ -170,8 +170,7 @@ def test_evaluator_scores_a_version_records_a_gif_and_the_learner_logs_it(tmp_pa
 
 def test_evaluator_keeps_its_best_policy_across_a_restart_and_tests_it_at_the_end(tmp_path, redis_server,
                                                                                    mlflow_uri):
-    from experiments.evaluate import load_policy
-    from experiments.train import TEST_SEED, evaluate_policy
+    from bicnet.evaluation import TEST_SEED, evaluate_policy, load_policy
 
     cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
     coord = co.Coordinator(redis_server.url)
@@ -245,9 +244,9 @@ def test_learner_trains_from_a_prioritised_replay_server_and_sends_priorities(tm
     adder = ReplayAdder(ingest, 0, timeout=10)
     try:
         service = LearnerService(cfg, co.Coordinator(redis_server.url), remote, Tracker(mlflow_uri),
-                                 Settings(publish_every=5, status_every=0.0, log_every=1e9))
+                                 LearnerSettings(publish_every=5, status_every=0.0, log_every=1e9))
         service.start()
-        actor = Actor(cfg, 0, adder, co.Coordinator(redis_server.url))
+        actor = ActorWorker(cfg, 0, adder, co.Coordinator(redis_server.url))
         _train(service, actor, 10)
         stats = remote.stats()
         assert stats["priority_updates"] >= 9 and stats["prioritized"] == 1
@@ -323,6 +322,6 @@ def test_with_a_policy_average_actors_explore_with_the_actor_and_the_evaluator_p
 
     def same(a, b) -> bool:
         return all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
-    assert same(actor.policy.actor, service.learner.actor)
-    assert same(evaluator.policy.actor, service.learner.actor_average)
+    assert same(actor.policy.network, service.learner.actor)
+    assert same(evaluator.policy.network, service.learner.actor_average)
     assert not same(service.learner.actor, service.learner.actor_average)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from actors.actor import Actor
+from actors.actor import ActorWorker
 from bicnet import config as cfgmod
+from bicnet.agent import build_env, build_learner
 from bicnet.nstep import NStepTransitions
-from experiments.train import build_env, build_learner
 
 G = 0.9
 
@@ -89,7 +89,7 @@ def test_the_config_learner_and_actors_use_n_step():
             self.batches.append(batch)
 
     adder = Collect()
-    actor = Actor(cfg, 0, adder)
+    actor = ActorWorker(cfg, 0, adder)
     for _ in range(10):
         actor.step()
     # 10 steps of 2 combats: the first 3 steps only fill the window, then one batch per step

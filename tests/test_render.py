@@ -9,11 +9,11 @@ import pytest
 from PIL import Image
 
 from bicnet import cli
+from bicnet.recording import play_and_record
 from combat import render
 from combat import scenarios as sc
 from combat.engine import Combat
 from combat.env import CombatEnv
-from experiments.record import play_and_record
 
 RESULT_LINE = re.compile(r"^(\w+), policy (\w+), seed (\d+): (won|lost|ran out of steps) in (\d+) steps "
                          r"\((\d+) of (\d+) ours alive, (\d+) of (\d+) enemies\) -> (.+\.gif)$", re.M)

@@ -17,16 +17,8 @@ from tolerances import assert_float32_close
 from bicnet import cli
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
-from experiments.train import (
-    BEST_POLICY,
-    TEST_SEED,
-    BestPolicy,
-    SerialTrainer,
-    checkpoint_payload,
-    evaluate_policy,
-    held_out_test,
-    train,
-)
+from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, held_out_test
+from experiments.train import SerialTrainer, checkpoint_payload, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -82,7 +74,7 @@ def run_cli(capsys, *argv):
 
 # ---------------------------------------------------------------------------- exploration noise
 def test_exploration_noise_wraps_the_circular_angle_and_clips_the_rest():
-    from experiments.train import add_noise
+    from bicnet.exploration import add_noise
 
     low, high = np.array([0.0, -1.0, 0.0], np.float32), np.array([1.0, 1.0, 1.0], np.float32)
     action = np.array([[[0.9, 0.9, 0.9]]], np.float32)
@@ -138,7 +130,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
         assert whole.learner.averaged == 25  # 50 updates, an actor step every other one
     if model == "gmezo":  # rounds of episodes ended, and each moved the critic's last layer and its noise
         assert whole.zero_order.baseline is not None and len(whole.episodes) >= cfg.num_envs
-        assert whole.noise.sigma == 0.0  # parameter-space exploration: no OU noise
+        assert whole.explorer.noise.sigma == 0.0  # parameter-space exploration: no OU noise
     if extra.get("circular_angle"):
         assert whole.learner.actor.periodic == (False, True, False)
     if extra.get("n_step"):  # the checkpoint held the two steps waiting in the window
@@ -305,7 +297,7 @@ def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
     result = json.loads(out)
     assert (result["scenario"], result["model"], result["episodes"]) == ("5m_vs_5m", "bicnet", 2)
     assert result["wins"] in (0, 1, 2) and result["win_rate"] == result["wins"] / 2
-    from experiments.evaluate import play  # the bar: the built-in AI on exactly these games
+    from bicnet.evaluation import play  # the bar: the built-in AI on exactly these games
 
     assert result["builtin_win_rate"] == play("5m_vs_5m", "builtin", 2, seed=0, frame_skip=2, max_steps=30).win_rate
 
@@ -313,8 +305,8 @@ def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
 def test_record_plays_a_checkpoints_greedy_policy_into_a_gif(capsys, cli_run, tmp_path):
     from PIL import Image
 
+    from bicnet.evaluation import load_policy
     from combat.env import CombatEnv
-    from experiments.evaluate import load_policy
 
     run_dir, code, _ = cli_run
     assert code == 0
@@ -324,10 +316,10 @@ def test_record_plays_a_checkpoints_greedy_policy_into_a_gif(capsys, cli_run, tm
     assert code == 0, err
     line = re.search(r"3m_vs_1sz, policy bicnet from \S+, seed 0: (won|lost|ran out of steps) in (\d+) steps", stdout)
     assert line, stdout
-    learner, cfg = load_policy(run_dir / "checkpoint.pt")  # the same greedy episode, unrecorded
+    policy, cfg = load_policy(run_dir / "checkpoint.pt")  # the same greedy episode, unrecorded
     env = CombatEnv(cfg.scenario, 1, seed=0, frame_skip=cfg.frame_skip, max_steps=40, auto_reset=False)
     obs, alive = env.observe(), env.alive
-    while not (r := env.step(learner.act(obs, alive))).done[0]:
+    while not (r := env.step(policy.act(obs, alive))).done[0]:
         obs, alive = r.obs, r.alive
     assert int(r.length[0]) == int(line.group(2))
     with Image.open(out) as im:
@@ -337,23 +329,23 @@ def test_record_plays_a_checkpoints_greedy_policy_into_a_gif(capsys, cli_run, tm
 def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
     """eval and record play the run's policy average, not the last actor; the serial trainer's
     evaluations played it too."""
-    from experiments.evaluate import load_policy
+    from bicnet.evaluation import load_policy
 
     trainer = train(tiny_cfg(tmp_path, policy_average=0.05), steps=64, progress=False)
-    learner, cfg = load_policy(tmp_path / "checkpoint.pt")
-    assert cfg.policy_average == 0.0 and learner.actor_average is None  # a plain actor, holding the average
-    delivered = params_of(learner.actor)
+    policy, cfg = load_policy(tmp_path / "checkpoint.pt")
+    assert cfg.policy_average == 0.0  # a plain actor network, holding the average
+    delivered = params_of(policy.network)
     assert all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor_average), strict=True))
     assert not all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor), strict=True))
     env = trainer.env  # the same weights (exact, above) in another module instance: equal within float32 rounding
-    assert_float32_close(learner.act(env.observe(), env.alive), trainer.learner.act(env.observe(), env.alive,
-                                                                                     policy=True))
+    assert_float32_close(policy.act(env.observe(), env.alive), trainer.learner.act(env.observe(), env.alive,
+                                                                                    policy=True))
 
 
 def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
     """A worse evaluation leaves best_policy.pt alone, a tie or a better one replaces it; what it
     holds is the delivered policy (the average) of that moment, which ``bicnet eval`` plays."""
-    from experiments.evaluate import load_policy
+    from bicnet.evaluation import load_policy
 
     trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05))
     path = tmp_path / BEST_POLICY
@@ -364,7 +356,7 @@ def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
         return [p.clone() for p in params_of(trainer.learner.policy)]
 
     def kept():
-        return params_of(load_policy(path)[0].actor)
+        return params_of(load_policy(path)[0].network)
 
     best = BestPolicy(path)
 
@@ -386,11 +378,11 @@ def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
     moved = BestPolicy(tmp_path / "elsewhere" / BEST_POLICY)
     moved.load_state_dict(load_checkpoint_roundtrip(best.state_dict(), tmp_path / "state.pt"), trainer.cfg)
     assert moved.record == best.record
-    assert all(torch.equal(p, q) for p, q in zip(params_of(load_policy(moved.path)[0].actor), later, strict=True))
+    assert all(torch.equal(p, q) for p, q in zip(params_of(load_policy(moved.path)[0].network), later, strict=True))
 
 
 def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
-    from experiments.evaluate import play
+    from bicnet.evaluation import play
 
     trainer = SerialTrainer(tiny_cfg(tmp_path, test_episodes=3))
     for _ in range(20):
@@ -399,15 +391,15 @@ def test_the_best_and_the_final_policy_are_tested_on_held_out_games(tmp_path):
     best.offer(1.0, trainer.env_steps, trainer.cfg, trainer.learner.policy)
     for _ in range(10):
         trainer.step()
-    result = held_out_test(trainer.cfg, trainer.learner, {"env_steps": trainer.env_steps, "win_rate": 0.25}, best,
-                           tmp_path)
+    final = {"env_steps": trainer.env_steps, "win_rate": 0.25}
+    result = held_out_test(trainer.cfg, trainer.learner.delivered, final, best, tmp_path)
     assert json.loads((tmp_path / "test.json").read_text()) == result
     assert (result["episodes"], result["seed"]) == (3, TEST_SEED)
     assert result["final"]["env_steps"] == 60 and result["final"]["evaluation_win_rate"] == 0.25
     assert result["best"]["env_steps"] == 40 and result["best"]["evaluation_win_rate"] == 1.0
     cfg = trainer.cfg
-    assert result["final"]["test_win_rate"] == evaluate_policy(trainer.learner, cfg, 3, seed=TEST_SEED)
-    from experiments.evaluate import load_policy
+    assert result["final"]["test_win_rate"] == evaluate_policy(trainer.learner.delivered, cfg, 3, seed=TEST_SEED)
+    from bicnet.evaluation import load_policy
 
     best = load_policy(tmp_path / BEST_POLICY)[0]
     assert result["best"]["test_win_rate"] == evaluate_policy(best, cfg, 3, seed=TEST_SEED)
@@ -435,8 +427,7 @@ def load_checkpoint_roundtrip(state, path):
 
 
 def test_the_built_in_ai_bar_is_played_on_the_evaluations_own_games():
-    from experiments.evaluate import play
-    from experiments.train import EVAL_SEED, builtin_win_rate
+    from bicnet.evaluation import EVAL_SEED, builtin_win_rate, play
 
     cfg = cfgmod.from_dict({"scenario": "5m_vs_5m", "frame_skip": 2, "max_steps": 800})
     bar = builtin_win_rate(cfg, 20)
@@ -494,7 +485,7 @@ def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
     cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "total_steps": LEARN_STEPS, "eval_every": 4_000,
                             "checkpoint_every": LEARN_STEPS, "eval_episodes": 100, "test_episodes": 100, "seed": 0,
                             "run_dir": str(tmp_path)})
-    untrained = evaluate_policy(SerialTrainer(cfg).learner, cfg, 100)
+    untrained = evaluate_policy(SerialTrainer(cfg).learner.delivered, cfg, 100)
     trainer = train(cfg, progress=False)
     assert trainer.learner.updates == 4_752  # from 1,000 stored transitions on: 2,376 batched steps x 2
     assert [e["env_steps"] for e in trainer.evaluations] == [4_000, 8_000, 12_000, 16_000, 20_000]

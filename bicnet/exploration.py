@@ -1,0 +1,123 @@
+"""The acting loop: observe -> act with exploration noise -> step the combats -> add the transitions.
+
+``Explorer.step`` is what the serial trainer does at every iteration and what every actor process
+does: one batched env step with the policy's actions plus Ornstein-Uhlenbeck noise scaled to the
+action ranges, the transitions (n-step ones with ``n_step > 1``: ``bicnet/nstep.py``) handed to an
+adder (the in-process replay's ``insert`` or an actor's send to the replay server), and the episodes
+that finished. The caller owns the schedule: the noise's sigma at this step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from bicnet.noise import OUNoise, linear_schedule
+from bicnet.nstep import NStepTransitions
+from combat.env import CombatEnv, StepResult
+from proto.transitions import Batch
+
+if TYPE_CHECKING:
+    from bicnet.policy import Policy
+
+TRAIN_WINDOW = 100  # finished training episodes in a run's running win rate (the serial trainer's and the service's)
+
+
+def action_noise_sigma(cfg, env_steps: int) -> float:
+    """The OU noise's sigma after ``env_steps`` of the run: the linear schedule, or 0 for GMEZO (its
+    exploration is the critic's parameter noise)."""
+    if cfg.model == "gmezo":
+        return 0.0
+    return linear_schedule(cfg.ou_sigma, cfg.ou_sigma_final, cfg.ou_decay_steps, env_steps)
+
+
+def add_noise(action: np.ndarray, noise: np.ndarray, low, high, periodic=None) -> np.ndarray:
+    """``action + noise · (high - low)`` back in range (float32): clipped, or for the ``periodic``
+    entries wrapped around (a direction pushed past west comes back in from the other end)."""
+    noisy = action + noise * (high - low)
+    if periodic is not None:
+        noisy = np.where(periodic, low + np.mod(noisy - low, high - low), noisy)
+    return np.clip(noisy, low, high).astype(np.float32)
+
+
+def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray, periodic=None):
+    """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges, as the serial
+    trainer and every actor process explore; entries marked ``periodic`` (the actor's circular
+    angle) wrap around, the others are clipped.
+
+    Returns the ``StepResult`` and the transition batch of the step (the replay buffer's 7 fields).
+    Finished combats get their noise reset.
+    """
+    action = add_noise(act(obs, alive), noise.sample(), env.action_space.low, env.action_space.high, periodic)
+    r = env.step(action)
+    batch = {"obs": obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
+             "done": r.done & ~r.truncated, "alive": alive, "next_alive": r.next_alive}
+    noise.reset(r.done)
+    return r, batch
+
+
+@dataclass(frozen=True)
+class FinishedEpisode:
+    """An episode that ended in the last step: its outcome, its return (our side's, Eq. 1) and length."""
+
+    won: bool
+    return_: float
+    length: int
+
+
+class Explorer:
+    """The acting loop (module docstring): ``policy`` acts on ``env`` with ``noise``; ``add`` takes
+    the transition batches; ``n_step`` makes n-step transitions of them."""
+
+    def __init__(self, env: CombatEnv, policy: Policy, noise: OUNoise, add: Callable[[Batch], Any],
+                 n_step: NStepTransitions):
+        self.env, self.policy, self.noise, self.add, self.n_step = env, policy, noise, add, n_step
+        self.obs, self.alive = env.observe(), env.alive
+
+    def step(self, sigma: float) -> tuple[StepResult, Batch, list[FinishedEpisode]]:
+        """One env step with noise ``sigma``: its result, its one-step transitions, the finished episodes."""
+        self.noise.sigma = sigma
+        r, batch = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.periodic)
+        ready = self.n_step.push(batch, r.done)
+        if ready is not None:
+            self.add(ready)
+        self.obs, self.alive = r.obs, r.alive
+        finished = [FinishedEpisode(bool(r.won[slot]), float(r.episode_return[slot]), int(r.length[slot]))
+                    for slot in np.flatnonzero(r.done)]
+        return r, batch, finished
+
+    # ------------------------------------------------------------------ save / restore
+    def state_dict(self) -> dict:
+        """The noise, the n-step window, the combats and what the policy acts on next."""
+        return {"noise": self.noise.state_dict(), "n_step": self.n_step.state_dict(), "env": _env_state(self.env),
+                "obs": self.obs, "alive": self.alive}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.noise.load_state_dict(state["noise"])
+        self.n_step.load_state_dict(state.get("n_step", {"n": 1, "window": []}))  # older checkpoints: one-step
+        _load_env_state(self.env, state["env"])
+        self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
+
+
+_ENV_FIELDS = ("steps", "episode", "finished", "_returns")
+_COMBAT_FIELDS = ("seed", "frame", "pos", "hp", "shield", "alive", "cooldown", "order", "target", "point", "sieged",
+                  "busy", "pending", "carrier", "last_attacker", "since_hit", "fired_at", "step_shots", "scan_phase")
+
+
+def _env_state(env: CombatEnv) -> dict:
+    """Every array of the env and its combats, so that a resumed run steps the same combats."""
+    state = {f: getattr(env, f).copy() for f in _ENV_FIELDS}
+    state["_next_episode"] = env._next_episode
+    state["combat"] = {f: getattr(env.combat, f).copy() for f in _COMBAT_FIELDS}
+    return state
+
+
+def _load_env_state(env: CombatEnv, state: dict) -> None:
+    for f in _ENV_FIELDS:
+        getattr(env, f)[...] = state[f]
+    env._next_episode = int(state["_next_episode"])
+    for f in _COMBAT_FIELDS:
+        getattr(env.combat, f)[...] = state["combat"][f]
