@@ -25,8 +25,10 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 install: $(STAMP)
 
+# ruff, then the layers (pyproject.toml, [tool.importlinter]): an upward import fails here
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports --no-cache
 
 test: lint
 	$(PYTEST)

@@ -19,9 +19,12 @@ import multiprocessing as mp
 import os
 import threading
 import time
+from dataclasses import dataclass
 
 from control import coordination as co
 from control import process
+from control import settings as st
+from control.settings import setting
 
 log = logging.getLogger("bicnet.actors")
 
@@ -43,14 +46,14 @@ def actor_main(actor_id: int, num_actors: int, options: dict) -> None:
     meta = coord.wait_run_metadata(stop)
     if meta is None:
         return
-    from actors.actor import Actor
+    from actors.actor import ActorWorker
     from bicnet import config as cfgmod
     from replay.client import ReplayAdder
 
     cfg = cfgmod.from_dict(meta.config)
     adder = ReplayAdder(options["ingest"], actor_id, timeout=ADD_TIMEOUT, chunk_bytes=int(options["chunk_kb"] * 1024),
                         max_delay=options["chunk_delay"])
-    actor = Actor(cfg, actor_id, adder, coord, num_actors=num_actors, noise_spread=options["noise_spread"],
+    actor = ActorWorker(cfg, actor_id, adder, coord, num_actors=num_actors, noise_spread=options["noise_spread"],
                   heartbeat_every=options["heartbeat_every"], heartbeat_ttl=options["heartbeat_ttl"], stop=stop)
     log.info("run %s: %s on %s, %d combats, sigma x %.3f, seed %d; waiting for weights", meta.run_id, cfg.model,
              cfg.scenario, cfg.num_envs, actor.noise_factor, actor.seed)
@@ -135,44 +138,49 @@ class ActorPool:
 
 
 # ---------------------------------------------------------------------- the command
+@dataclass
+class ActorSettings:
+    """The actor processes' settings (``control.settings``: each a flag and a variable)."""
+
+    num_actors: int = setting(1, "actor processes to run", env="NUM_ACTORS", low=1)
+    replay_ingest: str = setting(DEFAULT_INGEST, "the replay server's ingest endpoint", env="BICNET_REPLAY_INGEST")
+    noise_spread: float = setting(0.2, "actor i of N scales the OU sigma by spread^(i/(N-1))",
+                                  env="BICNET_NOISE_SPREAD", low=0, open_low=True, high=1)
+    chunk_kb: float = setting(DEFAULT_CHUNK_KB, "transitions are sent in messages of about this many KB, several "
+                              "env steps each; 0 sends every step alone", env="BICNET_ACTOR_CHUNK_KB")
+    chunk_delay: float = setting(0.2, "seconds a transition may wait for its message to fill",
+                                 env="BICNET_ACTOR_CHUNK_DELAY")
+    heartbeat_every: float = setting(1.0, "seconds between heartbeats", env="BICNET_HEARTBEAT_EVERY", low=0)
+    heartbeat_ttl: float = setting(5.0, "seconds a heartbeat stays in the registry", env="BICNET_HEARTBEAT_TTL",
+                                   low=0, open_low=True)
+
+    def check(self) -> None:
+        if not self.chunk_kb >= 0 or not self.chunk_delay >= 0:
+            raise ValueError(f"--chunk-kb and --chunk-delay must be non-negative, got {self.chunk_kb} and "
+                             f"{self.chunk_delay}")
+        if self.heartbeat_ttl <= self.heartbeat_every:
+            raise ValueError(f"--heartbeat-ttl ({self.heartbeat_ttl}) must be longer than --heartbeat-every "
+                             f"({self.heartbeat_every})")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--num-actors", type=int, default=process.env_default("NUM_ACTORS", 1),
-                   help="actor processes to run (env NUM_ACTORS; default: %(default)s)")
+    st.add_flags(p, ActorSettings)
     co.add_redis_flag(p)
-    p.add_argument("--replay-ingest", default=process.env_default("BICNET_REPLAY_INGEST", DEFAULT_INGEST),
-                   help="the replay server's ingest endpoint (env BICNET_REPLAY_INGEST; default: %(default)s)")
-    p.add_argument("--noise-spread", type=float, default=process.env_default("BICNET_NOISE_SPREAD", 0.2),
-                   help="actor i of N scales the OU sigma by spread^(i/(N-1)) (env BICNET_NOISE_SPREAD; "
-                        "default: %(default)s)")
-    p.add_argument("--chunk-kb", type=float, default=process.env_default("BICNET_ACTOR_CHUNK_KB", DEFAULT_CHUNK_KB),
-                   help="transitions are sent in messages of about this many KB, several env steps each; 0 sends "
-                        "every step alone (env BICNET_ACTOR_CHUNK_KB; default: %(default)s)")
-    p.add_argument("--chunk-delay", type=float, default=0.2,
-                   help="seconds a transition may wait for its message to fill (default: %(default)s)")
-    p.add_argument("--heartbeat-every", type=float, default=1.0, help="seconds between heartbeats (default: 1)")
-    p.add_argument("--heartbeat-ttl", type=float, default=5.0,
-                   help="seconds a heartbeat stays in the registry (default: 5)")
 
 
 def run(args) -> int:
-    if not 0 < args.noise_spread <= 1:
-        raise ValueError(f"--noise-spread must be in (0, 1], got {args.noise_spread}")
-    if not args.chunk_kb >= 0 or not args.chunk_delay >= 0:
-        raise ValueError(f"--chunk-kb and --chunk-delay must be non-negative, got {args.chunk_kb} and "
-                         f"{args.chunk_delay}")
-    if args.heartbeat_ttl <= args.heartbeat_every:
-        raise ValueError(f"--heartbeat-ttl ({args.heartbeat_ttl}) must be longer than --heartbeat-every "
-                         f"({args.heartbeat_every})")
+    settings = st.from_args(ActorSettings, args)
     process.setup_logging("actors")
-    options = {"redis_url": args.redis_url, "namespace": args.namespace, "ingest": args.replay_ingest,
-               "noise_spread": args.noise_spread, "heartbeat_every": args.heartbeat_every,
-               "heartbeat_ttl": args.heartbeat_ttl, "chunk_kb": args.chunk_kb, "chunk_delay": args.chunk_delay}
-    pool = ActorPool(args.num_actors, options)
+    options = {"redis_url": args.redis_url, "namespace": args.namespace, "ingest": settings.replay_ingest,
+               "noise_spread": settings.noise_spread, "heartbeat_every": settings.heartbeat_every,
+               "heartbeat_ttl": settings.heartbeat_ttl, "chunk_kb": settings.chunk_kb,
+               "chunk_delay": settings.chunk_delay}
+    pool = ActorPool(settings.num_actors, options)
     stop = process.stop_on_signals()
     pool.start_all()
-    process.ready(f"actors ready: {args.num_actors} actor process(es), pids "
-             f"{' '.join(str(p.pid) for p in pool.procs.values())}, redis {args.redis_url}, "
-             f"replay {args.replay_ingest}")
+    process.ready(f"actors ready: {settings.num_actors} actor process(es), pids "
+                  f"{' '.join(str(p.pid) for p in pool.procs.values())}, redis {args.redis_url}, "
+                  f"replay {settings.replay_ingest}")
     return supervise(pool, stop)
 
 

@@ -35,13 +35,15 @@ import logging
 import threading
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import redis
 
 import proto
-from control.process import Backoff, env_default
+from control.process import Backoff
+from control.settings import add_flags, setting
 
 DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
 NAMESPACE = "bicnet:"
@@ -319,10 +321,16 @@ class WeightsWatcher:
             self._pubsub = None
 
 
+@dataclass
+class RedisSettings:
+    """Where a service finds the run's Redis (``control.settings``: each a flag and a variable)."""
+
+    redis_url: str = setting(DEFAULT_REDIS_URL, "Redis of the coordination plane", env="BICNET_REDIS_URL")
+    namespace: str = setting(NAMESPACE, "prefix of this run's Redis keys", env="BICNET_NAMESPACE")
+
+
 def add_redis_flag(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--redis-url", default=env_default("BICNET_REDIS_URL", DEFAULT_REDIS_URL),
-                        help="Redis of the coordination plane (env BICNET_REDIS_URL; default: %(default)s)")
-    parser.add_argument("--namespace", default=env_default("BICNET_NAMESPACE", NAMESPACE),
-                        help="prefix of this run's Redis keys (env BICNET_NAMESPACE; default: %(default)s)")
+    """``--redis-url`` and ``--namespace`` (``RedisSettings``)."""
+    add_flags(parser, RedisSettings)
 
 

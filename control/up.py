@@ -30,7 +30,7 @@ import json
 import signal
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from bicnet import config as cfgmod
@@ -38,25 +38,38 @@ from bicnet.outputs import output_dir
 from bicnet.report import summary_lines
 from control import coordination as co
 from control import dashboard
+from control import settings as st
 from control.live import watch
+from control.settings import setting
 from control.supervisor import Service, ServiceError, Supervisor, free_port, http_ok, mlflow_service, redis_service
 
 STOP_ORDER = ("actors", "evaluator", "learner", "replay", "mlflow", "redis")
 LEARNER_STOP_TIMEOUT = 120.0  # its final checkpoint and MLflow artifacts take a while on a busy machine
 
 
+@dataclass
+class UpSettings:
+    """``bicnet up``'s own settings, beside the run's ``TrainConfig`` (``control.settings``: each a flag
+    and a variable)."""
+
+    steps: int | None = setting(None, "env steps to train for (the same as --total-steps)", env="BICNET_UP_STEPS",
+                                low=1)
+    num_actors: int = setting(2, "actor processes", env="BICNET_UP_NUM_ACTORS", low=1)
+    redis_url: str | None = setting(None, "use this Redis instead of starting a private redis-server",
+                                    env="BICNET_UP_REDIS_URL")
+    mlflow_uri: str | None = setting(None, "log to this MLflow tracking URI instead of starting an MLflow server",
+                                     env="BICNET_UP_MLFLOW_URI")
+    live: bool = setting(True, "a live view (--no-live: a status line every 10 s)", env="BICNET_UP_LIVE")
+    keep_dashboard: bool = setting(False, "when training ends, keep the MLflow dashboard up until Ctrl-C (later: "
+                                   "bicnet ui RUN_DIR)", env="BICNET_UP_KEEP_DASHBOARD")
+    dashboard_port: int | None = setting(None, "serve the MLflow dashboard on this port, kept for the run (none: "
+                                         "the run's own port, chosen at its first start)",
+                                         env="BICNET_UP_DASHBOARD_PORT", low=1, high=65535)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     cfgmod.add_cli_flags(p, shown_defaults={"run_dir": "runs/SCENARIO-MODEL, e.g. runs/5m_vs_5m-bicnet"})
-    p.add_argument("--steps", type=int, help="env steps to train for (the same as --total-steps)")
-    p.add_argument("--num-actors", type=int, default=2, help="actor processes (default: %(default)s)")
-    p.add_argument("--redis-url", help="use this Redis instead of starting a private redis-server")
-    p.add_argument("--mlflow-uri", help="log to this MLflow tracking URI instead of starting an MLflow server")
-    p.add_argument("--no-live", action="store_true", help="print a status line every 10 s instead of a live view")
-    p.add_argument("--keep-dashboard", action="store_true",
-                   help="when training ends, keep the MLflow dashboard up until Ctrl-C (later: bicnet ui RUN_DIR)")
-    p.add_argument("--dashboard-port", type=int, default=None,
-                   help="serve the MLflow dashboard on this port (kept for the run); default: the run's own port, "
-                        "chosen at its first start")
+    st.add_flags(p, UpSettings)
 
 
 def run_config(args: argparse.Namespace) -> cfgmod.TrainConfig:
@@ -65,8 +78,6 @@ def run_config(args: argparse.Namespace) -> cfgmod.TrainConfig:
         if args.total_steps is not None and args.total_steps != args.steps:
             raise ValueError(f"--steps {args.steps} and --total-steps {args.total_steps} disagree: give one")
         args.total_steps = args.steps
-    if args.num_actors < 1:
-        raise ValueError(f"--num-actors must be at least 1, got {args.num_actors}")
     if args.run_dir is None:
         scenario, model = args.scenario or cfgmod.TrainConfig.scenario, args.model or cfgmod.TrainConfig.model
         args.run_dir = str(Path("runs") / f"{Path(scenario).stem}-{model}")
@@ -165,30 +176,31 @@ def check_checkpoint(cfg) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     started = time.time()
+    settings = st.from_args(UpSettings, args)
     cfg = run_config(args)
     cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: say so before anything starts
-    check_given_services(args.redis_url, args.mlflow_uri)
+    check_given_services(settings.redis_url, settings.mlflow_uri)
     run_dir = output_dir(cfg.run_dir, "--run-dir")
     done = check_checkpoint(cfg)
     if done:
         print(f"bicnet up: {done}", flush=True)
         _summary(cfg, _saved_status(cfg), started)
         return 0
-    port = None if args.mlflow_uri else dashboard.dashboard_port(run_dir, args.dashboard_port)
+    port = None if settings.mlflow_uri else dashboard.dashboard_port(run_dir, settings.dashboard_port)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfgmod.save(cfg, run_dir / "config.toml")
     supervisor = Supervisor(run_dir / "logs", echo=lambda line: print(f"bicnet up: {line}", flush=True))
     previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
-    failure, status, redis_url, evaluating, dashboard_uri = None, None, args.redis_url, False, None
+    failure, status, redis_url, evaluating, dashboard_uri = None, None, settings.redis_url, False, None
     try:
         redis_url = redis_url or _start(supervisor, *redis_service(run_dir / "redis"))
         _clear_final_test(redis_url)  # a stopped part's request, kept by Redis: this part goes on
-        if args.mlflow_uri:
-            mlflow_uri = args.mlflow_uri
+        if settings.mlflow_uri:
+            mlflow_uri = settings.mlflow_uri
         else:
             service, mlflow_uri = mlflow_service(dashboard.store_dir(run_dir), port)
             supervisor.start(service, wait=False)  # it takes a while: start the rest meanwhile
-        parts = services(cfg, num_actors=args.num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri)
+        parts = services(cfg, num_actors=settings.num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri)
         supervisor.start(parts["replay"])
         supervisor.start(parts["actors"], wait=False)
         supervisor.start(parts["evaluator"], wait=False)
@@ -202,11 +214,11 @@ def run(args: argparse.Namespace) -> int:
         supervisor.wait_ready("actors")
         supervisor.wait_ready("evaluator")
         evaluating = True
-        status = watch(supervisor, redis_url, cfg, num_actors=args.num_actors, live=not args.no_live,
+        status = watch(supervisor, redis_url, cfg, num_actors=settings.num_actors, live=settings.live,
                        dashboard=dashboard_uri)
         _stop(supervisor, ["actors"])
         _await_final_test(supervisor, cfg)
-        if dashboard_uri and args.keep_dashboard:
+        if dashboard_uri and settings.keep_dashboard:
             _stop(supervisor, [n for n in STOP_ORDER if n not in ("mlflow", "redis")])
             _summary(cfg, status, started, dashboard=dashboard_uri)
             print(f"bicnet up: training finished; the dashboard stays at {dashboard_uri} until Ctrl-C", flush=True)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import proto
@@ -31,6 +31,8 @@ from bicnet.checkpoint import CheckpointError
 from bicnet.evaluation import BEST_POLICY, EVAL_SEED, TEST_RESULT, BestPolicy, evaluate_policy, held_out_test
 from control import coordination as co
 from control import process
+from control import settings as st
+from control.settings import setting
 
 log = logging.getLogger("bicnet.evaluator")
 
@@ -186,26 +188,27 @@ class Evaluator:
         watcher.close()
 
 
+@dataclass
+class EvaluatorSettings:
+    """The evaluator's settings (``control.settings``: each a flag and a variable)."""
+
+    every: int = setting(1, "evaluate every this many weights versions, the latest one each time",
+                         env="BICNET_EVAL_EVERY", low=1)
+    episodes: int | None = setting(None, "greedy games per evaluation (none: the run's eval_episodes, 100)",
+                                   env="BICNET_EVAL_EPISODES", low=1)
+    mlflow_uri: str | None = setting(None, "MLflow tracking URI for the GIFs (none: the learner's, from its status "
+                                     "in Redis)", env="MLFLOW_TRACKING_URI")
+    out_dir: str | None = setting(None, "where the GIFs go (none: RUN_DIR/eval)", env="BICNET_EVAL_DIR")
+    gif: bool = setting(True, "record one greedy episode of every evaluation as a GIF", env="BICNET_EVAL_GIF")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     co.add_redis_flag(p)
-    p.add_argument("--every", type=int, default=process.env_default("BICNET_EVAL_EVERY", 1),
-                   help="evaluate every this many weights versions, the latest one each time "
-                        "(env BICNET_EVAL_EVERY; default: %(default)s)")
-    p.add_argument("--episodes", type=int, default=None,
-                   help="greedy games per evaluation (default: the run's eval_episodes, 100)")
-    p.add_argument("--mlflow-uri", default=process.env_default("MLFLOW_TRACKING_URI", None),
-                   help="MLflow tracking URI for the GIFs (env MLFLOW_TRACKING_URI; default: the learner's, "
-                        "from its status in Redis)")
-    p.add_argument("--out-dir", default=process.env_default("BICNET_EVAL_DIR", None),
-                   help="where the GIFs go (env BICNET_EVAL_DIR; default: RUN_DIR/eval)")
-    p.add_argument("--no-gif", action="store_true", help="do not record an evaluation episode")
+    st.add_flags(p, EvaluatorSettings)
 
 
 def run(args) -> int:
-    if args.every < 1:
-        raise ValueError(f"--every must be at least 1, got {args.every}")
-    if args.episodes is not None and args.episodes < 1:
-        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    settings = st.from_args(EvaluatorSettings, args)
     process.setup_logging("evaluator")
     import torch
 
@@ -216,11 +219,11 @@ def run(args) -> int:
     if meta is None:
         return 0
     cfg = cfgmod.from_dict(meta.config)
-    evaluator = Evaluator(cfg, coord, args.out_dir or Path(cfg.run_dir) / "eval", every=args.every,
-                          episodes=args.episodes, gif=not args.no_gif, run_id=meta.run_id)
-    evaluator.mlflow = (args.mlflow_uri, meta.mlflow_run_id)
+    evaluator = Evaluator(cfg, coord, settings.out_dir or Path(cfg.run_dir) / "eval", every=settings.every,
+                          episodes=settings.episodes, gif=settings.gif, run_id=meta.run_id)
+    evaluator.mlflow = (settings.mlflow_uri, meta.mlflow_run_id)
     process.ready(f"evaluator ready: run {meta.run_id} ({cfg.model} on {cfg.scenario}), {evaluator.episodes} games "
-             f"every {args.every} weights version(s), redis {args.redis_url}")
+                  f"every {settings.every} weights version(s), redis {args.redis_url}")
     evaluator.run(stop)
     coord.close()
     process.skip_exit_gc()

@@ -41,6 +41,8 @@ from bicnet import config as cfgmod
 from bicnet.exploration import TRAIN_WINDOW
 from control import coordination as co
 from control import process
+from control import settings as st
+from control.settings import setting
 
 log = logging.getLogger("bicnet.learner")
 
@@ -52,16 +54,25 @@ STATS_TIMEOUT = 1.0  # seconds for the replay's counters: the server answers the
 
 @dataclass
 class LearnerSettings:
-    """The learner service's own settings (the algorithm's are TrainConfig's)."""
+    """The learner service's own settings (the algorithm's are TrainConfig's; ``control.settings``:
+    each a flag and a variable)."""
 
-    publish_every: int = co.PUBLISH_EVERY
-    """updates between weight publications"""
-    updates_per_insert: float | None = None
-    """most updates per transition inserted (None: updates_per_step / num_envs; 0: no limit)"""
-    status_every: float = 1.0
-    """seconds between reads of the episode stream and writes of the status hash"""
-    log_every: float = 5.0
-    """seconds between MLflow metric logs"""
+    replay_sample: str = setting(DEFAULT_SAMPLE, "the replay server's sample endpoint", env="BICNET_REPLAY_SAMPLE")
+    mlflow_uri: str | None = setting(None, "MLflow tracking URI (none: a SQLite store in the run dir)",
+                                     env="MLFLOW_TRACKING_URI")
+    experiment: str = setting("bicnet", "MLflow experiment name", env="BICNET_EXPERIMENT")
+    publish_every: int = setting(co.PUBLISH_EVERY, "updates between weight publications",
+                                 env="BICNET_PUBLISH_EVERY", low=1)
+    updates_per_insert: float | None = setting(None, "most updates per transition inserted (none: updates_per_step "
+                                               "/ num_envs; 0: no limit)", env="BICNET_UPDATES_PER_INSERT", low=0)
+    prefetch: int = setting(4, "minibatches the replay client prefetches", env="BICNET_PREFETCH", low=1)
+    torch_threads: int = setting(1, "CPU threads of torch: the networks are small and the cores are shared with "
+                                 "actors, where more threads make updates slower, not faster",
+                                 env="BICNET_TORCH_THREADS", low=1)
+    status_every: float = setting(1.0, "seconds between reads of the episode stream and writes of the status hash",
+                                  env="BICNET_STATUS_EVERY", low=0, open_low=True)
+    log_every: float = setting(5.0, "seconds between MLflow metric logs", env="BICNET_LOG_EVERY", low=0,
+                               open_low=True)
 
 
 class LearnerService:
@@ -417,30 +428,19 @@ class _Window:
         return out
 
 
+# the service settings that shape the training (not where things are: no URL goes into MLflow)
+PARAM_SETTINGS = ("publish_every", "updates_per_insert", "status_every", "log_every")
+
+
 def _params(cfg, settings: LearnerSettings) -> dict:
-    return {**cfgmod.to_dict(cfg), **{f"service.{k}": v for k, v in dataclasses.asdict(settings).items()}}
+    return {**cfgmod.to_dict(cfg), **{f"service.{k}": getattr(settings, k) for k in PARAM_SETTINGS}}
 
 
 # ---------------------------------------------------------------------- the command
 def add_arguments(p: argparse.ArgumentParser) -> None:
     cfgmod.add_cli_flags(p)
     co.add_redis_flag(p)
-    p.add_argument("--replay-sample", default=process.env_default("BICNET_REPLAY_SAMPLE", DEFAULT_SAMPLE),
-                   help="the replay server's sample endpoint (env BICNET_REPLAY_SAMPLE; default: %(default)s)")
-    p.add_argument("--mlflow-uri", default=process.env_default("MLFLOW_TRACKING_URI", None),
-                   help="MLflow tracking URI (env MLFLOW_TRACKING_URI; default: a SQLite store in the run dir)")
-    p.add_argument("--experiment", default=process.env_default("BICNET_EXPERIMENT", "bicnet"),
-                   help="MLflow experiment name (env BICNET_EXPERIMENT; default: %(default)s)")
-    p.add_argument("--publish-every", type=int, default=LearnerSettings.publish_every,
-                   help="updates between weight publications (default: %(default)s)")
-    p.add_argument("--updates-per-insert", type=float, default=None,
-                   help="most updates per transition inserted (default: updates_per_step / num_envs; 0: no limit)")
-    p.add_argument("--prefetch", type=int, default=4, help="minibatches the replay client prefetches (default: 4)")
-    p.add_argument("--torch-threads", type=int, default=process.env_default("BICNET_TORCH_THREADS", 1),
-                   help="CPU threads of torch (env BICNET_TORCH_THREADS; default: %(default)s: the networks are small "
-                        "and the cores are shared with actors, where more threads make updates slower, not faster)")
-    p.add_argument("--log-every", type=float, default=LearnerSettings.log_every,
-                   help="seconds between MLflow metric logs (default: %(default)s)")
+    st.add_flags(p, LearnerSettings)
 
 
 def config_from_args(args):
@@ -451,32 +451,27 @@ def config_from_args(args):
 
 
 def run(args) -> int:
-    if args.publish_every < 1:
-        raise ValueError(f"--publish-every must be at least 1, got {args.publish_every}")
-    if args.torch_threads < 1:
-        raise ValueError(f"--torch-threads must be at least 1, got {args.torch_threads}")
+    settings = st.from_args(LearnerSettings, args)
     cfg = config_from_args(args)
     cfgmod.resolve_device(cfg.device)  # a GPU this machine lacks: one error line, before anything starts
     process.setup_logging("learner")
     import torch
 
-    torch.set_num_threads(args.torch_threads)
+    torch.set_num_threads(settings.torch_threads)
     stop = process.stop_on_signals()
     from learner.tracking import Tracker, default_uri
     from replay.client import RemoteReplay
 
     Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
-    tracker = Tracker(args.mlflow_uri or default_uri(cfg.run_dir), args.experiment)
-    settings = LearnerSettings(publish_every=args.publish_every, updates_per_insert=args.updates_per_insert,
-                        log_every=args.log_every)
+    tracker = Tracker(settings.mlflow_uri or default_uri(cfg.run_dir), settings.experiment)
     coord = co.Coordinator(args.redis_url, namespace=args.namespace)
-    replay = RemoteReplay(args.replay_sample, prefetch=args.prefetch, timeout=SAMPLE_TIMEOUT)
+    replay = RemoteReplay(settings.replay_sample, prefetch=settings.prefetch, timeout=SAMPLE_TIMEOUT)
     service = LearnerService(cfg, coord, replay, tracker, settings)
     try:
         service.start()
         process.ready(f"learner ready: run {service.run_id} ({cfg.model} on {cfg.scenario}), MLflow run "
-                 f"{service.mlflow_run_id} at {tracker.uri}, {service.env_steps} env steps, weights version "
-                 f"{service.version}, redis {args.redis_url}, replay {args.replay_sample}")
+                      f"{service.mlflow_run_id} at {tracker.uri}, {service.env_steps} env steps, weights version "
+                      f"{service.version}, redis {args.redis_url}, replay {settings.replay_sample}")
         service.run(stop)
     finally:
         replay.close()

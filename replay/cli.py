@@ -1,20 +1,54 @@
 """``bicnet replay``: run the replay server until SIGTERM or SIGINT (then a last snapshot, exit 0).
 
-Every flag has an environment variable (the flag wins): BICNET_SCENARIO, BICNET_REPLAY_INGEST_BIND,
-BICNET_REPLAY_SAMPLE_BIND, BICNET_REPLAY_CAPACITY, BICNET_REPLAY_SNAPSHOT,
-BICNET_REPLAY_SNAPSHOT_EVERY. It prints one line starting "replay server ready" once it listens.
+Every setting (``ReplaySettings``) is a flag and an environment variable (the flag wins). It
+prints one line starting "replay server ready" once it listens.
 """
 
 from __future__ import annotations
 
 import argparse
 import threading
+from dataclasses import dataclass
 
-from control.process import env_default, ready, setup_logging, stop_on_signals
+from control import settings as st
+from control.process import ready, setup_logging, stop_on_signals
+from control.settings import setting
 from proto.transitions import ReplaySpec
 
 DEFAULT_INGEST_BIND = "tcp://*:5555"
 DEFAULT_SAMPLE_BIND = "tcp://*:5556"
+
+
+@dataclass
+class ReplaySettings:
+    """The replay server's settings (``control.settings``: each a flag and a variable)."""
+
+    scenario: str = setting("5m_vs_5m", "the combat whose transition shapes are accepted", env="BICNET_SCENARIO")
+    ingest: str = setting(DEFAULT_INGEST_BIND, "where actors send transitions", env="BICNET_REPLAY_INGEST_BIND")
+    sample: str = setting(DEFAULT_SAMPLE_BIND, "where learners sample", env="BICNET_REPLAY_SAMPLE_BIND")
+    capacity: int = setting(100_000, "transitions kept, oldest evicted first", env="BICNET_REPLAY_CAPACITY", low=1)
+    prioritized: bool = setting(False, "proportional prioritised sampling (PER)", env="BICNET_REPLAY_PRIORITIZED")
+    alpha: float = setting(0.6, "PER priority exponent", env="BICNET_REPLAY_ALPHA", low=0)
+    beta: float = setting(0.4, "PER importance-weight exponent", env="BICNET_REPLAY_BETA", low=0)
+    samples_per_insert: float | None = setting(None, "rate limiter: sampled transitions per inserted one (none: no "
+                                               "limit)", env="BICNET_REPLAY_SAMPLES_PER_INSERT", low=0,
+                                               open_low=True)
+    spi_tolerance: float | None = setting(None, "rate limiter band, in sampled transitions (none: 1000 x "
+                                          "samples-per-insert)", env="BICNET_REPLAY_SPI_TOLERANCE", low=0)
+    min_size_to_sample: int = setting(1, "sample requests wait until the replay holds this many transitions",
+                                      env="BICNET_REPLAY_MIN_SIZE_TO_SAMPLE", low=1)
+    snapshot: str | None = setting(None, "snapshot file (.npz), restored at start if it exists",
+                                   env="BICNET_REPLAY_SNAPSHOT")
+    snapshot_every: float | None = setting(None, "seconds between snapshots (none: only at shutdown)",
+                                           env="BICNET_REPLAY_SNAPSHOT_EVERY", low=0, open_low=True)
+    credit: int = setting(32, "batches an actor may have unacknowledged", env="BICNET_REPLAY_CREDIT", low=1)
+    max_message_mb: float = setting(64.0, "larger messages are refused (MB)", env="BICNET_REPLAY_MAX_MESSAGE_MB",
+                                    low=0, open_low=True)
+    seed: int = setting(0, "seed of the sampling", env="BICNET_REPLAY_SEED", low=0)
+
+    def check(self) -> None:
+        if self.snapshot_every is not None and self.snapshot is None:
+            raise ValueError("--snapshot-every needs --snapshot (or BICNET_REPLAY_SNAPSHOT): where to write it")
 
 
 def spec_for_scenario(scenario: str) -> ReplaySpec:
@@ -26,55 +60,26 @@ def spec_for_scenario(scenario: str) -> ReplaySpec:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default=env_default("BICNET_SCENARIO", "5m_vs_5m"),
-                   help="the combat whose transition shapes are accepted (env BICNET_SCENARIO; default: %(default)s)")
-    p.add_argument("--ingest", default=env_default("BICNET_REPLAY_INGEST_BIND", DEFAULT_INGEST_BIND),
-                   help="where actors send transitions (env BICNET_REPLAY_INGEST_BIND; default: %(default)s)")
-    p.add_argument("--sample", default=env_default("BICNET_REPLAY_SAMPLE_BIND", DEFAULT_SAMPLE_BIND),
-                   help="where learners sample (env BICNET_REPLAY_SAMPLE_BIND; default: %(default)s)")
-    p.add_argument("--capacity", type=int, default=int(env_default("BICNET_REPLAY_CAPACITY", 100_000)),
-                   help="transitions kept, oldest evicted first (env BICNET_REPLAY_CAPACITY; default: %(default)s)")
-    p.add_argument("--prioritized", action="store_true", help="proportional prioritised sampling (PER)")
-    p.add_argument("--alpha", type=float, default=0.6, help="PER priority exponent (default: %(default)s)")
-    p.add_argument("--beta", type=float, default=0.4, help="PER importance-weight exponent (default: %(default)s)")
-    p.add_argument("--samples-per-insert", type=float, default=None,
-                   help="rate limiter: sampled transitions per inserted one (default: no limit)")
-    p.add_argument("--spi-tolerance", type=float, default=None,
-                   help="rate limiter band, in sampled transitions (default: 1000 x samples-per-insert)")
-    p.add_argument("--min-size-to-sample", type=int, default=1,
-                   help="sample requests wait until the replay holds this many transitions (default: %(default)s)")
-    p.add_argument("--snapshot", default=env_default("BICNET_REPLAY_SNAPSHOT", None),
-                   help="snapshot file (.npz), restored at start if it exists (env BICNET_REPLAY_SNAPSHOT)")
-    p.add_argument("--snapshot-every", type=float, default=_float_or_none(env_default("BICNET_REPLAY_SNAPSHOT_EVERY",
-                                                                                      None)),
-                   help="seconds between snapshots (env BICNET_REPLAY_SNAPSHOT_EVERY; default: only at shutdown)")
-    p.add_argument("--credit", type=int, default=32, help="batches an actor may have unacknowledged (default: 32)")
-    p.add_argument("--max-message-mb", type=float, default=64.0,
-                   help="larger messages are refused (default: %(default)s MB)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sampling (default: %(default)s)")
-
-
-def _float_or_none(text):
-    return None if text in (None, "") else float(text)
+    st.add_flags(p, ReplaySettings)
 
 
 def run(args: argparse.Namespace) -> int:
     from replay.server import ReplayServer
 
+    settings = st.from_args(ReplaySettings, args)
     setup_logging("replay")
-    spec = spec_for_scenario(args.scenario)
-    if args.snapshot_every is not None and args.snapshot is None:
-        raise ValueError("--snapshot-every needs --snapshot (or BICNET_REPLAY_SNAPSHOT): where to write it")
+    spec = spec_for_scenario(settings.scenario)
     stop = stop_on_signals()
+    s = settings
     server = ReplayServer(
-        spec, args.capacity, args.ingest, args.sample, prioritized=args.prioritized, alpha=args.alpha, beta=args.beta,
-        samples_per_insert=args.samples_per_insert, spi_tolerance=args.spi_tolerance,
-        min_size_to_sample=args.min_size_to_sample, snapshot_path=args.snapshot, snapshot_every=args.snapshot_every,
-        credit=args.credit, max_message_bytes=int(args.max_message_mb * 2**20), seed=args.seed)
+        spec, s.capacity, s.ingest, s.sample, prioritized=s.prioritized, alpha=s.alpha, beta=s.beta,
+        samples_per_insert=s.samples_per_insert, spi_tolerance=s.spi_tolerance, min_size_to_sample=s.min_size_to_sample,
+        snapshot_path=s.snapshot, snapshot_every=s.snapshot_every, credit=s.credit,
+        max_message_bytes=int(s.max_message_mb * 2**20), seed=s.seed)
     restored = f", restored {len(server.table)} transitions from {server.restored_from}" if server.restored_from else ""
     ready(f"replay server ready: ingest {server.ingest_endpoint}, sample {server.sample_endpoint}, "
-          f"{args.scenario} ({spec.n_agents} agents, obs {spec.obs_dim}, action {spec.action_dim}), capacity "
-          f"{args.capacity}, {'prioritized' if args.prioritized else 'uniform'}{restored}")
+          f"{settings.scenario} ({spec.n_agents} agents, obs {spec.obs_dim}, action {spec.action_dim}), capacity "
+          f"{settings.capacity}, {'prioritized' if settings.prioritized else 'uniform'}{restored}")
     threading.Thread(target=lambda: (stop.wait(), server.stop(timeout=0)), daemon=True).start()
     server.serve_forever()  # returns after stop(): the last snapshot is written by then
     print(f"replay server stopped: {len(server.table)} transitions"
