@@ -74,9 +74,7 @@ def saturation_penalty(actor: nn.Module, actions: torch.Tensor, alive: torch.Ten
 
     The actor's sigmoid flattens out far from 0, where its gradient vanishes and an action pinned
     at a bound can no longer move; a small penalty on these logits keeps the policy where the
-    critic's gradient still reaches it. (A penalty only beyond |logit| 4, which would not pull the
-    attack entry toward the greedy threshold 0.5, learned nothing on 3m_vs_1sz in 20,000 steps,
-    where this one wins 0.98 at 16,000: docs/training.md.) Entries pinned at ``low`` on purpose
+    critic's gradient still reaches it (docs/training.md: what was tried instead). Entries pinned at ``low`` on purpose
     (dead agents, entries beyond a type's action size) sit at the clamp and get no gradient.
     Circular entries (``actor.periodic``) wrap around and have no saturated end: they are left out.
     """

@@ -6,79 +6,25 @@ reward itself (``done`` is always true, ``gamma = 0``) and the actor ascends ``�
 ``Learner`` that trains on combats. Rounds are fresh draws, so no replay is needed: each update
 learns from a new batch of rounds played with Gaussian exploration noise.
 
-The numbers are a Gaussian truncated to [-10, 10]. The paper does not give its width; we use
-``SIGMA = 1.8``, the width at which SL-MLP's error (the mean absolute sum of the others' numbers,
-``sqrt(2/π) · σ · sqrt(N - 1)``, 2.87 / 4.31 / 6.26) comes close to the paper's 2.82 / 4.31 / 6.71
-for 5 / 10 / 20 agents. At that width the truncation is at 5.6 σ and changes nothing measurable.
+The numbers are a Gaussian of width ``SIGMA`` truncated to [-10, 10]. Inside the training loop
+everything is in units of the target's spread ``s = SIGMA · sqrt(N)``: the networks see each number
+divided by ``SIGMA``, output a guess in units of ``s`` within ``[-ACTION_RANGE, ACTION_RANGE]``, and
+the critic regresses on ``-|a - target| / s``, so that one set of hyper-parameters serves every
+team size. ``GuessPolicy`` puts the scales back: raw numbers in, raw guesses out. The best policy
+of a run on fixed validation rounds is the one returned (``validate_every``), so a late collapse
+does not decide the result.
 
-Normalisation (what made training work). Inside the training loop everything is in units of the
-target's spread ``s = SIGMA · sqrt(N)`` (4.0 / 5.7 / 8.0 for 5 / 10 / 20 agents): the networks see
-each number divided by ``SIGMA`` (unit variance), output a guess in units of ``s`` within
-``[-ACTION_RANGE, ACTION_RANGE] = [-4, 4]`` (99.99 % of the sums; the env's own range, ``±10 N``,
-is ±12 to ±25 target stds, which put the whole useful range on a sliver of the sigmoid squash),
-and the critic regresses on ``-|a - target| / s``. The same hyper-parameters therefore serve every
-team size. ``GuessPolicy`` puts the scales back: it maps raw numbers to raw guesses.
+Models: ``sl_mlp`` (the paper's supervised baseline: a per-agent MLP of 10 hidden units, L1
+regression on the target, its own number only), ``ind`` (the same information, actor-critic),
+``commnet`` and ``bicnet`` (communicating actor-critics), ``gmezo`` (the greedy MDP with episodic
+zero-order exploration, ``networks.GMEZOCritic``; no action noise by default).
 
-Defaults (``Settings``), chosen by sweeps on 5 and 10 agents (docs/guessing.md has the figures):
+Pictures: ``plot_curves`` (``--plot``) draws the validation error against updates;
+``plot_messages`` (``--messages``) draws the paper's Figure 5 from a trained BiCNet.
 
-- ``reward``: ``-|a - t| / s``, the paper's metric. A squared reward (tried, raw and with the
-  state-only baseline ``t²`` added) made the critic's extrapolation push the actor to the edges
-  of its range and diverge.
-- ``critic_lr = 3e-3``, three times ``actor_lr = 1e-3`` (two time scales: the actor follows a
-  critic that has caught up), both decayed linearly to ``final_lr = 0.1`` of their value over the
-  run. With the critics' MLP head (``networks.BiCNetCritic``) the actor can move fast: on 5 agents
-  (2,000 updates) actor rates 1e-4 / 3e-4 / 1e-3 / 3e-3 gave 0.115 / 0.065 / 0.052 / 0.111, on
-  10 agents (5,000) 1e-4 / 1e-3 gave 0.094 / 0.047; a critic at 1e-3 learnt too slowly (0.22).
-  Equal rates of 1e-3 (the old default was 2e-3) did not learn in 1,500 updates. (Before the MLP
-  head the actor had to stay at 1e-4: faster ones drifted and diverged on 10 agents.)
-- exploration noise: Gaussian, std ``0.7 s`` at the start decaying geometrically to ``0.3 s``;
-  wide noise is what lets the critic see how Q_i depends on a_i (a constant 0.3 s: 0.63;
-  0.5 s: 0.45; 0.7 -> 0.3 s: 0.41 on 5 agents with 2,500 updates, with the old linear-head
-  critic; with the MLP head 0.5 -> 0.1 s gave 0.144 against 0.115).
-- ``hidden = 32``, ``batch = 128``: hidden 16 is cheaper but learns worse (0.54-1.07); hidden
-  48/64 learn a little more per update but cost more per update than they gain in a one-minute
-  budget; batch 64 or 256 did worse per second (swept with the old linear-head critic).
-- best-of-run: every ``validate_every = 100`` updates the greedy actor plays 1,000 fixed
-  validation rounds (their own seed; training, validation and test rounds never share a draw)
-  and the weights with the best validation reward are the ones returned, so a late collapse
-  of the actor-critic (seen on 10 agents) does not decide the result.
-- updates: 1,500 for 5 agents (0.058, about 35-50 s on this 2-core machine; 2,000: 0.052-0.054
-  over seeds 0-1, too close to the one-minute budget when the machine is busy), 5,000 for 10 and
-  20 agents (3,000: 0.105 and 0.70; 5,000: docs/guessing.md). Torch runs on one thread
-  (``threads = 1``): the networks are small and two threads were 4-20 times *slower* on the
-  shared 2-core machine. Table 2 with these defaults: BiCNet 0.06 / 0.07 / 0.17 for 5 / 10 / 20
-  agents (paper 0.52 / 0.97 / 3.12), CommNet 0.13 / 0.05 / 0.06. The actor's rate falls as 5 / N
-  beyond five agents (``actor_lr_for``): one rate for every size had given BiCNet 0.80 and
-  CommNet 0.63 on 20 agents.
-
-Models. ``sl_mlp``, the paper's supervised baseline, is a per-agent MLP with 10 hidden units
-trained by L1 regression on the target; it sees only its own number, so its best guess is that
-number (the others' median, zero), and its error is that of ignoring the others. ``ind`` is the
-same information trained by the actor-critic: the same bound. ``commnet`` and ``bicnet`` are the
-communicating actor-critics. ``gmezo`` is the greedy MDP (agent i sees agents 0..i, through the
-previous agent's action) with episodic zero-order exploration as ``networks.GMEZOCritic``
-documents: every round is an episode; at its start the critic's last layer gets a new random
-perturbation ``zo_scale · u``, the actor climbs the perturbed Q while the critic's own regression
-uses the clean Q (``Learner.update``), the round is played by the updated actor with *no* action
-noise, and the zero-order step ``w += zo_lr · (return - baseline) · u`` follows. Its forward-only
-communication bounds its error at the mean over agents of ``sqrt(2/π) σ sqrt(N - 1 - i)``;
-with no action noise its critic sees too little of how Q depends on the actions and it stays
-well above that bound (2.46 / 3.77 / 9.94 for 5 / 10 / 20 agents; with the old linear-head critic
-and actor 1e-4, ``gmezo_action_noise=True``, the other models' noise, brought 5 agents to it).
-
-Pictures. ``plot_curves`` (``--plot``) draws the validation error against updates: every
-communicating run starts on a plateau at the no-communication error, and BiCNet leaves it before
-CommNet on every team size and seed tried (docs/guessing.md). ``plot_messages`` (``--messages``)
-draws the paper's Figure 5 from a trained BiCNet: the forward message of agent 1, and of agents
-1-2, as its first principal component against the senders' numbers.
-
-History: the BiCNet critic used to end in one linear layer on the concatenated forward and
-backward GRU states, so ``Q_i`` was a sum ``f(forward_i) + g(backward_i)``, which cannot express
-``-|a_i - t|`` for an agent in the middle (neither half sees all the numbers). CommNet beat BiCNet
-then (0.09 against 0.43 on 5 agents); the critic now has an MLP head, as the paper's guessing-game
-network ("Bi-RNN ... followed by a MLP layer"), and every agent position learns alike.
+Why the defaults (``GuessSettings``) are what they are, the sweeps behind them, and the results:
+docs/guessing.md.
 """
-
 from __future__ import annotations
 
 import copy
@@ -122,8 +68,8 @@ PAPER_TABLE2 = {  # mean |action - target| ± std over 10,000 test steps
 
 
 @dataclass(frozen=True)
-class Settings:
-    """Training hyper-parameters (the module docstring says why these values)."""
+class GuessSettings:
+    """Training hyper-parameters (docs/guessing.md says why these values)."""
 
     batch: int = 128  # rounds per update
     hidden: int = 32
@@ -142,10 +88,10 @@ class Settings:
     threads: int = 1  # torch threads while training
 
 
-DEFAULTS = Settings()
+DEFAULTS = GuessSettings()
 
 
-def actor_lr_for(n_agents: int, settings: Settings = DEFAULTS) -> float:
+def actor_lr_for(n_agents: int, settings: GuessSettings = DEFAULTS) -> float:
     """The actor's learning rate for a team of ``n_agents``: ``actor_lr`` up to 5, times 5 / N beyond.
     The actor ascends the sum of N agents' Q values; at 20 agents the 5-agent rate overshot
     (BiCNet 0.80, CommNet 0.63; at a quarter of it 0.17 and 0.06: docs/guessing.md)."""
@@ -234,7 +180,7 @@ def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
 
 
 def train(model: str, n_agents: int, *, updates: int | None = None, seed: int = 0,
-          settings: Settings = DEFAULTS, on_update=None, on_validation=None) -> GuessPolicy:
+          settings: GuessSettings = DEFAULTS, on_update=None, on_validation=None) -> GuessPolicy:
     """Train ``model`` on the guessing game; returns the greedy policy in raw units.
     ``on_update(k)`` follows update k; ``on_validation(updates_done, error)`` every validation play."""
     threads = torch.get_num_threads()
@@ -246,7 +192,7 @@ def train(model: str, n_agents: int, *, updates: int | None = None, seed: int = 
         torch.set_num_threads(threads)
 
 
-def _train(model, n_agents, updates, seed, st: Settings, on_update, on_validation) -> GuessPolicy:
+def _train(model, n_agents, updates, seed, st: GuessSettings, on_update, on_validation) -> GuessPolicy:
     torch.manual_seed(seed)
     env = _env(n_agents, st.batch, (seed + 1) * TRAIN_SEED_STRIDE)
     scale = target_std(n_agents)
@@ -336,14 +282,14 @@ def reference_errors(n_agents: int, test_steps: int = TEST_STEPS, seed: int = TE
 
 
 def run_one(model: str, n_agents: int, *, updates: int | None = None, seed: int = 0, progress: bool = True,
-            label: str | None = None, settings: Settings = DEFAULTS) -> GuessResult:
+            label: str | None = None, settings: GuessSettings = DEFAULTS) -> GuessResult:
     """Train one model on one team size and test it (``train_and_test`` without the policy)."""
     return train_and_test(model, n_agents, updates=updates, seed=seed, progress=progress, label=label,
                           settings=settings)[0]
 
 
 def train_and_test(model: str, n_agents: int, *, updates: int | None = None, seed: int = 0, progress: bool = True,
-                   label: str | None = None, settings: Settings = DEFAULTS) -> tuple[GuessResult, GuessPolicy]:
+                   label: str | None = None, settings: GuessSettings = DEFAULTS) -> tuple[GuessResult, GuessPolicy]:
     """Train, then test on the 10,000 test rounds; the result and the trained (best of run) policy."""
     updates = updates or default_updates(n_agents)
     start = time.perf_counter()

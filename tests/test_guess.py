@@ -87,14 +87,14 @@ def test_policy_speaks_raw_units():
 
 def test_training_restores_torch_threads():
     torch.set_num_threads(2)
-    guess.train("ind", 3, updates=2, seed=0, settings=guess.Settings(threads=1, batch=8))
+    guess.train("ind", 3, updates=2, seed=0, settings=guess.GuessSettings(threads=1, batch=8))
     assert torch.get_num_threads() == 2
     torch.set_num_threads(1)
 
 
 def test_validation_returns_the_best_actor_seen():
     """With validation on, the returned actor scores the best validation reward of the run."""
-    st = guess.Settings(batch=16, validate_every=5, validation_rounds=200)
+    st = guess.GuessSettings(batch=16, validate_every=5, validation_rounds=200)
     torch.manual_seed(0)
     policy = guess.train("ind", 3, updates=30, seed=0, settings=st)
     v = guess._Validator(policy.actor, 3, 200)
@@ -159,7 +159,7 @@ def test_zero_order_steps_follow_the_rounds_return_and_resume_exactly():
 
 @pytest.mark.parametrize("model", ["gmezo", "ind", "commnet"])
 def test_every_rl_model_trains(model):
-    policy = guess.train(model, 3, updates=3, seed=0, settings=guess.Settings(batch=8, validate_every=1))
+    policy = guess.train(model, 3, updates=3, seed=0, settings=guess.GuessSettings(batch=8, validate_every=1))
     mean, std = guess.evaluate(policy, 3, test_steps=100)
     assert math.isfinite(mean) and math.isfinite(std)
 
@@ -221,9 +221,9 @@ def _png_size(path) -> tuple[int, int]:
 @pytest.fixture(scope="module")
 def curved_runs():
     """Two short runs with validation every 100 updates: SL-MLP on 3 agents, IND on 4."""
-    st = guess.Settings(validation_rounds=200)
+    st = guess.GuessSettings(validation_rounds=200)
     return [guess.run_one("sl_mlp", 3, updates=300, progress=False, settings=st),
-            guess.run_one("ind", 4, updates=200, progress=False, settings=guess.Settings(batch=32))]
+            guess.run_one("ind", 4, updates=200, progress=False, settings=guess.GuessSettings(batch=32))]
 
 
 @pytest.mark.slow(4)
@@ -292,7 +292,7 @@ def test_an_untrained_bicnet_does_not_add_up():
     """The same measure on fresh weights fails the test above: the untrained recurrent layer weighs
     the nearer agent twice as much (0.04 x1 + 0.08 x2 on seeds 0 and 1)."""
     torch.manual_seed(0)
-    fresh = guess.train("bicnet", 3, updates=1, seed=0, settings=guess.Settings(batch=8))
+    fresh = guess.train("bicnet", 3, updates=1, seed=0, settings=guess.GuessSettings(batch=8))
     two = guess.message_fits(fresh)[0][1]
     assert not ADDITIVE[0] < two.coefficients[1] / two.coefficients[0] < ADDITIVE[1]
 

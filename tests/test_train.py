@@ -129,7 +129,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
         assert "critic2" in saved["learner"] and "actor_average" in saved["learner"]
         assert whole.learner.averaged == 25  # 50 updates, an actor step every other one
     if model == "gmezo":  # rounds of episodes ended, and each moved the critic's last layer and its noise
-        assert whole.zero_order.baseline is not None and len(whole.episodes) >= cfg.num_envs
+        assert whole.updates.zero_order.baseline is not None and len(whole.episodes) >= cfg.num_envs
         assert whole.explorer.noise.sigma == 0.0  # parameter-space exploration: no OU noise
     if extra.get("circular_angle"):
         assert whole.learner.actor.periodic == (False, True, False)
