@@ -48,15 +48,16 @@ def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndar
     trainer and every actor process explore; entries marked ``periodic`` (the actor's circular
     angle) wrap around, the others are clipped.
 
-    Returns the ``StepResult`` and the transition batch of the step (the replay buffer's 7 fields).
-    Finished combats get their noise reset.
+    Returns the ``StepResult``, the transition batch of the step (the replay buffer's 7 fields) and
+    the greedy actions the noise was added to. Finished combats get their noise reset.
     """
-    action = add_noise(act(obs, alive), noise.sample(), env.action_space.low, env.action_space.high, periodic)
+    greedy = act(obs, alive)
+    action = add_noise(greedy, noise.sample(), env.action_space.low, env.action_space.high, periodic)
     r = env.step(action)
     batch = {"obs": obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
              "done": r.done & ~r.truncated, "alive": alive, "next_alive": r.next_alive}
     noise.reset(r.done)
-    return r, batch
+    return r, batch, greedy
 
 
 @dataclass(frozen=True)
@@ -76,11 +77,15 @@ class Explorer:
                  n_step: NStepTransitions):
         self.env, self.policy, self.noise, self.add, self.n_step = env, policy, noise, add, n_step
         self.obs, self.alive = env.observe(), env.alive
+        self.noise_flips = [0, 0]  # agent-steps whose attack decision the noise flipped, agent-steps acted
 
     def step(self, sigma: float) -> tuple[StepResult, Batch, list[FinishedEpisode]]:
         """One env step with noise ``sigma``: its result, its one-step transitions, the finished episodes."""
         self.noise.sigma = sigma
-        r, batch = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.periodic)
+        r, batch, greedy = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.periodic)
+        flipped = (greedy[..., 0] > 0.5) != (batch["action"][..., 0] > 0.5)
+        self.noise_flips[0] += int(flipped[self.alive].sum())
+        self.noise_flips[1] += int(self.alive.sum())
         ready = self.n_step.push(batch, r.done)
         if ready is not None:
             self.add(ready)
@@ -88,6 +93,12 @@ class Explorer:
         finished = [FinishedEpisode(bool(r.won[slot]), float(r.episode_return[slot]), int(r.length[slot]))
                     for slot in np.flatnonzero(r.done)]
         return r, batch, finished
+
+    def noise_flip_share(self) -> float | None:
+        """The share of agent-steps since the last call whose attack decision the noise flipped."""
+        flipped, acted = self.noise_flips
+        self.noise_flips = [0, 0]
+        return flipped / acted if acted else None
 
     # ------------------------------------------------------------------ save / restore
     def state_dict(self) -> dict:

@@ -46,3 +46,22 @@ def summary_lines(*, model: str, scenario: str, env_steps: int, total_steps: int
     if again:
         lines.append(f"look at the run again: {again}")
     return lines
+
+
+def evaluation_line(entry: dict) -> str:
+    """One evaluation and its diagnostics (``bicnet.diagnostics``) in one line of a run's output."""
+    d = entry.get("diagnostics") or {}
+
+    def pct(key: str) -> str:
+        value = d.get(key)
+        return "-" if value is None else f"{100 * value:.0f}%"
+
+    def num(key: str) -> str:
+        value = d.get(key)
+        return "-" if value is None or value != value else f"{value:+.2f}"
+
+    return (f"evaluation at {entry['env_steps']:,} env steps: win rate {entry['win_rate']:.2f} | Q {num('mean_q')} "
+            f"vs return {num('mean_return')} (bias {num('q_bias')}) | attack {pct('attack_share')}, near 0.5 "
+            f"{pct('near_threshold')}, flipped since last {pct('flip_share')}, saturated {pct('saturated')} | "
+            f"replay from won games {pct('replay_won_share')} | noise flips {pct('noise_flip_share')} of "
+            f"decisions (std {pct('noise_std')} of the range)")

@@ -30,9 +30,10 @@ import torch
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bicnet import config as cfgmod
+from bicnet import diagnostics
 from bicnet.agent import SERIAL_KEYS, build_env, build_learner
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from bicnet.evaluation import BEST_POLICY, BestPolicy, evaluate_policy, held_out_test
+from bicnet.evaluation import BEST_POLICY, EVAL_SEED, BestPolicy, evaluate_policy, held_out_test
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
 from bicnet.learning import UpdateLoop
 from bicnet.noise import OUNoise
@@ -40,8 +41,11 @@ from bicnet.nstep import NStepTransitions
 from bicnet.outputs import output_dir
 from bicnet.plots import plot_curve
 from bicnet.replay_buffer import UniformReplay
-from bicnet.report import summary_lines
+from bicnet.report import evaluation_line, summary_lines
+from combat.env import CombatEnv
 from proto.transitions import ReplaySpec
+
+DIAGNOSTIC_GAMES = 20  # greedy games of the actor for the critic's bias, games of the built-in AI for the probe
 
 
 class SerialTrainer:
@@ -67,6 +71,7 @@ class SerialTrainer:
         self.best = BestPolicy(Path(cfg.run_dir) / BEST_POLICY)  # the policy of the best evaluation so far
         self.test: dict | None = None  # the held-out test of the final and the best policy, once the run is done
         self.stopped_early = False  # by Ctrl-C
+        self.probe: diagnostics.DecisionProbe | None = None  # fixed states, for the decisions' flips
 
     # ------------------------------------------------------------------ one iteration
     def step(self) -> dict | None:
@@ -84,6 +89,31 @@ class SerialTrainer:
                 metrics = asdict(self.updates.update(self.env_steps))
         return metrics
 
+    def diagnose(self) -> dict:
+        """The run's diagnostics now (``bicnet.diagnostics``): the critic against the returns that
+        followed, the delivered policy's decisions on fixed states, the replay, the noise."""
+        cfg = self.cfg
+        games = CombatEnv(cfg.scenario, DIAGNOSTIC_GAMES, seed=EVAL_SEED, frame_skip=cfg.frame_skip,
+                          max_steps=cfg.max_steps, reward=cfg.reward, reward_k=cfg.reward_k, auto_reset=False)
+        probe, space = self.decision_probe(), self.env.action_space
+        return {**diagnostics.q_bias(self.learner, games, cfg.gamma, DIAGNOSTIC_GAMES),
+                **diagnostics.policy_stats(self.learner.delivered, probe.obs, probe.alive, space.low, space.high,
+                                           self.learner.actor.periodic),
+                "flip_share": probe.flip_share(self.learner.delivered),
+                "replay_won_share": diagnostics.won_share(self.episodes, len(self.replay)),
+                "noise_flip_share": self.explorer.noise_flip_share(),
+                "noise_std": diagnostics.ou_stationary_std(cfg.ou_theta, self.explorer.noise.sigma)}
+
+    def decision_probe(self) -> diagnostics.DecisionProbe:
+        """The fixed states on which the attack decisions of successive evaluations are compared:
+        those of games of the built-in AI (made at the first call)."""
+        if self.probe is None:
+            cfg = self.cfg
+            self.probe = diagnostics.DecisionProbe.of_scripted_games(
+                CombatEnv(cfg.scenario, DIAGNOSTIC_GAMES, seed=EVAL_SEED, frame_skip=cfg.frame_skip,
+                          max_steps=cfg.max_steps, auto_reset=False))
+        return self.probe
+
     def recent_win_rate(self, window: int = TRAIN_WINDOW) -> float | None:
         recent = self.episodes[-window:]
         return float(np.mean([e["won"] for e in recent])) if recent else None
@@ -92,7 +122,8 @@ class SerialTrainer:
     def state_dict(self) -> dict:
         return {**self.updates.state_dict(), **self.explorer.state_dict(), "replay": self.replay.state_dict(),
                 "env_steps": self.env_steps, "episodes": self.episodes, "evaluations": self.evaluations,
-                "best_policy": self.best.state_dict()}
+                "best_policy": self.best.state_dict(),
+                "probe_decisions": None if self.probe is None else self.probe.last}
 
     def load_state_dict(self, state: dict) -> None:
         self.updates.load_state_dict(state)
@@ -102,6 +133,8 @@ class SerialTrainer:
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
         if state.get("best_policy") is not None:  # older checkpoints: no best kept yet
             self.best.load_state_dict(state["best_policy"], self.cfg)
+        if state.get("probe_decisions") is not None:  # the flips go on counting from the saved decisions
+            self.decision_probe().last = np.asarray(state["probe_decisions"])
 
 
 # ---------------------------------------------------------------------- the command
@@ -130,7 +163,7 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
         while trainer.env_steps < total and not stop.is_set():
             metrics = trainer.step() or metrics
             if trainer.env_steps >= next_eval or trainer.env_steps >= total:
-                _evaluate(trainer, run_dir)
+                bar.console.print(evaluation_line(_evaluate(trainer, run_dir)))
                 next_eval += cfg.eval_every
             if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
                 save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
@@ -180,15 +213,18 @@ def _stop_at_a_step_boundary():
         signal.signal(signal.SIGINT, previous)
 
 
-def _evaluate(trainer: SerialTrainer, run_dir: Path) -> None:
-    """An evaluation of the delivered policy now: recorded, offered as the best, drawn and written."""
+def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
+    """An evaluation of the delivered policy now, with the run's diagnostics: recorded, offered as
+    the best, drawn and written; the evaluation's entry."""
     cfg = trainer.cfg
     win = evaluate_policy(trainer.learner.delivered, cfg, cfg.eval_episodes)
-    trainer.evaluations.append({"env_steps": trainer.env_steps, "win_rate": win})
+    entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose()}
+    trainer.evaluations.append(entry)
     if cfg.keep_best:
         trainer.best.offer(win, trainer.env_steps, cfg, trainer.learner.policy)
     plot_curve(trainer, run_dir / "win_rate.png")
     (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
+    return entry
 
 
 def _learning_info(metrics: dict | None) -> str:

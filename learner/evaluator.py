@@ -26,15 +26,19 @@ from pathlib import Path
 
 import proto
 from bicnet import config as cfgmod
+from bicnet import diagnostics
 from bicnet.agent import build_env, build_policy
 from bicnet.checkpoint import CheckpointError
 from bicnet.evaluation import BEST_POLICY, EVAL_SEED, TEST_RESULT, BestPolicy, evaluate_policy, held_out_test
+from combat.env import CombatEnv
 from control import coordination as co
 from control import process
 from control import settings as st
 from control.settings import setting
 
 log = logging.getLogger("bicnet.evaluator")
+
+PROBE_GAMES = 20  # games of the built-in AI whose states the decisions are compared on
 
 
 def record_greedy_episode(policy, cfg, path: str | Path, *, seed: int = EVAL_SEED, scale: float = 0.6) -> Path:
@@ -63,6 +67,7 @@ class Evaluator:
         self.best = BestPolicy(self.out_dir / BEST_POLICY)  # the policy of the best evaluation so far
         self._pick_up_saved_best()
         self.test: dict | None = None  # the held-out test of the final and the best policy, once the run is done
+        self.probe: diagnostics.DecisionProbe | None = None  # fixed states, for the decisions' flips
 
     def _pick_up_saved_best(self) -> None:
         """The best a previous evaluator of this same run kept, so that a restart does not forget it."""
@@ -107,6 +112,7 @@ class Evaluator:
                 tracker.log_artifact(path, "eval")
         if self.cfg.keep_best:
             self._keep_if_best(win, env_steps, weights.version)
+        self._log_diagnostics(env_steps)
         result = {"version": weights.version, "env_steps": env_steps, "win_rate": win, "episodes": self.episodes,
                   "gif": gif}
         self.coord.report_eval(**result)
@@ -115,6 +121,22 @@ class Evaluator:
         log.info("weights version %d (%d env steps): win rate %.2f over %d greedy games", weights.version,
                  env_steps, win, self.episodes)
         return result
+
+    def _log_diagnostics(self, env_steps: int) -> None:
+        """The policy's decisions on fixed states (``bicnet.diagnostics``) to MLflow, ``diagnostics/``."""
+        tracker = self._tracker()
+        if tracker is None:
+            return
+        if self.probe is None:  # games of the built-in AI: states a combat passes through
+            cfg = self.cfg
+            self.probe = diagnostics.DecisionProbe.of_scripted_games(CombatEnv(
+                cfg.scenario, PROBE_GAMES, seed=EVAL_SEED, frame_skip=cfg.frame_skip, max_steps=cfg.max_steps,
+                auto_reset=False))
+        space = build_env(self.cfg, 1, seed=0, stochastic_attack=False).action_space
+        stats = diagnostics.policy_stats(self.policy, self.probe.obs, self.probe.alive, space.low, space.high,
+                                         self.policy.periodic)
+        stats["flip_share"] = self.probe.flip_share(self.policy)
+        tracker.log_metrics({f"diagnostics/{k}": v for k, v in stats.items()}, step=env_steps)
 
     def _keep_if_best(self, win: float, env_steps: int, version: int) -> None:
         if self.best.offer(win, env_steps, self.cfg, self.policy.network, run_id=self.run_id,

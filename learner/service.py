@@ -38,6 +38,7 @@ import numpy as np
 
 import proto
 from bicnet import config as cfgmod
+from bicnet.diagnostics import won_share
 from bicnet.exploration import TRAIN_WINDOW
 from control import coordination as co
 from control import process
@@ -323,6 +324,7 @@ class LearnerService:
             "episode_length": float(np.mean([e["length"] for e in recent])) if recent else None,
             "replay_size": self.replay_size(), "updates": self.learner.updates, "weights_version": self.version,
             "nonfinite_refused": self.nonfinite_refused,
+            "replay_won_share": won_share(self.episodes, self.replay_size() or 0),
         })
         try:
             metrics.update(self.actor_numbers())

@@ -34,7 +34,7 @@ METRIC_NAMES = {
     **{k: f"service/{k}" for k in ("env_steps_s", "updates_s", "updates", "weights_version", "replay_size",
                                    "replay_wait_share", "actors_alive", "weights_lag", "nonfinite_refused")},
     "train_win_rate": "training/win_rate", "episode_return": "training/episode_return",
-    "episode_length": "training/episode_length",
+    "episode_length": "training/episode_length", "replay_won_share": "training/replay_won_share",
 }
 
 
@@ -59,7 +59,12 @@ Training of a multiagent policy on a combat scenario; every metric's step is env
   waiting for it), `actors_alive`, `weights_lag` (versions the actors act behind the learner),
   `nonfinite_refused` (weights versions not published because a tensor was not finite: should stay 0).
 - `training/`: `win_rate`, `episode_return`, `episode_length` of the actors' training episodes (with
-  exploration noise), over the last 100.
+  exploration noise), over the last 100; `replay_won_share`, the share of the replay's transitions
+  from won episodes.
+- `diagnostics/` (the evaluator, on fixed states from games of the built-in AI): `attack_share`,
+  `near_threshold` (attack decisions within 0.1 of the 0.5 threshold), `flip_share` (decisions
+  changed since the last evaluation), `saturated` (action entries whose pre-sigmoid value is beyond
+  +-4), `mean_abs_logit`.
 
 Artifacts: `eval/` a GIF per evaluation and the held-out test, `best/` the best policy, `checkpoints/`,
 `model/` the final checkpoint, `win_rate.png` the curve.

@@ -55,7 +55,9 @@ def test_explore_returns_a_transition_batch_that_fits_the_replay():
     noise = OUNoise((4, env.n_agents, space.size), theta=0.15, sigma=5.0, seed=0)  # huge: clipping must hold
     obs, alive = env.observe(), env.alive
     for _ in range(15):  # past max_steps: some combats end and restart
-        r, batch = explore(env, lambda o, m: np.zeros((4, env.n_agents, space.size), np.float32), noise, obs, alive)
+        r, batch, greedy = explore(env, lambda o, m: np.zeros((4, env.n_agents, space.size), np.float32), noise,
+                                   obs, alive)
+        assert (greedy == 0).all()  # what the noise was added to
         assert check_batch(batch, ReplaySpec(env.n_agents, env.obs_dim, space.size)) == 4
         assert (batch["action"] >= space.low).all() and (batch["action"] <= space.high).all()
         assert batch["obs"] is obs and np.array_equal(batch["next_obs"], r.next_obs)

@@ -1,0 +1,104 @@
+"""The diagnostics a run measures at every evaluation (``bicnet.diagnostics``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bicnet import config as cfgmod
+from bicnet import diagnostics
+from bicnet.agent import build_learner
+from bicnet.noise import OUNoise
+from combat.actions import ACTION_HIGH, ACTION_LOW
+from combat.env import CombatEnv
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+LOW, HIGH = ACTION_LOW[:3], ACTION_HIGH[:3]
+
+
+class FixedPolicy:
+    """A policy whose actions are given: (B, N, A), the same whatever it is shown."""
+
+    def __init__(self, actions: np.ndarray):
+        self.actions = actions
+
+    def act(self, obs, alive):
+        return self.actions
+
+
+def test_logits_invert_the_actors_squash():
+    z = np.array([[-5.0, 0.0, 3.0]], np.float32)
+    actions = LOW + (HIGH - LOW) / (1 + np.exp(-z))
+    np.testing.assert_allclose(diagnostics.logits(actions, LOW, HIGH), z, atol=1e-4)
+
+
+def test_policy_stats_count_the_living_agents_decisions():
+    actions = np.array([[[0.55, 0.0, 0.5], [0.9, 0.999, 0.5], [0.2, 0.0, 0.5]]], np.float32)  # 1 combat, 3 agents
+    alive = np.array([[True, True, False]])
+    stats = diagnostics.policy_stats(FixedPolicy(actions), None, alive, LOW, HIGH)
+    assert stats["attack_share"] == 1.0  # both living agents attack; the dead one is not counted
+    assert stats["near_threshold"] == 0.5  # 0.55 is within 0.1 of 0.5, 0.9 is not
+    assert stats["saturated"] == pytest.approx(1 / 6)  # the angle 0.999 (logit 7.6) of 6 entries
+    periodic = np.array([False, True, False])
+    assert diagnostics.policy_stats(FixedPolicy(actions), None, alive, LOW, HIGH, periodic)["saturated"] == 0.0
+
+
+def test_the_probe_counts_decisions_that_changed_since_the_last_call():
+    alive = np.array([[True, True], [True, False]])
+    probe = diagnostics.DecisionProbe(np.zeros((2, 2, 1), np.float32), alive)
+    first = np.array([[[0.9], [0.1]], [[0.9], [0.9]]], np.float32)
+    assert probe.flip_share(FixedPolicy(first)) is None  # nothing to compare with yet
+    second = first.copy()
+    second[0, 1, 0] = 0.8  # one of the three living decisions flips
+    second[1, 1, 0] = 0.1  # a dead agent's does not count
+    assert probe.flip_share(FixedPolicy(second)) == pytest.approx(1 / 3)
+    assert probe.flip_share(FixedPolicy(second)) == 0.0
+
+
+def test_the_probe_of_scripted_games_holds_states_of_every_game():
+    env = CombatEnv("3m_vs_1sz", 3, seed=5, auto_reset=False, max_steps=40)
+    probe = diagnostics.DecisionProbe.of_scripted_games(env, every=4)
+    assert probe.obs.shape[1:] == (3, env.obs_dim) and probe.alive.shape == probe.obs.shape[:2]
+    assert len(probe.obs) >= 3 and len(probe.obs) <= 3 * (40 // 4 + 1)
+
+
+def test_the_critics_bias_is_its_q_against_the_returns_that_followed(tmp_path):
+    """With gamma 0 the return of a step is its reward: a critic made to say a constant c has a
+    bias of c minus the mean scaled reward of the same games, played again here."""
+    cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "hidden": 16, "max_steps": 200, "run_dir": str(tmp_path)})
+    env = CombatEnv(cfg.scenario, 4, seed=9, max_steps=200, auto_reset=False)
+    torch.manual_seed(0)
+    learner = build_learner(cfg, env)
+    with torch.no_grad():
+        for p in learner.critic.parameters():
+            p.zero_()
+        learner.critic.head.copies[0][-1].bias.fill_(2.0)
+    got = diagnostics.q_bias(learner, env, gamma=0.0, episodes=4)
+    replay = CombatEnv(cfg.scenario, 4, seed=9, max_steps=200, auto_reset=False)
+    obs, alive, rewards, done, finished = replay.observe(), replay.alive, [], np.zeros(4, bool), np.zeros(4, bool)
+    while not done.all():
+        step = replay.step(learner.act(obs, alive))
+        rewards.append((learner.reward_scale * step.reward)[alive & ~done[:, None]])
+        finished |= step.done & ~step.truncated & ~done
+        done |= step.done
+        obs, alive = step.obs, step.alive
+    assert finished.all(), "the untrained Marines lose every game within the step limit: every step counts"
+    assert got["mean_q"] == pytest.approx(2.0)
+    assert got["mean_return"] == pytest.approx(float(np.concatenate(rewards).mean()), rel=1e-5)
+    assert got["q_bias"] == pytest.approx(got["mean_q"] - got["mean_return"])
+
+
+def test_the_replays_won_share_counts_the_newest_transitions():
+    episodes = [{"won": True, "length": 50}, {"won": False, "length": 30}, {"won": True, "length": 20}]
+    assert diagnostics.won_share(episodes, 1000) == pytest.approx(70 / 100)
+    assert diagnostics.won_share(episodes, 40) == pytest.approx(20 / 40)  # the newest 20 won, 20 of 30 lost
+    assert diagnostics.won_share([], 10) is None
+
+
+def test_the_ou_noises_stationary_std_is_what_the_noise_does():
+    noise = OUNoise((20_000,), theta=0.15, sigma=0.1, seed=0)
+    for _ in range(200):  # about 30 / theta: long past the start at mu
+        x = noise.sample()
+    assert float(x.std()) == pytest.approx(diagnostics.ou_stationary_std(0.15, 0.1), rel=0.03)
