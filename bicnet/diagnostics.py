@@ -101,7 +101,7 @@ def q_bias(learner, env, gamma: float, episodes: int) -> dict:
         returns[t] = running
     keep = m & finished[None, :, None]
     if not keep.any():
-        return {"mean_q": math.nan, "mean_return": math.nan, "q_bias": math.nan}
+        return {"mean_q": None, "mean_return": None, "q_bias": None}  # JSON has no NaN
     return {"mean_q": float(q[keep].mean()), "mean_return": float(returns[keep].mean()),
             "q_bias": float((q[keep] - returns[keep]).mean())}
 

@@ -117,7 +117,15 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, mode
     assert [e["env_steps"] for e in a.pop("evaluations")] == [64]
     assert a.pop("best_policy")["record"]["env_steps"] == 64
     assert b.pop("best_policy")["record"]["env_steps"] in (32, 64)
-    assert whole.evaluations[-1] == resumed.evaluations[-1]
+    # ... except what counts since the previous evaluation, which the split run had at 32 steps
+    since_last = ("flip_share", "noise_flip_share")
+    last_whole, last_resumed = (dict(e, diagnostics=dict(e["diagnostics"])) for e in
+                                (whole.evaluations[-1], resumed.evaluations[-1]))
+    for key in since_last:
+        last_whole["diagnostics"].pop(key), last_resumed["diagnostics"].pop(key)
+    assert last_whole == last_resumed
+    assert whole.evaluations[-1]["diagnostics"]["flip_share"] is None  # its first evaluation
+    assert resumed.evaluations[-1]["diagnostics"]["flip_share"] is not None  # counted from the saved decisions
     assert_same(a, b)  # actor, critic, targets, Adam, replay, noise, RNGs, env and combats, episodes
     assert_same_env(whole.env, resumed.env)
     # and the checkpoint the resumed run wrote at its end holds that state
