@@ -59,6 +59,8 @@ class TrainConfig:
     """K, the nearest allies and enemies each agent's 'local' reward counts"""
     stochastic_attack: bool = False
     """training actions attack with probability action[0] (else when action[0] > 0.5, like the greedy policy)"""
+    executed_decisions: bool = False
+    """explore and store the attack and mode entries as the 0 or 1 the engine executes (the critic learns both)"""
 
     # --- model ---
     model: Literal["bicnet", "commnet", "ind", "fc", "gmezo"] = "bicnet"

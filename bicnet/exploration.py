@@ -43,16 +43,21 @@ def add_noise(action: np.ndarray, noise: np.ndarray, low, high, periodic=None) -
     return np.clip(noisy, low, high).astype(np.float32)
 
 
-def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray, periodic=None):
+def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray, periodic=None,
+            executed_decisions: bool = False):
     """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges, as the serial
     trainer and every actor process explore; entries marked ``periodic`` (the actor's circular
-    angle) wrap around, the others are clipped.
+    angle) wrap around, the others are clipped. With ``executed_decisions`` the decision entries
+    (attack, mode) are stepped and stored as the 0 or 1 the engine executes: the critic then learns
+    the value of each choice, not a step at 0.5 that has no slope away from it.
 
     Returns the ``StepResult``, the transition batch of the step (the replay buffer's 7 fields) and
     the greedy actions the noise was added to. Finished combats get their noise reset.
     """
     greedy = act(obs, alive)
     action = add_noise(greedy, noise.sample(), env.action_space.low, env.action_space.high, periodic)
+    if executed_decisions:
+        action = env.action_space.as_executed(action, stochastic=env.stochastic_attack)
     r = env.step(action)
     batch = {"obs": obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
              "done": r.done & ~r.truncated, "alive": alive, "next_alive": r.next_alive}
@@ -74,15 +79,17 @@ class Explorer:
     the transition batches; ``n_step`` makes n-step transitions of them."""
 
     def __init__(self, env: CombatEnv, policy: Policy, noise: OUNoise, add: Callable[[Batch], Any],
-                 n_step: NStepTransitions):
+                 n_step: NStepTransitions, executed_decisions: bool = False):
         self.env, self.policy, self.noise, self.add, self.n_step = env, policy, noise, add, n_step
+        self.executed_decisions = executed_decisions  # ``explore``'s
         self.obs, self.alive = env.observe(), env.alive
         self.noise_flips = [0, 0]  # agent-steps whose attack decision the noise flipped, agent-steps acted
 
     def step(self, sigma: float) -> tuple[StepResult, Batch, list[FinishedEpisode]]:
         """One env step with noise ``sigma``: its result, its one-step transitions, the finished episodes."""
         self.noise.sigma = sigma
-        r, batch, greedy = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.periodic)
+        r, batch, greedy = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.periodic,
+                                    self.executed_decisions)
         flipped = (greedy[..., 0] > 0.5) != (batch["action"][..., 0] > 0.5)
         self.noise_flips[0] += int(flipped[self.alive].sum())
         self.noise_flips[1] += int(self.alive.sum())

@@ -27,6 +27,7 @@ from combat import kernels, rng
 from combat.engine import ATTACK, HOLD, LOAD, MOVE, SIEGE, UNLOAD, UNSIEGE, Combat, Commands
 
 ACTION_NAMES = ("act", "angle", "distance", "mode")
+DECISION_NAMES = ("act", "mode")  # read as yes/no: above 0.5 or not
 ACTION_LOW = np.array([0.0, -1.0, 0.0, 0.0], np.float32)
 ACTION_HIGH = np.array([1.0, 1.0, 1.0, 1.0], np.float32)
 _INF = np.float32(np.inf)
@@ -53,6 +54,19 @@ class ActionSpace:
     @property
     def high(self) -> np.ndarray:
         return ACTION_HIGH[: self.size]
+
+    @property
+    def decisions(self) -> np.ndarray:
+        """(A,) bool: the entries the engine reads as a yes/no at 0.5 (``act``, ``mode``)."""
+        return np.array([name in DECISION_NAMES for name in ACTION_NAMES[: self.size]])
+
+    def as_executed(self, actions: np.ndarray, *, stochastic: bool = False) -> np.ndarray:
+        """``actions`` with each decision entry replaced by the 0 or 1 that the engine executes for it
+        (``> 0.5``); with ``stochastic`` (the attack drawn from ``act``) the ``act`` entry is kept."""
+        snap = self.decisions.copy()
+        if stochastic:
+            snap[0] = False
+        return np.where(snap, (actions > 0.5).astype(actions.dtype), actions)
 
     @property
     def periodic(self) -> np.ndarray:

@@ -63,7 +63,7 @@ class SerialTrainer:
                         seed=cfg.seed)
         self.replay = UniformReplay(cfg.replay_size, ReplaySpec(self.env.n_agents, self.env.obs_dim, space.size))
         self.explorer = Explorer(self.env, self.learner.exploring, noise, self.replay.insert,
-                                 NStepTransitions(cfg.n_step, cfg.gamma))
+                                 NStepTransitions(cfg.n_step, cfg.gamma), cfg.executed_decisions)
         self.updates = UpdateLoop(cfg, self.learner, self.replay)
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
