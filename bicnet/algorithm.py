@@ -91,7 +91,7 @@ class Learner:
                  gamma: float = 0.99, tau: float = 0.01, device: str | torch.device = "cpu",
                  reward_scale: float = 1.0, grad_clip: float | None = None, action_reg: float = 0.0,
                  critic2: nn.Module | None = None, target_noise: float = 0.0, target_noise_clip: float = 0.25,
-                 policy_delay: int = 1, policy_average: float = 0.0):
+                 policy_delay: int = 1, policy_average: float = 0.0, decisions=None):
         """``reward_scale`` multiplies every reward before the critic sees it (Eq. 1 rewards are
         hundredths per step); ``grad_clip`` caps each network's gradient norm; ``action_reg``
         weighs ``saturation_penalty`` in the actor's loss. TD3's stabilisers: ``critic2``, a second
@@ -100,6 +100,9 @@ class Learner:
         on ``a'(s')`` as a fraction of each entry's range, clipped at ``± target_noise_clip`` of it;
         ``policy_delay``: critic updates per actor update (and per soft update of the targets).
         ``policy_average``: the rate of the weight average that ``policy`` returns (0: the actor).
+        ``decisions`` (A bools, or None): entries that the replay holds as the executed 0 or 1 (the
+        attack decision); the target action's are snapped the same way, so that Q' values the
+        choice the target policy would execute.
         The defaults change nothing."""
         if not 0.0 <= policy_average < 1.0:
             raise ValueError(f"policy_average must be in [0, 1), got {policy_average}")
@@ -131,6 +134,8 @@ class Learner:
         self.base_lr = {self.actor_opt: float(actor_lr), self.critic_opt: float(critic_lr)}
         if self.critic2_opt is not None:
             self.base_lr[self.critic2_opt] = float(critic_lr)
+        self.decision_mask = (None if decisions is None or not np.any(decisions) else
+                              torch.as_tensor(np.asarray(decisions, bool), device=self.device))
         self.updates = 0
         self._last_actor = (0.0, 0.0)  # (loss, grad norm) of the latest actor step, reported between them
 
@@ -194,6 +199,8 @@ class Learner:
             next_action = self.actor_target(b["next_obs"], b["next_alive"])
             if self.target_noise:
                 next_action = self._smoothed(next_action, b["next_alive"])
+            if self.decision_mask is not None:  # as exploration executed and stored them
+                next_action = torch.where(self.decision_mask, (next_action > 0.5).float(), next_action)
             next_q = self.critic_target(b["next_obs"], next_action, b["next_alive"])
             if self.critic2_target is not None:
                 next_q = torch.minimum(next_q, self.critic2_target(b["next_obs"], next_action, b["next_alive"]))
