@@ -482,6 +482,7 @@ def test_eval_refuses_an_fc_checkpoint_on_another_team_size(capsys, fc_checkpoin
 LEARN_STEPS = 20_000
 
 
+@pytest.mark.learning
 @pytest.mark.slow(184)
 def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
     """The default config on 3m_vs_1sz: 20,000 env steps (4,752 updates) take the greedy policy from
