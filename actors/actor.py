@@ -74,7 +74,8 @@ class ActorWorker:
         shape = (self.cfg.num_envs, self.env.n_agents, self.env.action_space.size)
         noise = OUNoise(shape, theta=self.cfg.ou_theta, sigma=self.cfg.ou_sigma, seed=self.seed)
         self.explorer = Explorer(self.env, self.policy, noise, self.send,
-                                 NStepTransitions(self.cfg.n_step, self.cfg.gamma), self.cfg.executed_decisions)
+                                 NStepTransitions(self.cfg.n_step, self.cfg.gamma), self.cfg.executed_decisions,
+                                 self.cfg.decision_flip)
         self.weights_version = -1  # -1: the network's random initialisation, never published
         self.env_steps = 0
         self.episodes = 0

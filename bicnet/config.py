@@ -61,6 +61,8 @@ class TrainConfig:
     """training actions attack with probability action[0] (else when action[0] > 0.5, like the greedy policy)"""
     executed_decisions: bool = False
     """explore and store the attack and mode entries as the 0 or 1 the engine executes (the critic learns both)"""
+    decision_flip: float = 0.0
+    """with executed_decisions: share of agent-steps in which exploration takes the other decision, in stretches"""
 
     # --- model ---
     model: Literal["bicnet", "commnet", "ind", "fc", "gmezo"] = "bicnet"
@@ -264,6 +266,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
     need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
     need(0 <= cfg.policy_average < 1, f"policy_average must be in [0, 1), got {cfg.policy_average}")
+    need(0 <= cfg.decision_flip < 0.5, f"decision_flip must be in [0, 0.5), got {cfg.decision_flip}")
     for name in ("reward_scale", "grad_clip", "action_reg", "zo_scale", "zo_lr", "target_noise", "target_noise_clip"):
         value = getattr(cfg, name)
         need(math.isfinite(value) and value >= 0, f"{name} must be a number >= 0, got {value}")

@@ -9,15 +9,13 @@
   evaluation, on the same states;
 - ``replay_won_share``: the share of the replay's transitions that come from won episodes;
 - the exploration noise against the action's scale: the OU noise's stationary std as a share of
-  each entry's range, and the share of agent-steps whose attack decision the noise flipped
+  each entry's range (``OUNoise.stationary_std``), and the share of agent-steps whose attack decision the noise flipped
   (``Explorer.noise_flip_share``).
 
 docs/training.md says what they showed.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import torch
@@ -117,8 +115,3 @@ def won_share(episodes: list[dict], capacity: int) -> float | None:
         if total >= capacity:
             break
     return won / total if total else None
-
-
-def ou_stationary_std(theta: float, sigma: float) -> float:
-    """The stationary std of ``x <- x + theta (mu - x) + sigma N(0, 1)``, as a share of the range."""
-    return sigma / math.sqrt(2 * theta - theta * theta) if 0 < theta < 2 else math.inf

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -43,21 +44,38 @@ def add_noise(action: np.ndarray, noise: np.ndarray, low, high, periodic=None) -
     return np.clip(noisy, low, high).astype(np.float32)
 
 
+def decision_flips(noise: OUNoise, sample: np.ndarray, share: float) -> np.ndarray:
+    """Where exploration takes the other decision: where the OU process is beyond the quantile that
+    it exceeds ``share`` of the time, so in stretches of steps (a retreat lasts), at a rate that does
+    not hang on how sure the policy is. None where there is nothing to flip."""
+    if share <= 0 or noise.sigma <= 0:
+        return None
+    return sample / noise.stationary_std > NormalDist().inv_cdf(1.0 - share)
+
+
 def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray, periodic=None,
-            executed_decisions: bool = False):
+            executed_decisions: bool = False, decision_flip: float = 0.0):
     """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges, as the serial
     trainer and every actor process explore; entries marked ``periodic`` (the actor's circular
     angle) wrap around, the others are clipped. With ``executed_decisions`` the decision entries
     (attack, mode) are stepped and stored as the 0 or 1 the engine executes: the critic then learns
-    the value of each choice, not a step at 0.5 that has no slope away from it.
+    the value of each choice, not a step at 0.5 that has no slope away from it; the noise then
+    explores them by taking the other choice in ``decision_flip`` of the agent-steps
+    (``decision_flips``), instead of through the sum ``p + noise``, which a sure policy
+    (p near 0 or 1) never moves across 0.5.
 
     Returns the ``StepResult``, the transition batch of the step (the replay buffer's 7 fields) and
     the greedy actions the noise was added to. Finished combats get their noise reset.
     """
     greedy = act(obs, alive)
-    action = add_noise(greedy, noise.sample(), env.action_space.low, env.action_space.high, periodic)
+    space = env.action_space
+    sample = noise.sample()
+    action = add_noise(greedy, sample, space.low, space.high, periodic)
     if executed_decisions:
-        action = env.action_space.as_executed(action, stochastic=env.stochastic_attack)
+        flips = decision_flips(noise, sample, decision_flip)
+        if flips is not None:  # the greedy choice, or the other one where the noise says so
+            action = np.where(space.snapped(env.stochastic_attack), (greedy > 0.5) ^ flips, action)
+        action = space.as_executed(action, stochastic=env.stochastic_attack).astype(np.float32)
     r = env.step(action)
     batch = {"obs": obs, "action": action, "reward": r.reward, "next_obs": r.next_obs,
              "done": r.done & ~r.truncated, "alive": alive, "next_alive": r.next_alive}
@@ -79,9 +97,9 @@ class Explorer:
     the transition batches; ``n_step`` makes n-step transitions of them."""
 
     def __init__(self, env: CombatEnv, policy: Policy, noise: OUNoise, add: Callable[[Batch], Any],
-                 n_step: NStepTransitions, executed_decisions: bool = False):
+                 n_step: NStepTransitions, executed_decisions: bool = False, decision_flip: float = 0.0):
         self.env, self.policy, self.noise, self.add, self.n_step = env, policy, noise, add, n_step
-        self.executed_decisions = executed_decisions  # ``explore``'s
+        self.executed_decisions, self.decision_flip = executed_decisions, decision_flip  # ``explore``'s
         self.obs, self.alive = env.observe(), env.alive
         self.noise_flips = [0, 0]  # agent-steps whose attack decision the noise flipped, agent-steps acted
 
@@ -89,7 +107,7 @@ class Explorer:
         """One env step with noise ``sigma``: its result, its one-step transitions, the finished episodes."""
         self.noise.sigma = sigma
         r, batch, greedy = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.periodic,
-                                    self.executed_decisions)
+                                    self.executed_decisions, self.decision_flip)
         flipped = (greedy[..., 0] > 0.5) != (batch["action"][..., 0] > 0.5)
         self.noise_flips[0] += int(flipped[self.alive].sum())
         self.noise_flips[1] += int(self.alive.sum())

@@ -101,6 +101,13 @@ class OUNoise:
             raise ValueError("OU dt must be > 0")
         self._dt = value
 
+    @property
+    def stationary_std(self) -> float:
+        """The processes' stationary standard deviation for the current sigma (module docstring);
+        inf where theta * dt is outside (0, 2), where the process has none."""
+        a = self.theta * self.dt
+        return self.sigma * math.sqrt(self.dt) / math.sqrt(a * (2 - a)) if 0 < a < 2 else math.inf
+
     def sample(self) -> np.ndarray:
         """Advance every process one step and return the new values (a copy)."""
         eps = self.rng.standard_normal(self.shape)

@@ -60,13 +60,16 @@ class ActionSpace:
         """(A,) bool: the entries the engine reads as a yes/no at 0.5 (``act``, ``mode``)."""
         return np.array([name in DECISION_NAMES for name in ACTION_NAMES[: self.size]])
 
-    def as_executed(self, actions: np.ndarray, *, stochastic: bool = False) -> np.ndarray:
-        """``actions`` with each decision entry replaced by the 0 or 1 that the engine executes for it
-        (``> 0.5``); with ``stochastic`` (the attack drawn from ``act``) the ``act`` entry is kept."""
+    def snapped(self, stochastic: bool = False) -> np.ndarray:
+        """(A,) bool: the decision entries whose yes/no the engine reads at 0.5; with ``stochastic``
+        (the attack drawn from ``act``) all but ``act``."""
         snap = self.decisions.copy()
-        if stochastic:
-            snap[0] = False
-        return np.where(snap, (actions > 0.5).astype(actions.dtype), actions)
+        snap[0] &= not stochastic
+        return snap
+
+    def as_executed(self, actions: np.ndarray, *, stochastic: bool = False) -> np.ndarray:
+        """``actions`` with each ``snapped`` entry replaced by the 0 or 1 that the engine executes for it."""
+        return np.where(self.snapped(stochastic), (actions > 0.5).astype(actions.dtype), actions)
 
     @property
     def periodic(self) -> np.ndarray:

@@ -63,7 +63,8 @@ class SerialTrainer:
                         seed=cfg.seed)
         self.replay = UniformReplay(cfg.replay_size, ReplaySpec(self.env.n_agents, self.env.obs_dim, space.size))
         self.explorer = Explorer(self.env, self.learner.exploring, noise, self.replay.insert,
-                                 NStepTransitions(cfg.n_step, cfg.gamma), cfg.executed_decisions)
+                                 NStepTransitions(cfg.n_step, cfg.gamma), cfg.executed_decisions,
+                                 cfg.decision_flip)
         self.updates = UpdateLoop(cfg, self.learner, self.replay)
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
@@ -102,7 +103,7 @@ class SerialTrainer:
                 "flip_share": probe.flip_share(self.learner.delivered),
                 "replay_won_share": diagnostics.won_share(self.episodes, len(self.replay)),
                 "noise_flip_share": self.explorer.noise_flip_share(),
-                "noise_std": diagnostics.ou_stationary_std(cfg.ou_theta, self.explorer.noise.sigma)}
+                "noise_std": self.explorer.noise.stationary_std}
 
     def decision_probe(self) -> diagnostics.DecisionProbe:
         """The fixed states on which the attack decisions of successive evaluations are compared:

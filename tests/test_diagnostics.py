@@ -101,4 +101,4 @@ def test_the_ou_noises_stationary_std_is_what_the_noise_does():
     noise = OUNoise((20_000,), theta=0.15, sigma=0.1, seed=0)
     for _ in range(200):  # about 30 / theta: long past the start at mu
         x = noise.sample()
-    assert float(x.std()) == pytest.approx(diagnostics.ou_stationary_std(0.15, 0.1), rel=0.03)
+    assert float(x.std()) == pytest.approx(noise.stationary_std, rel=0.03)
