@@ -1,0 +1,92 @@
+"""Executed decisions (``executed_decisions``): the attack and mode entries explored and stored as the
+0 or 1 the engine executes, explored by ``decision_flip``, and valued by the critic's target the same way."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bicnet import config as cfgmod
+from bicnet.agent import build_env, build_learner
+from bicnet.exploration import decision_flips, explore
+from bicnet.noise import OUNoise
+from combat.env import CombatEnv
+
+TANKS = cfgmod.from_dict({"scenario": "2ds_2t_vs_1u", "max_steps": 30, "hidden": 8})
+
+
+def test_as_executed_snaps_the_decision_entries_only():
+    space = CombatEnv("2ds_2t_vs_1u", 1, seed=0).action_space
+    assert space.decisions.tolist() == [True, False, False, True]  # act, angle, distance, mode
+    actions = np.array([[[0.51, 0.3, 0.7, 0.49], [0.2, -0.9, 0.1, 0.9]]], np.float32)
+    got = space.as_executed(actions)
+    np.testing.assert_array_equal(got, np.array([[[1.0, 0.3, 0.7, 0.0], [0.0, -0.9, 0.1, 1.0]]], np.float32))
+    assert got.dtype == np.float32
+    kept = space.as_executed(actions, stochastic=True)  # the attack is drawn from act: act stays
+    np.testing.assert_array_equal(kept[..., 0], actions[..., 0])
+    np.testing.assert_array_equal(kept[..., 3], [[0.0, 1.0]])
+
+
+def test_explore_stores_what_the_engine_executed():
+    """The stored actions are 0/1 on the decisions, and stepping them again is the same step."""
+    env, twin = CombatEnv("2ds_2t_vs_1u", 3, seed=4), CombatEnv("2ds_2t_vs_1u", 3, seed=4)
+    space = env.action_space
+    noise = OUNoise((3, env.n_agents, space.size), theta=0.15, sigma=0.3, seed=1)
+    rng = np.random.default_rng(0)
+    obs, alive = env.observe(), env.alive
+    for _ in range(20):
+        act = rng.uniform(space.low, space.high, (3, env.n_agents, space.size)).astype(np.float32)
+        r, batch, _ = explore(env, lambda o, m, a=act: a, noise, obs, alive, executed_decisions=True)
+        stored = batch["action"]
+        assert set(np.unique(stored[..., space.decisions])) <= {0.0, 1.0}
+        np.testing.assert_array_equal(stored[..., ~space.decisions],
+                                      np.clip(stored[..., ~space.decisions], space.low[~space.decisions],
+                                              space.high[~space.decisions]))
+        again = twin.step(stored)
+        np.testing.assert_array_equal(again.reward, r.reward)
+        np.testing.assert_array_equal(again.obs, r.obs)
+        obs, alive = r.obs, r.alive
+
+
+def test_decision_flips_come_at_their_share_in_stretches_whatever_the_policys_confidence():
+    noise = OUNoise((4000, 3, 3), theta=0.15, sigma=0.1, seed=0)
+    flips = np.stack([decision_flips(noise, noise.sample(), 0.1) for _ in range(400)])[100:]  # past the start
+    assert flips.mean() == pytest.approx(0.1, abs=0.01)
+    stretches = (flips[1:] & ~flips[:-1]).sum()
+    assert flips.sum() / stretches > 2.0  # a flip lasts a few steps: long enough to step back
+    assert decision_flips(noise, noise.sample(), 0.0) is None
+    noise.sigma = 0.0  # GMEZO explores otherwise: no flips
+    assert decision_flips(noise, noise.sample(), 0.1) is None
+
+    env = CombatEnv("3m_vs_1sz", 64, seed=0, max_steps=1000)
+    space = env.action_space
+    noise = OUNoise((64, env.n_agents, space.size), theta=0.15, sigma=0.1, seed=2)
+    sure = np.tile(np.array([0.999, 0.0, 0.5], np.float32), (64, env.n_agents, 1))  # attack, almost surely
+    taken = []
+    obs, alive = env.observe(), env.alive
+    for t in range(150):
+        r, batch, _ = explore(env, lambda o, m: sure, noise, obs, alive, executed_decisions=True, decision_flip=0.1)
+        if t >= 50:
+            taken.append(batch["action"][..., 0][alive])
+        obs, alive = r.obs, r.alive
+    not_attacking = 1.0 - np.concatenate(taken).mean()
+    assert not_attacking == pytest.approx(0.1, abs=0.03)  # the noise alone (p + noise) would never cross 0.5
+
+
+def test_the_critics_target_values_the_executed_choice_of_the_target_policy():
+    cfg = cfgmod.apply_overrides(TANKS, {"executed_decisions": True})
+    env = build_env(cfg, 4, seed=0, stochastic_attack=False)
+    learner, plain = build_learner(cfg, env), build_learner(TANKS, env)
+    assert learner.decision_mask.tolist() == env.action_space.decisions.tolist()
+    assert plain.decision_mask is None
+    obs = env.observe()
+    batch = {"obs": obs, "action": np.zeros((4, env.n_agents, 4), np.float32), "reward": np.ones((4, env.n_agents),
+             np.float32), "next_obs": obs, "done": np.zeros(4, bool), "alive": env.alive, "next_alive": env.alive}
+    b = learner._tensors(batch)
+    with torch.no_grad():
+        a = learner.actor_target(b["next_obs"], b["next_alive"])
+        snapped = torch.where(learner.decision_mask, (a > 0.5).float(), a)
+        expected = learner.reward_scale + learner.gamma * learner.critic_target(b["next_obs"], snapped, b["next_alive"])
+    torch.testing.assert_close(learner.critic_targets(b), expected, rtol=0, atol=0)  # one computation, repeated
+    assert not torch.equal(snapped, a)  # the snap changed the action the target values
