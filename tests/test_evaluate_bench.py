@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -96,3 +97,12 @@ def test_bench_sim_reports_speed_and_memory(capsys):
         assert r["env_steps_per_s"] > 0 and r["peak_mb"] > 0
         # 10 units, 2 frames of 1/23.81 s per step
         assert r["unit_game_seconds_per_s"] == pytest.approx(r["env_steps_per_s"] * 10 * 2 / (1000 / 42))
+
+
+@pytest.mark.parametrize("name", ["4m_vs_2zl", "5m_vs_1u", "6m_vs_10z"])
+def test_our_own_combats_are_lost_by_the_plain_scripts_and_won_by_kiting(name):
+    """experiments/combats/README.md's claim, on 20 games each (measured on 100: kiting 1.00 / 0.99 / 0.76)."""
+    path = str(Path(__file__).parents[1] / "experiments" / "combats" / f"{name}.toml")
+    assert play(path, "builtin", 20).win_rate == 0.0
+    assert play(path, "weakest", 20).win_rate == 0.0
+    assert play(path, "hit_and_run", 20).win_rate >= 0.5
