@@ -21,17 +21,19 @@ RUN_NAME = re.compile(r"(?P<scenario>.+)-s(?P<seed>\d+)$")
 
 
 def collect(root: Path, out: Path) -> list[Path]:
-    """One JSON per finished run (one with a test.json) under ``root``; returns the files written."""
+    """One JSON per run under ``root`` that has evaluated at least once; a run without a held-out
+    test (stopped, or still going) has ``test`` None. Returns the files written."""
     written = []
-    for test in sorted(root.glob("*/*/test.json")):
-        run = test.parent
+    for evaluations in sorted(root.glob("*/*/evaluations.json")):
+        run = evaluations.parent
         match = RUN_NAME.match(run.name)
         if match is None:
             continue
+        test = run / "test.json"
         result = {"variant": run.parent.name, "scenario": match["scenario"], "seed": int(match["seed"]),
                   "config": tomllib.loads((run / "config.toml").read_text()),
-                  "evaluations": json.loads((run / "evaluations.json").read_text()),
-                  "test": json.loads(test.read_text())}
+                  "evaluations": json.loads(evaluations.read_text()),
+                  "test": json.loads(test.read_text()) if test.exists() else None}
         path = out / run.parent.name / f"{run.name}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(result, indent=1) + "\n")
@@ -50,13 +52,17 @@ def table(out: Path) -> str:
     for (variant, scenario), runs in sorted(groups.items()):
         for run in sorted(runs, key=lambda r: r["seed"]):
             curve = " ".join(f"{e['win_rate']:.2f}" for e in run["evaluations"])
-            lines.append(f"| {variant} | {scenario} | {run['seed']} | {curve} | "
-                         f"{run['test']['final']['test_win_rate']:.2f} | {run['test']['best']['test_win_rate']:.2f} |")
-        finals = [r["test"]["final"]["test_win_rate"] for r in runs]
-        bests = [r["test"]["best"]["test_win_rate"] for r in runs]
-        kept = sum(f >= 0.9 for f in finals)
-        lines.append(f"| **{variant}** | {scenario} | mean of {len(runs)} | final >= 0.9 on {kept} of {len(runs)} | "
-                     f"**{statistics.mean(finals):.2f}** | {statistics.mean(bests):.2f} |")
+            test = run["test"]
+            held_out = (f"{test['final']['test_win_rate']:.2f} | {test['best']['test_win_rate']:.2f}" if test else
+                        f"stopped at {run['evaluations'][-1]['env_steps']:,} | -")
+            lines.append(f"| {variant} | {scenario} | {run['seed']} | {curve} | {held_out} |")
+        tested = [r["test"] for r in runs if r["test"]]
+        if tested:
+            finals = [t["final"]["test_win_rate"] for t in tested]
+            kept = sum(f >= 0.9 for f in finals)
+            lines.append(f"| **{variant}** | {scenario} | mean of {len(tested)} finished | final >= 0.9 on {kept} of "
+                         f"{len(tested)} | **{statistics.mean(finals):.2f}** | "
+                         f"{statistics.mean(t['best']['test_win_rate'] for t in tested):.2f} |")
     return "\n".join(lines)
 
 
