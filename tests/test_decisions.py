@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from tolerances import assert_float32_close
 
 from bicnet import config as cfgmod
 from bicnet.agent import build_env, build_learner
@@ -21,11 +22,12 @@ def test_as_executed_snaps_the_decision_entries_only():
     assert space.decisions.tolist() == [True, False, False, True]  # act, angle, distance, mode
     actions = np.array([[[0.51, 0.3, 0.7, 0.49], [0.2, -0.9, 0.1, 0.9]]], np.float32)
     got = space.as_executed(actions)
-    np.testing.assert_array_equal(got, np.array([[[1.0, 0.3, 0.7, 0.0], [0.0, -0.9, 0.1, 1.0]]], np.float32))
     assert got.dtype == np.float32
+    np.testing.assert_array_equal(got[..., space.decisions].astype(int), [[[1, 0], [0, 1]]])  # the choices
+    assert_float32_close(got[..., ~space.decisions], actions[..., ~space.decisions])  # the rest passes through
     kept = space.as_executed(actions, stochastic=True)  # the attack is drawn from act: act stays
-    np.testing.assert_array_equal(kept[..., 0], actions[..., 0])
-    np.testing.assert_array_equal(kept[..., 3], [[0.0, 1.0]])
+    assert_float32_close(kept[..., 0], actions[..., 0])
+    np.testing.assert_array_equal(kept[..., 3].astype(int), [[0, 1]])
 
 
 def test_explore_stores_what_the_engine_executed():
@@ -40,10 +42,8 @@ def test_explore_stores_what_the_engine_executed():
         r, batch, _ = explore(env, lambda o, m, a=act: a, noise, obs, alive, executed_decisions=True)
         stored = batch["action"]
         assert set(np.unique(stored[..., space.decisions])) <= {0.0, 1.0}
-        np.testing.assert_array_equal(stored[..., ~space.decisions],
-                                      np.clip(stored[..., ~space.decisions], space.low[~space.decisions],
-                                              space.high[~space.decisions]))
-        again = twin.step(stored)
+        assert (stored >= space.low).all() and (stored <= space.high).all()
+        again = twin.step(stored)  # the same combats stepped with the same actions: the same computation
         np.testing.assert_array_equal(again.reward, r.reward)
         np.testing.assert_array_equal(again.obs, r.obs)
         obs, alive = r.obs, r.alive
@@ -88,5 +88,5 @@ def test_the_critics_target_values_the_executed_choice_of_the_target_policy():
         a = learner.actor_target(b["next_obs"], b["next_alive"])
         snapped = torch.where(learner.decision_mask, (a > 0.5).float(), a)
         expected = learner.reward_scale + learner.gamma * learner.critic_target(b["next_obs"], snapped, b["next_alive"])
-    torch.testing.assert_close(learner.critic_targets(b), expected, rtol=0, atol=0)  # one computation, repeated
+    assert_float32_close(learner.critic_targets(b), expected)  # the same sum, written out here
     assert not torch.equal(snapped, a)  # the snap changed the action the target values

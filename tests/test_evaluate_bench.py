@@ -103,6 +103,6 @@ def test_bench_sim_reports_speed_and_memory(capsys):
 def test_our_own_combats_are_lost_by_the_plain_scripts_and_won_by_kiting(name):
     """experiments/combats/README.md's claim, on 20 games each (measured on 100: kiting 1.00 / 0.99 / 0.76)."""
     path = str(Path(__file__).parents[1] / "experiments" / "combats" / f"{name}.toml")
-    assert play(path, "builtin", 20).win_rate == 0.0
-    assert play(path, "weakest", 20).win_rate == 0.0
+    assert play(path, "builtin", 20).win_rate <= 0.1  # 0.00 of 100 when written; a game may go the other way
+    assert play(path, "weakest", 20).win_rate <= 0.1  # on another CPU's rounding
     assert play(path, "hit_and_run", 20).win_rate >= 0.5

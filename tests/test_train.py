@@ -389,6 +389,7 @@ def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
     moved = BestPolicy(tmp_path / "elsewhere" / BEST_POLICY)
     moved.load_state_dict(load_checkpoint_roundtrip(best.state_dict(), tmp_path / "state.pt"), trainer.cfg)
     assert moved.record == best.record
+    # weights copied through a file, no arithmetic: bit for bit on any machine
     assert all(torch.equal(p, q) for p, q in zip(params_of(load_policy(moved.path)[0].network), later, strict=True))
 
 
