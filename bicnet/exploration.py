@@ -44,7 +44,7 @@ def add_noise(action: np.ndarray, noise: np.ndarray, low, high, periodic=None) -
     return np.clip(noisy, low, high).astype(np.float32)
 
 
-def decision_flips(noise: OUNoise, sample: np.ndarray, share: float) -> np.ndarray:
+def decision_flips(noise: OUNoise, sample: np.ndarray, share: float) -> np.ndarray | None:
     """Where exploration takes the other decision: where the OU process is beyond the quantile that
     it exceeds ``share`` of the time, so in stretches of steps (a retreat lasts), at a rate that does
     not hang on how sure the policy is. None where there is nothing to flip."""
