@@ -42,6 +42,7 @@ class UpdateMetrics:
     mean_q: float
     critic_grad_norm: float = 0.0  # before clipping
     actor_grad_norm: float = 0.0  # before clipping
+    skipped: bool = False  # a loss or a gradient was not finite: this update left the networks as they were
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -60,11 +61,20 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float | None) -> float:
-    """Backward, clip the gradient norm (if ``clip``), step; returns the norm before clipping."""
+def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float | None) -> float | None:
+    """Backward, clip the gradient norm (if ``clip``), step; returns the norm before clipping.
+
+    A loss or a gradient that is not finite takes no step and returns None: one NaN would make the
+    network's weights and the optimiser's moments NaN for good, so they stay as they were."""
     opt.zero_grad(set_to_none=True)
+    if not torch.isfinite(loss):
+        return None
     loss.backward()
+    params = list(params)
     norm = torch.nn.utils.clip_grad_norm_(params, clip if clip else float("inf"))
+    if not torch.isfinite(norm):
+        opt.zero_grad(set_to_none=True)
+        return None
     opt.step()
     return float(norm)
 
@@ -137,6 +147,7 @@ class Learner:
         self.decision_mask = (None if decisions is None or not np.any(decisions) else
                               torch.as_tensor(np.asarray(decisions, bool), device=self.device))
         self.updates = 0
+        self.skipped = 0  # updates that took no step: a loss or a gradient was not finite
         self._last_actor = (0.0, 0.0)  # (loss, grad norm) of the latest actor step, reported between them
 
     def scale_lr(self, fraction: float) -> None:
@@ -216,7 +227,7 @@ class Learner:
         b = self._tensors(batch)
         alive = b["alive"].float()
 
-        y = self.critic_targets(b)
+        y, skipped = self.critic_targets(b), False
         for index, (critic, _, opt) in enumerate(self._critics()):
             with self._critic_noise(False):  # GMEZO: the regression fits the clean Q
                 q_i = critic(b["obs"], b["action"], b["alive"])
@@ -225,22 +236,29 @@ class Learner:
                 squared = squared * torch.as_tensor(weights, dtype=torch.float32, device=self.device)[:, None]
             loss = _masked_mean(squared, alive)
             norm = _step(opt, loss, critic.parameters(), self.grad_clip)
+            skipped = skipped or norm is None
             if index == 0:  # the first critic's figures are reported (PER's priorities use it too)
                 q, critic_loss, critic_norm = q_i, loss, norm
 
-        if self.updates % self.policy_delay == 0:
-            self._last_actor = self._actor_step(b, alive)
-            self._average_policy()
-            soft_update(self.actor_target, self.actor, self.tau)
-            for critic, target, _ in self._critics():
-                soft_update(target, critic, self.tau)
+        if self.updates % self.policy_delay == 0 and not skipped:
+            actor = self._actor_step(b, alive)
+            skipped = actor is None
+            if not skipped:
+                self._last_actor = actor
+                self._average_policy()
+                soft_update(self.actor_target, self.actor, self.tau)
+                for critic, target, _ in self._critics():
+                    soft_update(target, critic, self.tau)
         self.updates += 1
+        if skipped:
+            self.skipped += 1
         actor_loss, actor_norm = self._last_actor
         return UpdateMetrics(critic_loss.item(), actor_loss, _masked_mean(q.detach(), alive).item(),
-                             critic_norm, actor_norm)
+                             critic_norm or 0.0, actor_norm, skipped)
 
-    def _actor_step(self, b: dict[str, torch.Tensor], alive: torch.Tensor) -> tuple[float, float]:
-        """Ascend Σ_i Q_i(s, a_θ(s)) (the first critic's) over living agents; ``(loss, grad norm)``.
+    def _actor_step(self, b: dict[str, torch.Tensor], alive: torch.Tensor) -> tuple[float, float] | None:
+        """Ascend Σ_i Q_i(s, a_θ(s)) (the first critic's) over living agents; ``(loss, grad norm)``, or
+        None if the loss or the gradient was not finite (no step taken).
 
         Averaged over the batch, every Q_i reaches every a_j. The critic's weights are frozen for
         this pass: the gradient goes through it to the actions only, and the critic's own gradient
@@ -256,7 +274,7 @@ class Learner:
             actor_norm = _step(self.actor_opt, actor_loss, self.actor.parameters(), self.grad_clip)
         finally:
             self.critic.requires_grad_(True)
-        return actor_loss.item(), actor_norm
+        return None if actor_norm is None else (actor_loss.item(), actor_norm)
 
     def _average_policy(self) -> None:
         """Fold the new actor into the average at ``max(policy_average, 1 / k)`` for its k-th step:
@@ -286,7 +304,7 @@ class Learner:
 
     def state_dict(self) -> dict:
         state = {name: getattr(self, name).state_dict() for name in self._parts()}
-        state["updates"], state["averaged"] = self.updates, self.averaged
+        state["updates"], state["averaged"], state["skipped"] = self.updates, self.averaged, self.skipped
         state["last_actor"] = list(self._last_actor)
         return state
 
@@ -299,6 +317,7 @@ class Learner:
         for name in self._parts():
             getattr(self, name).load_state_dict(state[name])
         self.updates, self.averaged = int(state["updates"]), int(state.get("averaged", 0))
+        self.skipped = int(state.get("skipped", 0))
         self._last_actor = tuple(float(x) for x in state.get("last_actor", (0.0, 0.0)))
 
 

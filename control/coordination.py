@@ -22,7 +22,8 @@ joined into one buffer with ``proto.wire.join``); nothing is pickled. Keys, unde
                                    win_rate, episodes, gif (path of the recorded episode or "")
     {ns}learner:status    hash     the learner's live numbers: state, env_steps, updates, updates_s,
                                    env_steps_s, replay_size, train_win_rate, eval_win_rate,
-                                   weights_version, actors_alive, nonfinite_refused, time
+                                   weights_version, actors_alive, nonfinite_refused, skipped_updates,
+                                   replay_refused_values, time
 
 Redis going away is expected (a restart, a network blip): ``Backoff`` spaces the retries of a caller
 that keeps working meanwhile and logs the outage once and the recovery once.

@@ -50,6 +50,8 @@ def render(status: dict, actors_alive: int, num_actors: int, cfg, dashboard: str
         ("win rate (training episodes)", status_number(status, "train_win_rate", ".2f")),
         ("win rate (evaluation, greedy)", status_number(status, "eval_win_rate", ".2f")),
         ("replay size", status_number(status, "replay_size")),
+        ("refused (bad values, skipped updates)", f"{status_number(status, 'replay_refused_values')} batches, "
+                                                  f"{status_number(status, 'skipped_updates')} updates"),
         ("weights version", status.get("weights_version", "-")),
         ("actors alive", f"{actors_alive} / {num_actors}"),
         ("services", "  ".join(f"{n} {'up' if ok else 'DOWN'}" for n, ok in services.items())),

@@ -31,7 +31,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bicnet import config as cfgmod
 from bicnet import diagnostics
-from bicnet.agent import SERIAL_KEYS, build_env, build_learner
+from bicnet.agent import SERIAL_KEYS, build_env, build_learner, replay_spec
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.evaluation import BEST_POLICY, EVAL_SEED, BestPolicy, evaluate_policy, held_out_test
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
@@ -43,7 +43,6 @@ from bicnet.plots import plot_curve
 from bicnet.replay_buffer import UniformReplay
 from bicnet.report import evaluation_line, summary_lines
 from combat.env import CombatEnv
-from proto.transitions import ReplaySpec
 
 DIAGNOSTIC_GAMES = 20  # greedy games of the actor for the critic's bias, games of the built-in AI for the probe
 
@@ -61,7 +60,7 @@ class SerialTrainer:
         space = self.env.action_space
         noise = OUNoise((cfg.num_envs, self.env.n_agents, space.size), theta=cfg.ou_theta, sigma=cfg.ou_sigma,
                         seed=cfg.seed)
-        self.replay = UniformReplay(cfg.replay_size, ReplaySpec(self.env.n_agents, self.env.obs_dim, space.size))
+        self.replay = UniformReplay(cfg.replay_size, replay_spec(self.env))
         self.explorer = Explorer(self.env, self.learner.exploring, noise, self.replay.insert,
                                  NStepTransitions(cfg.n_step, cfg.gamma), cfg.executed_decisions,
                                  cfg.decision_flip)

@@ -218,7 +218,14 @@ class LearnerService:
                 return False
         if not self._may_update():
             return False
-        self._window.add(dataclasses.asdict(self.updates.update(self.env_steps)))
+        metrics = dataclasses.asdict(self.updates.update(self.env_steps))
+        if metrics.pop("skipped"):  # the networks were left as they were: nothing of it enters the means
+            if self.learner.skipped <= 10 or self.learner.skipped % 1000 == 0:
+                log.error("update %d skipped: its minibatch gave a non-finite loss or gradient (%d skipped so far); "
+                          "the weights and the optimisers' state are the last good ones", self.learner.updates,
+                          self.learner.skipped)
+        else:
+            self._window.add(metrics)
         return True
 
     def _publish_if_redis(self) -> None:
@@ -299,7 +306,8 @@ class LearnerService:
             "train_win_rate": self.train_win_rate(),
             "eval_win_rate": self.evaluations[-1]["win_rate"] if self.evaluations else None,
             "weights_version": self.version, **self.actor_numbers(),
-            "nonfinite_refused": self.nonfinite_refused, "time": time.time(),
+            "nonfinite_refused": self.nonfinite_refused, "skipped_updates": self.learner.skipped,
+            "replay_refused_values": self.replay_refused_values(), "time": time.time(),
         }
 
     def _status_rates(self) -> dict:
@@ -314,6 +322,11 @@ class LearnerService:
         size = self._replay_counter("size")
         return int(size) if size is not None else None
 
+    def replay_refused_values(self) -> int | None:
+        """Batches the replay server refused for their values (non-finite, actions out of range)."""
+        counts = [self._replay_counter(k) for k in ("refused_nonfinite", "refused_range")]
+        return None if None in counts else int(sum(counts))
+
     def log_metrics(self) -> None:
         """Losses, Q, rates, win rate, replay size and actors' weight lag at step = env steps."""
         recent = self.episodes[-TRAIN_WINDOW:]
@@ -323,7 +336,8 @@ class LearnerService:
             "episode_return": float(np.mean([e["return"] for e in recent])) if recent else None,
             "episode_length": float(np.mean([e["length"] for e in recent])) if recent else None,
             "replay_size": self.replay_size(), "updates": self.learner.updates, "weights_version": self.version,
-            "nonfinite_refused": self.nonfinite_refused,
+            "nonfinite_refused": self.nonfinite_refused, "skipped_updates": self.learner.skipped,
+            "replay_refused_values": self.replay_refused_values(),
             "replay_won_share": won_share(self.episodes, self.replay_size() or 0),
         })
         try:

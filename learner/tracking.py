@@ -32,7 +32,8 @@ METRIC_NAMES = {
     "test_win_rate_best": "held_out/best_win_rate", "test_win_rate_final": "held_out/final_win_rate",
     **{k: f"learner/{k}" for k in ("critic_loss", "actor_loss", "mean_q", "critic_grad_norm", "actor_grad_norm")},
     **{k: f"service/{k}" for k in ("env_steps_s", "updates_s", "updates", "weights_version", "replay_size",
-                                   "replay_wait_share", "actors_alive", "weights_lag", "nonfinite_refused")},
+                                   "replay_wait_share", "actors_alive", "weights_lag", "nonfinite_refused",
+                                   "skipped_updates", "replay_refused_values")},
     "train_win_rate": "training/win_rate", "episode_return": "training/episode_return",
     "episode_length": "training/episode_length", "replay_won_share": "training/replay_won_share",
 }
@@ -57,7 +58,9 @@ Training of a multiagent policy on a combat scenario; every metric's step is env
 - `service/`: `env_steps_s`, `updates_s` (rates since the last point), `updates`, `weights_version`
   (counters), `replay_size` (transitions in the replay server), `replay_wait_share` (the learner's time
   waiting for it), `actors_alive`, `weights_lag` (versions the actors act behind the learner),
-  `nonfinite_refused` (weights versions not published because a tensor was not finite: should stay 0).
+  `nonfinite_refused` (weights versions not published because a tensor was not finite), `skipped_updates`
+  (updates that took no step because a loss or a gradient was not finite), `replay_refused_values` (actors'
+  batches the replay server refused: a non-finite value or an action out of range): all should stay 0.
 - `training/`: `win_rate`, `episode_return`, `episode_length` of the actors' training episodes (with
   exploration noise), over the last 100; `replay_won_share`, the share of the replay's transitions
   from won episodes.

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from bicnet.replay_buffer import UniformReplay
-from proto.transitions import Batch, ReplaySpec, check_batch
+from proto.transitions import Batch, ReplaySpec, check_batch, check_values
 
 
 class RingReplay(UniformReplay):
@@ -46,6 +46,7 @@ class RingReplay(UniformReplay):
                     break
                 t = value.shape[0]
             else:
+                check_values(batch, self.spec)
                 return t
         return check_batch(batch, self.spec)
 

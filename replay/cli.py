@@ -52,11 +52,11 @@ class ReplaySettings:
 
 
 def spec_for_scenario(scenario: str) -> ReplaySpec:
-    """The transition shapes of ``scenario`` (a name or a TOML path), as the actors' env produces them."""
+    """The transitions of ``scenario`` (a name or a TOML path), as the actors' env produces them."""
+    from bicnet.agent import replay_spec
     from combat.env import CombatEnv
 
-    env = CombatEnv(scenario, 1)
-    return ReplaySpec(env.n_agents, env.obs_dim, env.action_space.size)
+    return replay_spec(CombatEnv(scenario, 1))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -11,8 +11,10 @@ Sockets (both ROUTER, so every reply goes back to the peer that asked; clients a
 - *sample* (learners): ``SampleRequest`` -> ``SampleBatch`` (held while the rate limiter or
   ``min_size_to_sample`` forbid sampling), ``PriorityUpdate`` (no reply), ``StatsRequest`` -> ``Stats``.
 
-Every message is checked (proto, then the scenario's shapes); a bad one is refused with an
-``Ack(ok=False)`` or ``Error`` naming the problem, counted in ``refused_*``, and the server goes on.
+Every message is checked (proto, then the scenario's shapes, then its values: finite floats, actions
+in the action space); a bad one is refused with an ``Ack(ok=False)`` or ``Error`` naming the problem,
+counted in ``refused_*`` (batches refused for their values also per actor, ``refused_values.actor<id>``,
+the actor named in the log), and the server goes on.
 Sequence numbers are tracked per actor session: a jump counts the missing batches in ``gaps``
 (until a late resend fills them: the cumulative Ack never passes a missing batch); a
 number seen before (a resend after a reconnect) is acknowledged but not stored (``duplicates``).
@@ -50,7 +52,7 @@ from proto import (
     decode,
     encode,
 )
-from proto.transitions import ReplaySpec
+from proto.transitions import ReplaySpec, UnfitValues
 from replay import snapshot
 from replay.buffers import PrioritizedReplay, make_table
 from replay.ratelimit import RateLimiter
@@ -79,9 +81,11 @@ class ReplayServer:
         self.snapshot_every = snapshot_every
         self.counters = {key: 0 for key in (
             "batches", "sampled", "sample_requests", "gaps", "duplicates", "refused_malformed", "refused_version",
-            "refused_oversized", "refused_shape", "refused_priority", "priority_updates", "insert_waits",
+            "refused_oversized", "refused_shape", "refused_nonfinite", "refused_range", "refused_priority",
+            "priority_updates", "insert_waits",
             "sample_waits", "snapshots", "restored", "bytes_in", "internal_errors", "late")}
         self.sequences: dict[tuple[int, int], int] = {}  # (actor_id, session) -> last seq
+        self.unfit_by_actor: dict[str, int] = {}  # "refused_values.actor<id>" -> batches refused for their values
         self.missing: dict[tuple[int, int], set[int]] = {}  # (actor_id, session) -> skipped seqs a resend may fill
         self.restored_from: Path | None = None
         if self.snapshot_path is not None and self.snapshot_path.exists():
@@ -207,14 +211,25 @@ class ReplayServer:
     def _insert(self, identity, msg: TransitionBatch) -> None:
         if self._track_sequence(msg):
             try:
-                self.table.insert(msg.batch)  # checks the scenario's shapes first; stores nothing if one is off
+                self.table.insert(msg.batch)  # checks shapes, then values; stores nothing if one is off
             except ValueError as err:
-                self._refuse(self.ingest, identity, "shape", Ack(seq=msg.seq, ok=False, credit=self.credit,
-                                                                 error=f"refused: {err}", server_id=self.server_id))
+                kind = err.kind if isinstance(err, UnfitValues) else "shape"
+                if kind != "shape":  # a sender of poisoned data: named, counted on its own
+                    self._count_unfit(msg.actor_id, kind, err)
+                self._refuse(self.ingest, identity, kind, Ack(seq=msg.seq, ok=False, credit=self.credit,
+                                                              error=f"refused: {err}", server_id=self.server_id))
                 return
             self.limiter.inserted += len(msg.batch["done"])
             self.counters["batches"] += 1
         self._acks[identity] = self._acknowledged((msg.actor_id, msg.session))
+
+    def _count_unfit(self, actor_id: int, kind: str, err: Exception) -> None:
+        """Per actor: ``refused_values.actor<id>`` in the stats, and a log line naming the actor the first time."""
+        key = f"refused_values.actor{actor_id}"
+        self.unfit_by_actor[key] = self.unfit_by_actor.get(key, 0) + 1
+        if self.unfit_by_actor[key] == 1:
+            log.warning("replay server refuses the batches of actor %d that cannot be learned from (%s): %s; "
+                        "its later refusals are counted in %s", actor_id, kind, err, key)
 
     def _acknowledged(self, key: tuple[int, int]) -> int:
         """The seq up to which every batch of session ``key`` is stored: an Ack is cumulative, so it
@@ -297,7 +312,7 @@ class ReplayServer:
     def stats(self) -> dict[str, float]:
         """Counters: size, capacity, inserted (transitions), batches, sampled, gaps, duplicates,
         refused (all kinds) and refused_* by kind, pending inserts/samples, ..."""
-        values: dict[str, float] = dict(self.counters)
+        values: dict[str, float] = {**self.counters, **self.unfit_by_actor}
         values.update(
             size=len(self.table), capacity=self.table.capacity, inserted=self.table.inserted,
             refused=sum(v for k, v in self.counters.items() if k.startswith("refused_")),

@@ -565,3 +565,52 @@ def test_target_noise_wraps_a_circular_angle_around():
     assert (angle == 1.0).float().mean() < 0.01
     turned = torch.remainder(angle - 0.95 + 1.0, 2.0) - 1.0  # the signed change on the circle
     assert turned.abs().max() <= 0.25 * 2 + 1e-5
+
+
+# ---------------------------------------------------------------------------- non-finite minibatches
+@pytest.mark.parametrize("field, twin", [("reward", False), ("next_obs", False), ("obs", True)])
+def test_a_minibatch_with_one_nan_leaves_the_networks_and_optimisers_as_they_were(field, twin):
+    """One NaN anywhere in a minibatch would make every weight NaN for good (issue 20): the update
+    takes no step, says so, and the next clean minibatch trains on as if it had not come."""
+    learner = make_learner(twin=twin)
+    learner.update(make_batch(1))
+    before = all_params(learner)
+    moments = copy.deepcopy(learner.critic_opt.state_dict()), copy.deepcopy(learner.actor_opt.state_dict())
+    poisoned = make_batch(2)
+    poisoned[field].reshape(-1)[3] = np.nan
+    metrics = learner.update(poisoned)
+    assert metrics.skipped and learner.skipped == 1 and learner.updates == 2
+    after = all_params(learner)
+    for name, values in before.items():  # no step taken: no arithmetic touched them, so they are the same bits
+        assert all(torch.equal(a, b) for a, b in zip(values, after[name], strict=True)), name
+    for saved, opt in zip(moments, (learner.critic_opt, learner.actor_opt), strict=True):
+        for state, kept in zip(opt.state_dict()["state"].values(), saved["state"].values(), strict=True):
+            assert all(torch.equal(state[k], kept[k]) for k in ("exp_avg", "exp_avg_sq", "step")), opt
+
+    clean = learner.update(make_batch(3))
+    assert not clean.skipped and learner.skipped == 1 and np.isfinite(clean.critic_loss)
+    changed = all_params(learner)
+    assert all(torch.isfinite(p).all() for values in changed.values() for p in values)
+    assert any(not torch.equal(a, b) for a, b in zip(after["actor"], changed["actor"], strict=True))
+
+
+def test_a_finite_loss_with_a_non_finite_gradient_is_not_stepped_either():
+    """Caught at the gradient's norm: a critic whose output has a kink at its parameter (sqrt at 0:
+    value 0, derivative inf, so 0 * inf = NaN in the gradient) while every loss stays finite."""
+    learner = make_learner()
+    learner.critic.kink = nn.Parameter(torch.zeros(()))
+    learner.critic.register_forward_hook(lambda module, inputs, q: q + 0.0 * torch.sqrt(module.kink))
+    before = all_params(learner)
+    metrics = learner.update(make_batch(1))
+    assert metrics.skipped and np.isfinite(metrics.critic_loss), metrics
+    assert all(torch.equal(a, b) for a, b in zip(before["critic"], params(learner.critic), strict=True))
+
+
+def test_the_skip_count_is_saved_and_restored():
+    learner = make_learner()
+    poisoned = make_batch(1)
+    poisoned["reward"][0, 0] = np.inf
+    learner.update(poisoned)
+    other = make_learner(seed=1)
+    other.load_state_dict(learner.state_dict())
+    assert other.skipped == 1

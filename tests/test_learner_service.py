@@ -5,6 +5,7 @@ replay server and every service as its own process)."""
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -325,3 +326,74 @@ def test_with_a_policy_average_actors_explore_with_the_actor_and_the_evaluator_p
     assert same(actor.policy.network, service.learner.actor)
     assert same(evaluator.policy.network, service.learner.actor_average)
     assert not same(service.learner.actor, service.learner.actor_average)
+
+
+@pytest.mark.slow(6)
+def test_poisoned_batches_are_refused_by_a_real_replay_server_and_training_goes_on(tmp_path, redis_server,
+                                                                                   mlflow_uri):
+    """Issue 20: an actor's batch with a NaN reward reaches a real replay server (ZeroMQ on loopback)
+    beside an honest actor's; the server refuses it, the learner trains on, every published version
+    stays finite, and the refusals show in the learner's status and MLflow."""
+    from replay.cli import spec_for_scenario
+    from replay.client import RemoteReplay, ReplayAdder, ReplayRefused
+    from replay.server import ReplayServer
+
+    cfg = _cfg(tmp_path)
+    spec = spec_for_scenario(cfg.scenario)
+    server = ReplayServer(spec, 5_000, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*").start()
+    replay = RemoteReplay(server.sample_endpoint, timeout=10)
+    honest = ReplayAdder(server.ingest_endpoint, actor_id=0, timeout=10)
+    hostile = ReplayAdder(server.ingest_endpoint, actor_id=7, timeout=10)
+    poisoned = {name: np.zeros((4, *shape), dtype) for name, (shape, dtype) in spec.fields().items()}
+    poisoned["reward"][2, 1] = np.nan  # well-formed, of the scenario's shapes, and one NaN
+    try:
+        settings = LearnerSettings(publish_every=5, status_every=0.0, log_every=1e9)
+        service = LearnerService(cfg, co.Coordinator(redis_server.url), replay, Tracker(mlflow_uri), settings)
+        service.start()
+        actor = ActorWorker(cfg, 0, honest, co.Coordinator(redis_server.url), heartbeat_every=0.0)
+        versions = []
+        for step in range(2000):
+            if service.learner.updates >= 15:
+                break
+            actor.step()
+            honest.flush(timeout=10)
+            if step % 5 == 0:
+                hostile.add(poisoned)
+                with pytest.raises(ReplayRefused, match="'reward' holds non-finite values"):
+                    hostile.flush(timeout=10)
+            service.step()
+            weights = service.coord.fetch_weights()
+            if weights is not None and weights.version not in versions:
+                versions.append(weights.version)
+                assert not co.nonfinite_tensors(weights), weights.version
+        assert service.learner.updates >= 15 and len(versions) >= 3 and service.learner.skipped == 0
+        refused = server.stats()["refused_values.actor7"]
+        assert refused >= 1 and server.stats()["refused_nonfinite"] == refused
+        assert np.isfinite(server.table.oldest_first()["reward"]).all()
+        time.sleep(0.3)  # the learner reads the replay's counters at most every 0.2 s
+        assert service.status()["replay_refused_values"] == refused  # what its status in Redis (the live view) shows
+        service.log_metrics()
+        history = MlflowClient(mlflow_uri).get_metric_history(service.mlflow_run_id, "service/replay_refused_values")
+        assert history[-1].value == refused
+    finally:
+        for closable in (honest, hostile, replay):
+            closable.close()
+        server.stop()
+
+
+def test_a_poisoned_minibatch_skips_its_update_logs_it_and_counts_it_in_mlflow(tmp_path, redis_server, mlflow_uri,
+                                                                                 caplog):
+    """Past the replay's checks (here: written into its memory directly), the learner's own guard: the
+    update takes no step, the weights stay finite and are published, the skip is logged and counted."""
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    _train(service, actor, 5)
+    buffer.replay._storage["reward"][: len(buffer.replay)] = np.nan  # every minibatch from now on is poisoned
+    for _ in range(5):
+        service.step()
+    assert service.learner.skipped >= 1 and service.learner.updates > 5
+    assert all(torch.isfinite(p).all() for p in service.learner.actor.parameters())
+    assert service.publish() and not co.nonfinite_tensors(service.coord.fetch_weights())
+    assert any("skipped: its minibatch gave a non-finite loss" in r.getMessage() for r in caplog.records)
+    service.log_metrics()
+    history = MlflowClient(mlflow_uri).get_metric_history(service.mlflow_run_id, "service/skipped_updates")
+    assert history[-1].value == service.learner.skipped

@@ -176,3 +176,57 @@ def test_bad_construction():
         UniformReplay(0, SPEC)
     with pytest.raises(ValueError, match="obs_dim"):
         ReplaySpec(3, 0, 2)
+
+
+BOUNDED = ReplaySpec(3, 4, 2, action_low=(-1.0, 0.0), action_high=(1.0, 1.0))
+
+
+def _in_bounds(t: int) -> dict[str, np.ndarray]:
+    b = batch(0, t, BOUNDED)
+    b["action"] = np.broadcast_to(np.array([0.5, 0.25], np.float32), (t, 3, 2)).copy()
+    return b
+
+
+@pytest.mark.parametrize("table", ["uniform", "ring"])
+@pytest.mark.parametrize("field", ["obs", "action", "reward", "next_obs"])
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_value_is_refused_naming_the_field_and_nothing_stored(table, field, value):
+    """Issue 20: one NaN reward in a minibatch poisons every weight; nothing non-finite gets in."""
+    from replay.buffers import RingReplay
+
+    replay = (UniformReplay if table == "uniform" else RingReplay)(8, BOUNDED)
+    replay.insert(_in_bounds(2))
+    bad = _in_bounds(3)
+    bad[field].reshape(3, -1)[2, -1] = value
+    with pytest.raises(ValueError, match=rf"'{field}' holds non-finite values \(NaN or inf\) in 1 of 3 transitions, "
+                                         r"the first at index 2") as refused:
+        replay.insert(bad)
+    assert refused.value.kind == "nonfinite" and len(replay) == 2 and replay.inserted == 2
+
+
+@pytest.mark.parametrize("table", ["uniform", "ring"])
+def test_an_action_outside_the_action_space_is_refused(table):
+    from replay.buffers import RingReplay
+
+    replay = (UniformReplay if table == "uniform" else RingReplay)(8, BOUNDED)
+    edges = _in_bounds(2)
+    edges["action"][0] = [-1.0, 0.0]  # the bounds themselves are in range
+    edges["action"][1] = [1.0, 1.0]
+    replay.insert(edges)
+    bad = _in_bounds(2)
+    bad["action"][1, 2, 1] = 1.0000001
+    with pytest.raises(ValueError, match=r"'action' lies outside the action space in 1 of 2 transitions: transition 1, "
+                                         r"agent 2, entry 1 is 1\.00000\d*, the range is \[0\.0, 1\.0\]") as refused:
+        replay.insert(bad)
+    assert refused.value.kind == "range" and len(replay) == 2
+    unbounded = UniformReplay(8, SPEC)  # a spec without bounds checks finiteness only
+    unbounded.insert({**bad, "action": np.full((2, 3, 2), 7.0, np.float32)})
+    assert len(unbounded) == 2
+
+
+def test_a_spec_compares_by_shape_and_checks_its_bounds():
+    assert BOUNDED == SPEC  # a saved state of one shape loads whatever bounds the scenario gives now
+    with pytest.raises(ValueError, match="both action_low and action_high"):
+        ReplaySpec(3, 4, 2, action_low=(0.0, 0.0))
+    with pytest.raises(ValueError, match="must be 2 floats each with low <= high"):
+        ReplaySpec(3, 4, 2, action_low=(0.0, 2.0), action_high=(1.0, 1.0))

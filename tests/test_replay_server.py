@@ -500,3 +500,30 @@ def test_bicnet_replay_refuses_a_corrupt_snapshot_with_a_clear_error(tmp_path):
                             timeout=120)
     assert result.returncode == 2
     assert f"bicnet replay: error: replay snapshot {tmp_path / 'replay.npz'} is corrupt" in result.stderr
+
+
+def test_a_batch_with_a_nan_or_an_action_out_of_range_is_refused_counted_per_actor_and_named(caplog):
+    """Issue 20: well-formed batches carrying NaN used to be stored. With the scenario's action space in
+    its spec, the server refuses them (and actions outside it), counts them by kind and by actor, names
+    the actor in one log line, and goes on storing good batches."""
+    spec = ReplaySpec(SPEC.n_agents, SPEC.obs_dim, SPEC.action_dim, (-1.0, -1.0), (1.0, 1.0))
+    server = ReplayServer(spec, 100, LOOPBACK, LOOPBACK).start()
+    try:
+        for actor_id, (field, value) in enumerate([("reward", np.nan), ("next_obs", np.inf), ("action", 2.0)], 1):
+            bad = make_batch(0, 4)
+            bad[field].reshape(4, -1)[1, 0] = value
+            with ReplayAdder(server.ingest_endpoint, actor_id=actor_id) as adder:
+                for _ in range(2):
+                    adder.add(bad)
+                    with pytest.raises(ReplayRefused, match=rf"of actor {actor_id}: refused: .*'{field}'"):
+                        adder.flush(timeout=10)
+                adder.add(make_batch(10 * actor_id, 3))
+                adder.flush(timeout=10)
+        info = server.stats()
+        assert info["refused_nonfinite"] == 4 and info["refused_range"] == 2 and info["refused"] == 6
+        assert [info[f"refused_values.actor{i}"] for i in (1, 2, 3)] == [2, 2, 2]
+        assert info["size"] == 9 and np.isfinite(server.table.oldest_first()["reward"]).all()
+    finally:
+        server.stop()
+    named = [r.getMessage() for r in caplog.records if "refuses the batches of actor" in r.getMessage()]
+    assert len(named) == 3 and "actor 1 " in named[0] and "refused_values.actor1" in named[0], named

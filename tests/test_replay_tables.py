@@ -17,13 +17,15 @@ SPEC = ReplaySpec(n_agents=3, obs_dim=4, action_dim=2)
 
 
 def make_batch(start: int, t: int, spec: ReplaySpec = SPEC, seed: int = 0) -> dict[str, np.ndarray]:
-    """T random transitions; ``reward[:, 0]`` is the global index ``start + i`` so tests can tell them apart."""
+    """T random transitions; ``reward[:, 0]`` is the global index ``start + i`` so tests can tell them apart.
+    Actions lie in the spec's action space (in [-1, 1] for a spec without one)."""
     rs = np.random.default_rng(seed + start)
     n, d, a = spec.n_agents, spec.obs_dim, spec.action_dim
+    low, high = (-1.0, 1.0) if spec.action_low is None else (np.array(spec.action_low), np.array(spec.action_high))
     reward = rs.normal(size=(t, n)).astype(np.float32)
     reward[:, 0] = np.arange(start, start + t)
     return {"obs": rs.normal(size=(t, n, d)).astype(np.float32),
-            "action": rs.uniform(-1, 1, (t, n, a)).astype(np.float32),
+            "action": rs.uniform(low, high, (t, n, a)).astype(np.float32),
             "reward": reward,
             "next_obs": rs.normal(size=(t, n, d)).astype(np.float32),
             "done": rs.random(t) < 0.3,
