@@ -48,11 +48,13 @@ def actor_main(actor_id: int, num_actors: int, options: dict) -> None:
         return
     from actors.actor import ActorWorker
     from bicnet import config as cfgmod
+    from control.keys import client_keys
     from replay.client import ReplayAdder
 
     cfg = cfgmod.from_dict(meta.config)
+    curve = client_keys(options["curve_dir"]) if options.get("curve_dir") else None
     adder = ReplayAdder(options["ingest"], actor_id, timeout=ADD_TIMEOUT, chunk_bytes=int(options["chunk_kb"] * 1024),
-                        max_delay=options["chunk_delay"])
+                        max_delay=options["chunk_delay"], curve=curve)
     actor = ActorWorker(cfg, actor_id, adder, coord, num_actors=num_actors, noise_spread=options["noise_spread"],
                   heartbeat_every=options["heartbeat_every"], heartbeat_ttl=options["heartbeat_ttl"], stop=stop)
     log.info("run %s: %s on %s, %d combats, sigma x %.3f, seed %d; waiting for weights", meta.run_id, cfg.model,
@@ -144,6 +146,8 @@ class ActorSettings:
 
     num_actors: int = setting(1, "actor processes to run", env="NUM_ACTORS", low=1)
     replay_ingest: str = setting(DEFAULT_INGEST, "the replay server's ingest endpoint", env="BICNET_REPLAY_INGEST")
+    curve_dir: str | None = setting(None, "CURVE key directory (`bicnet keys init`): the replay server's public "
+                                    "key and this client's key pair", env="BICNET_CURVE_DIR")
     noise_spread: float = setting(0.2, "actor i of N scales the OU sigma by spread^(i/(N-1))",
                                   env="BICNET_NOISE_SPREAD", low=0, open_low=True, high=1)
     chunk_kb: float = setting(DEFAULT_CHUNK_KB, "transitions are sent in messages of about this many KB, several "
@@ -174,12 +178,12 @@ def run(args) -> int:
     options = {"redis_url": args.redis_url, "namespace": args.namespace, "ingest": settings.replay_ingest,
                "noise_spread": settings.noise_spread, "heartbeat_every": settings.heartbeat_every,
                "heartbeat_ttl": settings.heartbeat_ttl, "chunk_kb": settings.chunk_kb,
-               "chunk_delay": settings.chunk_delay}
+               "chunk_delay": settings.chunk_delay, "curve_dir": settings.curve_dir}
     pool = ActorPool(settings.num_actors, options)
     stop = process.stop_on_signals()
     pool.start_all()
     process.ready(f"actors ready: {settings.num_actors} actor process(es), pids "
-                  f"{' '.join(str(p.pid) for p in pool.procs.values())}, redis {args.redis_url}, "
+                  f"{' '.join(str(p.pid) for p in pool.procs.values())}, redis {co.redact(args.redis_url)}, "
                   f"replay {settings.replay_ingest}")
     return supervise(pool, stop)
 

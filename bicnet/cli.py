@@ -24,6 +24,7 @@ SUBCOMMANDS = {
     "replay": ("replay.cli", "the replay server: actors' transitions in, learners' minibatches out (ZeroMQ)"),
     "learner": ("learner.service", "the learner service: trains from the replay server, publishes weights, MLflow"),
     "actors": ("actors.service", "N actor processes: combats with the current policy -> the replay server"),
+    "keys": ("control.keys", "CURVE keys: the replay server's key pair and the client keys it admits"),
     "evaluator": ("learner.evaluator", "evaluates each new weights version: 100 greedy games vs the built-in AI"),
 }
 

@@ -35,6 +35,7 @@ import argparse
 import logging
 import threading
 import time
+import urllib.parse
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -72,7 +73,7 @@ class Coordinator:
     """One process's view of the coordination plane (see the module docstring for the keys)."""
 
     def __init__(self, url: str = DEFAULT_REDIS_URL, *, namespace: str = NAMESPACE, timeout: float = 5.0):
-        self.url, self.ns = url, namespace
+        self.url, self.ns = redact(url), namespace  # the URL as logs show it: without its password
         # Short socket timeouts: a dead Redis must fail a call quickly, never hang an actor's loop.
         self.redis = redis.Redis.from_url(url, socket_timeout=timeout, socket_connect_timeout=timeout,
                                           health_check_interval=30)
@@ -322,11 +323,30 @@ class WeightsWatcher:
             self._pubsub = None
 
 
+def redact(url: str) -> str:
+    """``url`` with its password, if it has one, as ``***``: the only form a log line, an error or
+    MLflow may show (``redis://:secret@host:6379/0`` -> ``redis://:***@host:6379/0``)."""
+    parts = urllib.parse.urlsplit(url)
+    if not parts.password:
+        return url
+    host = parts.netloc.rsplit("@", 1)[1]
+    return urllib.parse.urlunsplit(parts._replace(netloc=f"{parts.username or ''}:***@{host}"))
+
+
+def with_password(url: str, password: str) -> str:
+    """``url`` (``redis://host:port/db``) with ``password`` for Redis's default user."""
+    parts = urllib.parse.urlsplit(url)
+    host = parts.netloc.rsplit("@", 1)[-1]
+    return urllib.parse.urlunsplit(parts._replace(netloc=f":{urllib.parse.quote(password, safe='')}@{host}"))
+
+
 @dataclass
 class RedisSettings:
     """Where a service finds the run's Redis (``control.settings``: each a flag and a variable)."""
 
-    redis_url: str = setting(DEFAULT_REDIS_URL, "Redis of the coordination plane", env="BICNET_REDIS_URL")
+    redis_url: str = setting(DEFAULT_REDIS_URL, "Redis of the coordination plane (with a password: "
+                             "redis://:PASSWORD@host:port/db; better given in the variable, which ps does not show)",
+                             env="BICNET_REDIS_URL")
     namespace: str = setting(NAMESPACE, "prefix of this run's Redis keys", env="BICNET_NAMESPACE")
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import secrets
 import signal
 import sys
 import time
@@ -39,6 +40,7 @@ from bicnet.report import summary_lines
 from control import coordination as co
 from control import dashboard
 from control import settings as st
+from control.keys import run_keys
 from control.live import watch
 from control.settings import setting
 from control.supervisor import Service, ServiceError, Supervisor, free_port, http_ok, mlflow_service, redis_service
@@ -100,7 +102,8 @@ def versions_between_evaluations(cfg) -> int:
 
 def services(cfg, *, num_actors: int, redis_url: str, mlflow_uri: str, rate_limit: bool = True,
              actor_flags: tuple[str, ...] = ()) -> dict[str, Service]:
-    """The four services of a run, wired to each other by freshly chosen loopback ports.
+    """The four services of a run, wired to each other by freshly chosen loopback ports, the replay
+    server's sockets under CURVE with the run's keys (``RUN_DIR/keys``), Redis's URL in the environment.
 
     With ``rate_limit`` the replay server keeps Reverb's samples-per-insert ratio at the serial
     trainer's (batch_size x updates_per_step per num_envs transitions), so actors never outrun
@@ -108,7 +111,8 @@ def services(cfg, *, num_actors: int, redis_url: str, mlflow_uri: str, rate_limi
     """
     run_dir = Path(cfg.run_dir)
     ingest, sample = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
-    redis_flag = ("--redis-url", redis_url)
+    redis_env = {"BICNET_REDIS_URL": redis_url}  # it carries Redis's password: not in argv, which ps shows
+    curve = {"BICNET_CURVE_DIR": str(run_keys(run_dir / "keys"))}  # the replay server admits this run's clients only
     spi = cfg.batch_size * cfg.updates_per_step / cfg.num_envs
     limit = ("--samples-per-insert", f"{spi:g}") if rate_limit else ()
     return {
@@ -116,15 +120,17 @@ def services(cfg, *, num_actors: int, redis_url: str, mlflow_uri: str, rate_limi
             "replay", "--scenario", cfg.scenario, "--ingest", ingest, "--sample", sample,
             "--capacity", str(cfg.replay_size), "--snapshot", str(run_dir / "replay.npz"), "--snapshot-every", "60",
             "--min-size-to-sample", str(max(cfg.learning_starts, cfg.batch_size)), *limit),
-            ready_line="replay server ready"),
-        "actors": Service("actors", _bicnet("actors", "--num-actors", str(num_actors), *redis_flag,
-                                            "--replay-ingest", ingest, *actor_flags), ready_line="actors ready"),
-        "evaluator": Service("evaluator", _bicnet("evaluator", *redis_flag, "--mlflow-uri", mlflow_uri,
+            ready_line="replay server ready", env=curve),
+        "actors": Service("actors", _bicnet("actors", "--num-actors", str(num_actors), "--replay-ingest", ingest,
+                                            *actor_flags), ready_line="actors ready", env={**redis_env, **curve}),
+        "evaluator": Service("evaluator", _bicnet("evaluator", "--mlflow-uri", mlflow_uri,
                                                   "--every", str(versions_between_evaluations(cfg)),
-                                                  "--out-dir", str(run_dir / "eval")), ready_line="evaluator ready"),
-        "learner": Service("learner", _bicnet("learner", "--config", str(run_dir / "config.toml"), *redis_flag,
+                                                  "--out-dir", str(run_dir / "eval")), ready_line="evaluator ready",
+                             env=redis_env),
+        "learner": Service("learner", _bicnet("learner", "--config", str(run_dir / "config.toml"),
                                               "--replay-sample", sample, "--mlflow-uri", mlflow_uri),
-                           ready_line="learner ready", ready_timeout=180.0, stop_timeout=LEARNER_STOP_TIMEOUT),
+                           ready_line="learner ready", ready_timeout=180.0, stop_timeout=LEARNER_STOP_TIMEOUT,
+                           env={**redis_env, **curve}),
     }
 
 
@@ -139,11 +145,11 @@ def check_given_services(redis_url: str | None, mlflow_uri: str | None) -> None:
         try:
             coord = co.Coordinator(redis_url, timeout=3.0)
         except ValueError as err:  # not a Redis URL
-            raise ValueError(f"--redis-url {redis_url}: {err}") from err
+            raise ValueError(f"--redis-url {co.redact(redis_url)}: {err}") from err
         try:
             coord.ping()
         except co.REDIS_ERRORS as err:
-            raise ValueError(f"--redis-url {redis_url}: no Redis answers there ({err})") from err
+            raise ValueError(f"--redis-url {co.redact(redis_url)}: no Redis answers there ({err})") from err
         finally:
             coord.close()
     if mlflow_uri and mlflow_uri.startswith(("http://", "https://")):
@@ -193,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     failure, status, redis_url, evaluating, dashboard_uri = None, None, settings.redis_url, False, None
     try:
-        redis_url = redis_url or _start(supervisor, *redis_service(run_dir / "redis"))
+        if not redis_url:  # the private Redis has a new password at every start: only this run's processes know it
+            redis_url = _start(supervisor, *redis_service(run_dir / "redis", password=secrets.token_urlsafe(24)))
         _clear_final_test(redis_url)  # a stopped part's request, kept by Redis: this part goes on
         if settings.mlflow_uri:
             mlflow_uri = settings.mlflow_uri

@@ -31,6 +31,7 @@ from rich.table import Table
 
 from bicnet import config as cfgmod
 from control.coordination import Coordinator
+from control.keys import client_keys
 from control.supervisor import Supervisor, redis_service
 
 HEARTBEAT = 0.05  # seconds between actor heartbeats during the benchmark
@@ -65,7 +66,8 @@ def end_to_end(num_actors: int, *, scenario: str = "5m_vs_5m", seconds: float = 
         for name in ("learner", "actors"):
             supervisor.wait_ready(name)
         coord = Coordinator(redis_url)
-        stats_client = RemoteReplay(parts["replay"].argv[parts["replay"].argv.index("--sample") + 1], timeout=10)
+        stats_client = RemoteReplay(parts["replay"].argv[parts["replay"].argv.index("--sample") + 1], timeout=10,
+                                    curve=client_keys(parts["replay"].env["BICNET_CURVE_DIR"]))
         try:
             _warm_up(coord, supervisor, num_actors)
             return _measure(coord, stats_client, supervisor, num_actors, seconds, mlflow_uri, progress)
@@ -146,6 +148,7 @@ def bench_system(actor_counts=(1, 2, 4), *, scenario: str = "5m_vs_5m", seconds:
             results["end_to_end"].append(end_to_end(n, scenario=scenario, seconds=seconds, work_dir=Path(tmp),
                                                     progress=progress))
     results["replay_ingest"] = ingest_benchmark(seconds=ingest_seconds)
+    results["replay_ingest_curve"] = ingest_benchmark(seconds=ingest_seconds, curve=True)  # what encryption costs
     return results
 
 
@@ -180,4 +183,14 @@ def print_table(results: dict, console: Console | None = None) -> None:
                        f"{r['chunked_server_capacity_mb_s']:,.0f}", "-",
                        f"{r['chunked_server_capacity_mb_s'] / r['zmq_push_pull_mb_s']:.2f}")
     ingest.add_row("replay sampling (batch 32)", "-", f"{r['sample_transitions_s']:,.0f}", "-")
+    c = results.get("replay_ingest_curve")
+    if c is not None:  # the same, every replay connection under CURVE (encrypted, authenticated)
+        ingest.add_row("replay server, one message per batch, CURVE", f"{c['replay_ingest_mb_s']:,.0f}",
+                       f"{c['replay_ingest_transitions_s']:,.0f}",
+                       f"{c['replay_ingest_mb_s'] / r['zmq_push_pull_mb_s']:.2f}")
+        if "chunked_ingest_mb_s" in c:
+            ingest.add_row(f"replay server, {c['chunk_kb']:g} KB chunks, CURVE", f"{c['chunked_ingest_mb_s']:,.0f}",
+                           f"{c['chunked_ingest_transitions_s']:,.0f}",
+                           f"{c['chunked_ingest_mb_s'] / r['zmq_push_pull_mb_s']:.2f}")
+        ingest.add_row("replay sampling (batch 32), CURVE", "-", f"{c['sample_transitions_s']:,.0f}", "-")
     console.print(ingest)

@@ -245,7 +245,7 @@ def run(args) -> int:
                           episodes=settings.episodes, gif=settings.gif, run_id=meta.run_id)
     evaluator.mlflow = (settings.mlflow_uri, meta.mlflow_run_id)
     process.ready(f"evaluator ready: run {meta.run_id} ({cfg.model} on {cfg.scenario}), {evaluator.episodes} games "
-                  f"every {settings.every} weights version(s), redis {args.redis_url}")
+                  f"every {settings.every} weights version(s), redis {co.redact(args.redis_url)}")
     evaluator.run(stop)
     coord.close()
     process.skip_exit_gc()

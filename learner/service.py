@@ -59,6 +59,8 @@ class LearnerSettings:
     each a flag and a variable)."""
 
     replay_sample: str = setting(DEFAULT_SAMPLE, "the replay server's sample endpoint", env="BICNET_REPLAY_SAMPLE")
+    curve_dir: str | None = setting(None, "CURVE key directory (`bicnet keys init`): the replay server's public "
+                                    "key and this client's key pair", env="BICNET_CURVE_DIR")
     mlflow_uri: str | None = setting(None, "MLflow tracking URI (none: a SQLite store in the run dir)",
                                      env="MLFLOW_TRACKING_URI")
     experiment: str = setting("bicnet", "MLflow experiment name", env="BICNET_EXPERIMENT")
@@ -475,19 +477,21 @@ def run(args) -> int:
 
     torch.set_num_threads(settings.torch_threads)
     stop = process.stop_on_signals()
+    from control.keys import client_keys
     from learner.tracking import Tracker, default_uri
     from replay.client import RemoteReplay
 
     Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
     tracker = Tracker(settings.mlflow_uri or default_uri(cfg.run_dir), settings.experiment)
     coord = co.Coordinator(args.redis_url, namespace=args.namespace)
-    replay = RemoteReplay(settings.replay_sample, prefetch=settings.prefetch, timeout=SAMPLE_TIMEOUT)
+    curve = client_keys(settings.curve_dir) if settings.curve_dir else None
+    replay = RemoteReplay(settings.replay_sample, prefetch=settings.prefetch, timeout=SAMPLE_TIMEOUT, curve=curve)
     service = LearnerService(cfg, coord, replay, tracker, settings)
     try:
         service.start()
         process.ready(f"learner ready: run {service.run_id} ({cfg.model} on {cfg.scenario}), MLflow run "
                       f"{service.mlflow_run_id} at {tracker.uri}, {service.env_steps} env steps, weights version "
-                      f"{service.version}, redis {args.redis_url}, replay {settings.replay_sample}")
+                      f"{service.version}, redis {co.redact(args.redis_url)}, replay {settings.replay_sample}")
         service.run(stop)
     finally:
         replay.close()

@@ -23,6 +23,7 @@ import json
 import multiprocessing as mp
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import zmq
@@ -61,10 +62,18 @@ def _push_forever(endpoint: str, nbytes: int) -> None:
         sock.send(payload, copy=False)
 
 
-def _add_forever(endpoint: str, t: int, actor_id: int = 0, chunk_bytes: int = 0) -> None:
+def _curve(curve_dir: str | None, side: str):
+    """The keys of a CURVE run (``curve_dir``) for the ``"server"`` or a ``"client"``; None without CURVE."""
+    from control.keys import client_keys, server_keys
+
+    return None if curve_dir is None else server_keys(curve_dir) if side == "server" else client_keys(curve_dir)
+
+
+def _add_forever(endpoint: str, t: int, actor_id: int = 0, chunk_bytes: int = 0, curve_dir: str | None = None) -> None:
     from replay.client import ReplayAdder
 
-    adder = ReplayAdder(endpoint, actor_id=actor_id, timeout=60, chunk_bytes=chunk_bytes)
+    adder = ReplayAdder(endpoint, actor_id=actor_id, timeout=60, chunk_bytes=chunk_bytes,
+                        curve=_curve(curve_dir, "client"))
     batch = make_batch(t)
     while True:
         adder.add(batch)
@@ -132,30 +141,32 @@ def raw_zmq(seconds: float, repeats: int, nbytes: int, warmup: float = 0.5) -> l
         sock.close()
 
 
-def _serve(spec_args, capacity: int, endpoints) -> None:
+def _serve(spec_args, capacity: int, endpoints, curve_dir: str | None = None) -> None:
     """A replay server in its own process, as in production; its endpoints go back through ``endpoints``."""
     from proto.transitions import ReplaySpec
     from replay.server import ReplayServer
 
-    server = ReplayServer(ReplaySpec(*spec_args), capacity, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*")
+    server = ReplayServer(ReplaySpec(*spec_args), capacity, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*",
+                          curve=_curve(curve_dir, "server"))
     endpoints.put((server.ingest_endpoint, server.sample_endpoint))
     server.serve_forever()
 
 
-def _server_process(capacity: int) -> tuple[mp.Process, str, str]:
+def _server_process(capacity: int, curve_dir: str | None = None) -> tuple[mp.Process, str, str]:
     endpoints = mp.get_context("spawn").Queue()
-    process = _child(_serve, SCENARIO_SPEC, capacity, endpoints)
+    process = _child(_serve, SCENARIO_SPEC, capacity, endpoints, curve_dir)
     ingest, sample = endpoints.get(timeout=120)
     return process, ingest, sample
 
 
 def replay_ingest(seconds: float, repeats: int, t: int, sample_endpoint: str, ingest_endpoint: str,
-                  senders: int = 1, chunk_bytes: int = 0, first_actor: int = 0) -> dict:
+                  senders: int = 1, chunk_bytes: int = 0, first_actor: int = 0, curve_dir: str | None = None) -> dict:
     """Transition rates into the replay server (transitions/s, one per window, from its stats), and the
     server's CPU per byte over the windows (its ``busy_s``): what it could take with a core to itself."""
     from replay.client import RemoteReplay
 
-    children = [_child(_add_forever, ingest_endpoint, t, first_actor + i, chunk_bytes) for i in range(senders)]
+    children = [_child(_add_forever, ingest_endpoint, t, first_actor + i, chunk_bytes, curve_dir)
+                for i in range(senders)]
     seen: list[dict] = []
 
     def inserted() -> int:
@@ -163,7 +174,7 @@ def replay_ingest(seconds: float, repeats: int, t: int, sample_endpoint: str, in
         return seen[-1]["inserted"]
 
     try:
-        with RemoteReplay(sample_endpoint, timeout=30) as remote:
+        with RemoteReplay(sample_endpoint, timeout=30, curve=_curve(curve_dir, "client")) as remote:
             rates = _windows(inserted, seconds, repeats, warmup=max(1.0, seconds))
     finally:
         for child in children:
@@ -176,11 +187,12 @@ def replay_ingest(seconds: float, repeats: int, t: int, sample_endpoint: str, in
             "transitions_per_message": (last["inserted"] - first["inserted"]) / batches if batches else None}
 
 
-def replay_sample(sample_endpoint: str, seconds: float, repeats: int, batch_size: int) -> tuple[list[float], float]:
+def replay_sample(sample_endpoint: str, seconds: float, repeats: int, batch_size: int,
+                  curve_dir: str | None = None) -> tuple[list[float], float]:
     """Minibatch rates (minibatches/s) through a prefetching RemoteReplay, and the share of time it waited."""
     from replay.client import RemoteReplay
 
-    with RemoteReplay(sample_endpoint, prefetch=8, timeout=30) as remote:
+    with RemoteReplay(sample_endpoint, prefetch=8, timeout=30, curve=_curve(curve_dir, "client")) as remote:
         count = 0
         remote.sample(batch_size)  # the first request starts the prefetching
         t0, wait0 = time.perf_counter(), remote.wait_time
@@ -196,24 +208,37 @@ def replay_sample(sample_endpoint: str, seconds: float, repeats: int, batch_size
 
 
 def ingest_benchmark(seconds: float = 2.0, message_kb: float = 64, repeats: int = 3, capacity: int = 50_000,
-                     sample_batch: int = 32, senders: int = 1, chunk_kb: float = 256) -> dict:
+                     sample_batch: int = 32, senders: int = 1, chunk_kb: float = 256, curve: bool = False) -> dict:
     """Replay ingest (transitions/s, MB/s) and sampling beside raw ZeroMQ PUSH/PULL, medians of ``repeats``:
     one message per ``message_kb`` batch, then (``chunk_kb`` > 0) the same batches gathered into
-    ``chunk_kb`` messages, as ``bicnet actors`` sends them."""
+    ``chunk_kb`` messages, as ``bicnet actors`` sends them. With ``curve`` every replay connection is
+    CURVE-encrypted and authenticated (fresh keys), as under ``bicnet up``; raw ZeroMQ stays plain."""
+    if curve:
+        import tempfile
+
+        from control.keys import init_keys
+
+        with tempfile.TemporaryDirectory(prefix="bicnet-bench-keys-") as tmp:
+            return _ingest_benchmark(seconds, message_kb, repeats, capacity, sample_batch, senders, chunk_kb,
+                                     str(init_keys(Path(tmp) / "keys")))
+    return _ingest_benchmark(seconds, message_kb, repeats, capacity, sample_batch, senders, chunk_kb, None)
+
+
+def _ingest_benchmark(seconds, message_kb, repeats, capacity, sample_batch, senders, chunk_kb, curve_dir) -> dict:
     nbytes, chunk_bytes = int(message_kb * 1024), int(chunk_kb * 1024)
     t = transitions_per_message(message_kb)
     batch_bytes = sum(v.nbytes for v in make_batch(t).values())
     zmq_rates = raw_zmq(seconds, repeats, nbytes)
     zmq_chunk_rates = raw_zmq(seconds, repeats, chunk_bytes) if chunk_bytes else []
-    server, ingest, sample = _server_process(capacity)
+    server, ingest, sample = _server_process(capacity, curve_dir)
     try:
-        single = replay_ingest(seconds, repeats, t, sample, ingest, senders)
-        chunked = replay_ingest(seconds, repeats, t, sample, ingest, senders, chunk_bytes, first_actor=senders) \
-            if chunk_bytes else None
-        sample_rates, wait_share = replay_sample(sample, seconds, repeats, sample_batch)
+        single = replay_ingest(seconds, repeats, t, sample, ingest, senders, curve_dir=curve_dir)
+        chunked = replay_ingest(seconds, repeats, t, sample, ingest, senders, chunk_bytes, first_actor=senders,
+                                curve_dir=curve_dir) if chunk_bytes else None
+        sample_rates, wait_share = replay_sample(sample, seconds, repeats, sample_batch, curve_dir)
         from replay.client import RemoteReplay
 
-        with RemoteReplay(sample, timeout=30) as remote:
+        with RemoteReplay(sample, timeout=30, curve=_curve(curve_dir, "client")) as remote:
             counters = remote.stats()
     finally:
         _stop(server)
@@ -234,6 +259,7 @@ def ingest_benchmark(seconds: float = 2.0, message_kb: float = 64, repeats: int 
         "runs": {"zmq_msgs_s": zmq_rates, "ingest_transitions_s": single["rates"],
                  "sample_minibatches_s": sample_rates},
         "seconds": seconds, "repeats": repeats, "capacity": capacity, "chunk_kb": chunk_kb,
+        "curve": curve_dir is not None,
         "gaps": counters["gaps"], "duplicates": counters["duplicates"], "refused": counters["refused"],
     }
     if chunked is not None:
@@ -262,6 +288,7 @@ if __name__ == "__main__":
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--senders", type=int, default=1, help="actor processes sending at once")
     parser.add_argument("--chunk-kb", type=float, default=256, help="message size of the chunked run (0: skip it)")
+    parser.add_argument("--curve", action="store_true", help="the replay's connections under CURVE")
     args = parser.parse_args()
     print(json.dumps(ingest_benchmark(args.seconds, args.message_kb, args.repeats, senders=args.senders,
-                                      chunk_kb=args.chunk_kb), indent=2))
+                                      chunk_kb=args.chunk_kb, curve=args.curve), indent=2))

@@ -26,6 +26,9 @@ class ReplaySettings:
     scenario: str = setting("5m_vs_5m", "the combat whose transition shapes are accepted", env="BICNET_SCENARIO")
     ingest: str = setting(DEFAULT_INGEST_BIND, "where actors send transitions", env="BICNET_REPLAY_INGEST_BIND")
     sample: str = setting(DEFAULT_SAMPLE_BIND, "where learners sample", env="BICNET_REPLAY_SAMPLE_BIND")
+    curve_dir: str | None = setting(None, "CURVE key directory (`bicnet keys init`): encrypted connections, only "
+                                    "the admitted clients (none: open to anyone who reaches the ports)",
+                                    env="BICNET_CURVE_DIR")
     capacity: int = setting(100_000, "transitions kept, oldest evicted first", env="BICNET_REPLAY_CAPACITY", low=1)
     prioritized: bool = setting(False, "proportional prioritised sampling (PER)", env="BICNET_REPLAY_PRIORITIZED")
     alpha: float = setting(0.6, "PER priority exponent", env="BICNET_REPLAY_ALPHA", low=0)
@@ -64,6 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from control.keys import server_keys
     from replay.server import ReplayServer
 
     settings = st.from_args(ReplaySettings, args)
@@ -75,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
         spec, s.capacity, s.ingest, s.sample, prioritized=s.prioritized, alpha=s.alpha, beta=s.beta,
         samples_per_insert=s.samples_per_insert, spi_tolerance=s.spi_tolerance, min_size_to_sample=s.min_size_to_sample,
         snapshot_path=s.snapshot, snapshot_every=s.snapshot_every, credit=s.credit,
-        max_message_bytes=int(s.max_message_mb * 2**20), seed=s.seed)
+        max_message_bytes=int(s.max_message_mb * 2**20), seed=s.seed,
+        curve=server_keys(s.curve_dir) if s.curve_dir else None)
     restored = f", restored {len(server.table)} transitions from {server.restored_from}" if server.restored_from else ""
     ready(f"replay server ready: ingest {server.ingest_endpoint}, sample {server.sample_endpoint}, "
           f"{settings.scenario} ({spec.n_agents} agents, obs {spec.obs_dim}, action {spec.action_dim}), capacity "

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from control.keys import ClientKeys
 from proto import (
     Ack,
     Error,
@@ -59,7 +60,7 @@ class ReplayAdder:
 
     def __init__(self, endpoint: str, actor_id: int, *, timeout: float = 60.0, probe_after: float = 2.0,
                  initial_credit: int = 4, chunk_bytes: int = 0, max_delay: float = 0.2,
-                 context: zmq.Context | None = None):
+                 context: zmq.Context | None = None, curve: ClientKeys | None = None):
         if not isinstance(actor_id, int) or actor_id < 0:
             raise ValueError(f"actor_id must be a non-negative integer, got {actor_id!r}")
         if not isinstance(chunk_bytes, int) or chunk_bytes < 0:
@@ -77,7 +78,7 @@ class ReplayAdder:
         self._buffers: list[np.ndarray] = []  # chunk data frames the server has acknowledged, for reuse
         self._resent_below = 0  # messages under this seq may have been sent twice: their buffers are not reused
         self.acked = 0
-        self.link = Link(endpoint, self._resend, probe_after=probe_after, context=context)
+        self.link = Link(endpoint, self._resend, probe_after=probe_after, context=context, curve=curve)
 
     def add(self, batch: Batch) -> None:
         """Send ``batch`` (the 7 transition fields, leading axis T) as the next sequence number (or, with
@@ -207,9 +208,10 @@ class ReplayAdder:
     def _timeout_text(self, what: str, timeout: float | None) -> str:
         waited = self.timeout if timeout is None else timeout
         silent = self.link.silent_for()
-        state = (f"it has said nothing for {silent:.0f} s (is it running at {self.link.endpoint}?)"
-                 if silent > 2 * self.link.probe_after else
-                 "it is alive but holds the batches back (its samples-per-insert rate limiter waits for the learner)")
+        state = (self.link.refusal() or
+                 (f"it has said nothing for {silent:.0f} s (is it running at {self.link.endpoint}?)"
+                  if silent > 2 * self.link.probe_after else
+                  "it is alive but holds the batches back (its samples-per-insert rate limiter waits for the learner)"))
         return (f"waited {waited:g} s for {what} from the replay server "
                 f"({len(self._unacked)} batches unacknowledged, credit {self.credit}): {state}")
 
@@ -303,7 +305,7 @@ class RemoteReplay:
     """
 
     def __init__(self, endpoint: str, prefetch: int = 4, *, timeout: float = 60.0, probe_after: float = 2.0,
-                 context: zmq.Context | None = None):
+                 context: zmq.Context | None = None, curve: ClientKeys | None = None):
         if not isinstance(prefetch, int) or prefetch < 1:
             raise ValueError(f"prefetch must be a positive integer, got {prefetch!r}")
         self.endpoint, self.prefetch, self.timeout = endpoint, prefetch, float(timeout)
@@ -320,7 +322,7 @@ class RemoteReplay:
         self._pipe.setsockopt(zmq.LINGER, 0)
         self._pipe.bind(pipe_name)
         self._worker = _Prefetcher(endpoint, pipe_name, prefetch, probe_after, self.context, self._ready,
-                                   self._replies)
+                                   self._replies, curve)
         self._worker.start()
 
     # --------------------------------------------------------------------- the Replay protocol
@@ -342,9 +344,9 @@ class RemoteReplay:
                 item = self._ready.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 self.wait_time += time.perf_counter() - t0
-                raise TimeoutError(
-                    f"no minibatch from the replay server at {self.endpoint} in {self.timeout:.0f} s: is it "
-                    "running, does it hold enough transitions, or does its rate limiter wait for actors?") from None
+                raise TimeoutError(f"no minibatch from the replay server at {self.endpoint} in {self.timeout:.0f} s: "
+                                   + (self._worker.refusal or "is it running, does it hold enough transitions, or "
+                                                              "does its rate limiter wait for actors?")) from None
             if isinstance(item, Exception):
                 raise item
             self._command([b"took"])
@@ -381,7 +383,7 @@ class RemoteReplay:
                 reply = self._replies.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 raise TimeoutError(f"the replay server at {self.endpoint} did not answer a stats request "
-                                   f"in {self.timeout:.0f} s (is it running?)") from None
+                                   f"in {self.timeout:.0f} s ({self._worker.refusal or 'is it running?'})") from None
             if isinstance(reply, Exception):
                 raise reply
             if reply.request_id == request_id:
@@ -411,9 +413,11 @@ class RemoteReplay:
 class _Prefetcher(threading.Thread):
     """Owns the DEALER: keeps ``prefetch`` sample requests in flight, forwards the caller's messages."""
 
-    def __init__(self, endpoint, pipe_name, prefetch, probe_after, context, ready, replies):
+    def __init__(self, endpoint, pipe_name, prefetch, probe_after, context, ready, replies, curve=None):
         super().__init__(name="remote-replay-prefetch", daemon=True)
         self.endpoint, self.pipe_name, self.prefetch, self.probe_after = endpoint, pipe_name, prefetch, probe_after
+        self.curve = curve
+        self.refusal: str | None = None  # why the server turned this client away at the handshake, if it did
         self.context, self.ready, self.replies = context, ready, replies
         self.outstanding: dict[int, int] = {}  # request_id -> batch_size
         self.stats_wanted: set[int] = set()  # request_ids of stats requests not yet answered
@@ -425,7 +429,8 @@ class _Prefetcher(threading.Thread):
         pipe = self.context.socket(zmq.PAIR)
         pipe.setsockopt(zmq.LINGER, 0)
         pipe.connect(self.pipe_name)
-        link = Link(self.endpoint, lambda: self._reissue(link), probe_after=self.probe_after, context=self.context)
+        link = Link(self.endpoint, lambda: self._reissue(link), probe_after=self.probe_after, context=self.context,
+                    curve=self.curve)
         try:
             while True:
                 self._top_up(link)
@@ -438,6 +443,7 @@ class _Prefetcher(threading.Thread):
                     return
                 self._receive(link)
                 self.reconnects, self.resends = link.reconnects, link.resends
+                self.refusal = link.refusal()
         finally:
             link.close()
             pipe.close(linger=0)

@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import zmq
 
+from control.keys import ClientKeys, handshake_failures, watch_handshakes
 from proto import Message, Stats, StatsRequest, decode, encode
 
 log = logging.getLogger("replay.client")
@@ -25,12 +26,14 @@ PROBE_ID = -1  # request_id of liveness probes; their replies never reach the ow
 
 class Link:
     def __init__(self, endpoint: str, on_reconnect: Callable[[], None] = lambda: None, *,
-                 probe_after: float = 2.0, context: zmq.Context | None = None, max_bytes: int = 1 << 30):
+                 probe_after: float = 2.0, context: zmq.Context | None = None, max_bytes: int = 1 << 30,
+                 curve: ClientKeys | None = None):
         if not isinstance(endpoint, str) or "://" not in endpoint:
             raise ValueError(f"replay endpoint must look like tcp://host:port, got {endpoint!r}")
         if not probe_after > 0:
             raise ValueError(f"probe_after must be positive, got {probe_after!r}")
-        self.endpoint, self.on_reconnect = endpoint, on_reconnect
+        self.endpoint, self.on_reconnect, self.curve = endpoint, on_reconnect, curve
+        self.handshake_failure: int | None = None  # the kind of the last failed security handshake
         self.probe_after, self.max_bytes = probe_after, max_bytes
         self.context = context or zmq.Context.instance()
         self.reconnects = 0  # fresh sockets after a silence
@@ -48,11 +51,38 @@ class Link:
         socket.setsockopt(zmq.LINGER, 0)
         socket.setsockopt(zmq.RECONNECT_IVL, 100)
         socket.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
+        if self.curve is not None:
+            self.curve.apply(socket)
+        self._handshakes = watch_handshakes(socket)
         socket.connect(self.endpoint)
         return socket
 
+    def refusal(self) -> str | None:
+        """Why the server turned this client away at the handshake, if it did: a sentence for an error."""
+        failures = handshake_failures(self._handshakes)
+        if failures:
+            self.handshake_failure = failures[-1]
+        if self.handshake_failure is None:
+            return None
+        if self.handshake_failure == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+            return (f"the replay server at {self.endpoint} does not admit this client's CURVE key (it is not on "
+                    "the server's allow-list: `bicnet keys add` puts a client's key there)")
+        return (f"the security handshake with the replay server at {self.endpoint} fails: "
+                + ("it expects CURVE keys and this client has none (--curve-dir)" if self.curve is None else
+                   "this client uses CURVE keys and the server has none, or another server key"))
+
+    def _close_socket(self) -> None:
+        self.socket.disable_monitor()
+        self._handshakes.close(linger=0)
+        self.socket.close(linger=0)
+
     def send(self, frames: list) -> None:
-        self.socket.send_multipart(frames, copy=False)
+        """Send, never blocking: a socket with no server to send to (down, or its handshake refused)
+        drops the message, and the owner sends again what was not answered when a reconnect calls it."""
+        try:
+            self.socket.send_multipart(frames, copy=False, flags=zmq.NOBLOCK)
+        except zmq.Again:
+            pass
 
     def send_message(self, msg: Message) -> None:
         self.send(encode(msg))
@@ -97,6 +127,7 @@ class Link:
         if self._outage_logged:
             log.warning("replay server %s answers again", self.endpoint)
         self.last_heard = time.monotonic()
+        self.handshake_failure = None  # it answered: this connection's handshake went through
         self._probing = self._outage_logged = False
         self._next_check = self.last_heard + self.probe_after
 
@@ -128,9 +159,11 @@ class Link:
     def reconnect(self) -> None:
         """A fresh socket (what the old one held in flight is dropped), then ``on_reconnect``."""
         if not self._outage_logged:  # one line per outage, however many tries it takes
-            log.warning("replay server %s silent for %.1f s: reconnecting", self.endpoint, self.silent_for())
+            refused = self.refusal()
+            log.warning("replay server %s silent for %.1f s: reconnecting%s", self.endpoint, self.silent_for(),
+                        f" ({refused})" if refused else "")
             self._outage_logged = True
-        self.socket.close(linger=0)
+        self._close_socket()
         self.socket = self._open()
         self._probing = False
         self.reconnects += 1
@@ -141,4 +174,4 @@ class Link:
         return time.monotonic() - self.last_heard
 
     def close(self) -> None:
-        self.socket.close(linger=0)
+        self._close_socket()

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from control.keys import Authenticator, ServerKeys, handshake_failures, watch_handshakes
 from proto import (
     Ack,
     Error,
@@ -67,7 +68,7 @@ class ReplayServer:
                  beta: float = 0.4, samples_per_insert: float | None = None, min_size_to_sample: int = 1,
                  spi_tolerance: float | None = None, snapshot_path: str | Path | None = None,
                  snapshot_every: float | None = None, credit: int = 32, max_message_bytes: int = 64 << 20,
-                 seed: int = 0, context: zmq.Context | None = None):
+                 seed: int = 0, context: zmq.Context | None = None, curve: ServerKeys | None = None):
         if not isinstance(credit, int) or credit < 1:
             raise ValueError(f"credit must be a positive integer, got {credit!r}")
         if snapshot_every is not None and not snapshot_every > 0:
@@ -82,8 +83,8 @@ class ReplayServer:
         self.counters = {key: 0 for key in (
             "batches", "sampled", "sample_requests", "gaps", "duplicates", "refused_malformed", "refused_version",
             "refused_oversized", "refused_shape", "refused_nonfinite", "refused_range", "refused_priority",
-            "priority_updates", "insert_waits",
-            "sample_waits", "snapshots", "restored", "bytes_in", "internal_errors", "late")}
+            "refused_unauthenticated", "priority_updates", "insert_waits", "sample_waits", "snapshots", "restored",
+            "bytes_in", "internal_errors", "late")}
         self.sequences: dict[tuple[int, int], int] = {}  # (actor_id, session) -> last seq
         self.unfit_by_actor: dict[str, int] = {}  # "refused_values.actor<id>" -> batches refused for their values
         self.missing: dict[tuple[int, int], set[int]] = {}  # (actor_id, session) -> skipped seqs a resend may fill
@@ -100,8 +101,12 @@ class ReplayServer:
         self._started = time.monotonic()
         self.server_id = secrets.randbits(52) + 1  # new at every start (fits a float in Stats exactly)
         self.context = context or zmq.Context.instance()
+        self.curve, self._zap_domain, self._authenticator = curve, f"replay-{self.server_id}".encode(), None
+        if curve is not None:  # CURVE: encrypted, and only the clients on the allow-list are admitted
+            self._authenticator = Authenticator.register(self.context, self._zap_domain, curve.allowed)
         self.ingest = self._bind(ingest_endpoint)
         self.sample_socket = self._bind(sample_endpoint)
+        self._handshakes = [watch_handshakes(self.ingest), watch_handshakes(self.sample_socket)]
         self.ingest_endpoint = self.ingest.getsockopt_string(zmq.LAST_ENDPOINT)
         self.sample_endpoint = self.sample_socket.getsockopt_string(zmq.LAST_ENDPOINT)
 
@@ -113,6 +118,10 @@ class ReplayServer:
         # a frame far beyond the limit is cut off by ZeroMQ itself before it fills memory; up to the
         # limit's double it arrives and is refused and counted here
         socket.setsockopt(zmq.MAXMSGSIZE, 2 * self.max_message_bytes)
+        if self.curve is not None:
+            socket.curve_server = True
+            socket.curve_secretkey, socket.curve_publickey = self.curve.secret, self.curve.public
+            socket.zap_domain = self._zap_domain
         try:
             socket.bind(endpoint)
         except zmq.ZMQError as err:
@@ -126,6 +135,8 @@ class ReplayServer:
         poller = zmq.Poller()
         poller.register(self.ingest, zmq.POLLIN)
         poller.register(self.sample_socket, zmq.POLLIN)
+        for monitor in self._handshakes:
+            poller.register(monitor, zmq.POLLIN)
         next_snapshot = time.monotonic() + (self.snapshot_every or float("inf"))
         try:
             while not self._stop.is_set():
@@ -135,6 +146,9 @@ class ReplayServer:
                     self._drain(self.ingest, self._on_ingest)
                 if self.sample_socket in events:
                     self._drain(self.sample_socket, self._on_sample)
+                for monitor in self._handshakes:
+                    if monitor in events:  # a peer without an admitted key (or without CURVE at all)
+                        self.counters["refused_unauthenticated"] += len(handshake_failures(monitor))
                 self._serve_pending()
                 self._send_acks()
                 self.busy_s += time.thread_time() - busy_from
@@ -146,8 +160,12 @@ class ReplayServer:
                 self._writer.join()
             if self.snapshot_path is not None:
                 self.save_snapshot(self.snapshot_path)
-            self.ingest.close(linger=0)
-            self.sample_socket.close(linger=0)
+            for socket, monitor in zip((self.ingest, self.sample_socket), self._handshakes, strict=True):
+                socket.disable_monitor()
+                monitor.close(linger=0)
+                socket.close(linger=0)
+            if self._authenticator is not None:
+                self._authenticator.unregister(self._zap_domain)
 
     def start(self) -> ReplayServer:
         """Serve in a background thread (in-process use and tests); ``stop`` ends it."""

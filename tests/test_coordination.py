@@ -177,3 +177,18 @@ def test_backoff_doubles_up_to_the_cap_and_logs_each_outage_once(caplog):
     assert backoff.delay == 0.5 and backoff.outages == 2
     messages = [r.message for r in caplog.records]
     assert sum("unreachable" in m for m in messages) == 2 and sum("reachable again after 5" in m for m in messages) == 1
+
+
+@pytest.mark.parametrize("url, shown", [
+    ("redis://:s3cr%2Ft@10.0.0.5:6379/0", "redis://:***@10.0.0.5:6379/0"),
+    ("redis://bicnet:pw@redis:6379/1", "redis://bicnet:***@redis:6379/1"),
+    ("redis://127.0.0.1:6379/0", "redis://127.0.0.1:6379/0"),
+])
+def test_a_urls_password_is_never_shown(url, shown):
+    assert co.redact(url) == shown
+    assert co.Coordinator(url).url == shown  # what its back-off log lines name
+
+
+def test_a_password_put_into_a_url_round_trips_through_redis_py(redis_server):
+    url = co.with_password(redis_server.url.replace(f":{redis_server.password}@", ""), redis_server.password)
+    assert url == redis_server.url and co.Coordinator(url).ping()

@@ -25,3 +25,11 @@ def test_ingest_benchmark_measures_zmq_ingest_and_sampling_in_one_run():
     assert result["chunked_transitions_per_message"] > result["transitions_per_message"]
     assert result["chunked_ingest_mb_s"] > 0 and result["zmq_push_pull_chunk_mb_s"] > 0
     assert result["chunked_share_of_zmq"] == result["chunked_ingest_mb_s"] / result["zmq_push_pull_mb_s"]
+
+
+@pytest.mark.slow(7)
+def test_the_ingest_benchmark_runs_under_curve_too():
+    """What encryption and authentication cost: the same benchmark with every replay connection under CURVE."""
+    result = bench.ingest_benchmark(seconds=0.2, repeats=2, capacity=2000, chunk_kb=0, curve=True)
+    assert result["curve"] and result["replay_ingest_mb_s"] > 0 and result["sample_minibatches_s"] > 0
+    assert result["gaps"] == 0 and result["refused"] == 0

@@ -527,3 +527,58 @@ def test_a_batch_with_a_nan_or_an_action_out_of_range_is_refused_counted_per_act
         server.stop()
     named = [r.getMessage() for r in caplog.records if "refuses the batches of actor" in r.getMessage()]
     assert len(named) == 3 and "actor 1 " in named[0] and "refused_values.actor1" in named[0], named
+
+
+# ---------------------------------------------------------------------------- CURVE: keyed peers only
+def test_bicnet_keys_writes_a_key_directory_and_refuses_to_overwrite_it(tmp_path, capsys):
+    import stat
+
+    from bicnet.cli import main
+
+    keys = tmp_path / "keys"
+    assert main(["keys", "init", str(keys)]) == 0
+    assert main(["keys", "add", str(keys), "bench-1"]) == 0
+    names = sorted(str(p.relative_to(keys)) for p in keys.rglob("*") if p.is_file())
+    assert names == ["allowed/bench-1.key", "allowed/client.key", "bench-1.key", "bench-1.key_secret", "client.key",
+                     "client.key_secret", "server.key", "server.key_secret"]
+    for secret in keys.glob("*.key_secret"):
+        assert stat.S_IMODE(secret.stat().st_mode) == 0o600, secret
+    capsys.readouterr()
+    assert main(["keys", "init", str(keys)]) == 2
+    assert "already holds keys" in capsys.readouterr().err
+    assert main(["keys", "add", str(tmp_path / "none"), "x"]) == 2
+    assert "holds no server key" in capsys.readouterr().err
+
+
+def test_a_curve_server_admits_listed_keys_only_and_says_why_to_the_others(tmp_path):
+    """Issue 20: with CURVE keys the replay server's sockets are encrypted and admit only clients whose
+    key is on its allow-list; a stranger's key and a client without keys are refused, counted, and told
+    why (not that the server is down)."""
+    from control.keys import client_keys, init_keys, server_keys
+
+    keys, strangers = init_keys(tmp_path / "keys"), init_keys(tmp_path / "strangers")
+    server = ReplayServer(SPEC, 100, LOOPBACK, LOOPBACK, curve=server_keys(keys)).start()
+    try:
+        with ReplayAdder(server.ingest_endpoint, actor_id=1, curve=client_keys(keys)) as adder:
+            adder.add(make_batch(0, 5))
+            adder.flush(timeout=10)
+        with RemoteReplay(server.sample_endpoint, timeout=10, curve=client_keys(keys)) as remote:
+            batch, _ = remote.sample(4)
+            assert batch["obs"].shape == (4, SPEC.n_agents, SPEC.obs_dim)
+        from dataclasses import replace
+
+        wrong = replace(client_keys(strangers), server=client_keys(keys).server)  # knows the server, is not listed
+        for curve, why in ((wrong, "does not admit this client's CURVE key"),
+                           (None, "it expects CURVE keys and this client has none")):
+            with ReplayAdder(server.ingest_endpoint, actor_id=2, timeout=3, probe_after=0.5, curve=curve) as adder:
+                adder.add(make_batch(5, 5))
+                with pytest.raises(TimeoutError, match=why):
+                    adder.flush()
+        with RemoteReplay(server.sample_endpoint, timeout=3, probe_after=0.5, curve=wrong) as remote:
+            with pytest.raises(TimeoutError, match="does not admit this client's CURVE key"):
+                remote.sample(4)
+        info = server.stats()
+        assert info["size"] == 5  # nothing of the refused clients got in
+        assert info["refused_unauthenticated"] >= 3
+    finally:
+        server.stop()

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 import redis
@@ -165,6 +166,29 @@ def test_redis_service_is_a_real_private_redis(tmp_path):
         time.sleep(0.1)
     else:
         pytest.fail("redis-server still answers after stop_all")
+
+
+def test_a_private_redis_with_a_password_refuses_clients_without_it_and_keeps_it_out_of_ps(tmp_path):
+    """Issue 20: ``bicnet up``'s Redis has a password; it is in a file only its owner reads, not in the argv."""
+    import stat
+
+    sup = Supervisor(tmp_path / "logs")
+    service, url = redis_service(tmp_path / "redis", password="pa55-word_x")
+    assert url.startswith("redis://:pa55-word_x@127.0.0.1:") and not any("pa55" in a for a in service.argv)
+    conf = tmp_path / "redis" / "redis.conf"
+    assert stat.S_IMODE(conf.stat().st_mode) == 0o600
+    sup.start(service)
+    try:
+        assert redis.Redis.from_url(url).ping()
+        anonymous = redis.Redis.from_url(url.replace(":pa55-word_x@", ""))
+        with pytest.raises(redis.AuthenticationError):
+            anonymous.get("k")
+        with pytest.raises(redis.AuthenticationError):
+            redis.Redis.from_url(url.replace("pa55-word_x", "guess")).ping()
+        cmdline = Path(f"/proc/{sup.running['redis'].process.pid}/cmdline").read_bytes()
+        assert b"pa55" not in cmdline
+    finally:
+        sup.stop_all()
 
 
 def test_services_die_with_a_killed_supervisor(tmp_path):

@@ -127,8 +127,11 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     first = _up(run_dir, steps=1_000_000)
     _wait_for(logs / "learner.log", r"learner ready", first, timeout=300)
     _wait_for(logs / "evaluator.log", r"weights version [1-9]\d* \(", first, timeout=300)  # weights rise
+    passwords = [_redis_password(run_dir)]
+    _assert_no_process_shows(passwords[0])  # Redis's password is in no argv that ps shows
     first.send_signal(signal.SIGINT)
     out, _ = first.communicate(timeout=240)
+    outputs = [out]
     assert first.returncode == 0, out
     assert "stopping: the learner writes a final checkpoint" in out
     stopped_at = int(re.findall(r"checkpoint at (\d+) env steps", (logs / "learner.log").read_text())[-1])
@@ -146,6 +149,9 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     second = _up(run_dir, steps=stopped_at + 400)
     out, _ = second.communicate(timeout=400)
     assert second.returncode == 0, out
+    passwords.append(_redis_password(run_dir))
+    outputs.append(out)
+    assert passwords[1] != passwords[0]  # a new one at every start
     assert _dashboard_port(out) == port  # the run keeps its dashboard's port
     learner_log = (logs / "learner.log").read_text()
     assert re.search(rf"learner ready: .*MLflow run {first_run_id}\b.*, {stopped_at} env steps", learner_log), \
@@ -176,6 +182,25 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     assert steps and max(steps) > stopped_at, "metrics of the resumed part are logged with env steps as step"
 
     _assert_the_dashboard_serves_the_runs_gifs(run_dir, port, first_run_id)
+    shown = [*outputs, *(f.read_text(errors="replace") for f in logs.iterdir()), (run_dir / "config.toml").read_text(),
+             json.dumps(run.data.params), json.dumps(run.data.tags)]
+    for password in passwords:  # in no log line, no output, no MLflow param or tag
+        assert not [text for text in shown if password in text]
+
+
+def _redis_password(run_dir: Path) -> str:
+    """The private Redis's password, from the config file ``bicnet up`` wrote for it."""
+    found = re.search(r"^requirepass (\S+)$", (run_dir / "redis" / "redis.conf").read_text(), re.M)
+    assert found and len(found.group(1)) >= 24
+    return found.group(1)
+
+
+def _assert_no_process_shows(secret: str) -> None:
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            assert secret.encode() not in cmdline.read_bytes(), cmdline
+        except OSError:  # gone meanwhile
+            pass
 
 
 def _assert_summary(out: str, run_dir: Path, episodes: int) -> dict:
