@@ -6,7 +6,10 @@
 #   BICNET_SCENARIO=3m_vs_1sz BICNET_MODEL=commnet docker compose up
 #   docker compose -f docker-compose.yml -f deploy/compose.gpu.yml up   # the learner on a GPU
 #
-# The MLflow dashboard is at http://localhost:5000 (MLFLOW_PORT moves it). Every service reads its
+# The MLflow dashboard is at http://localhost:5000 (MLFLOW_PORT moves it; it listens on the host's
+# loopback only unless MLFLOW_HOST_IP=0.0.0.0). The first start writes the deployment's secrets into
+# the `keys` volume (`bicnet keys init`): CURVE keys for the replay server and its clients, and
+# Redis's password; every later start keeps them. Every service reads its
 # endpoints from the environment below; the commands are the ones tests/test_service_e2e.py runs,
 # and tests/test_deploy.py checks them against `bicnet`'s own parser and this file against the
 # compose-spec schema.
@@ -16,6 +19,8 @@ name: bicnet
 x-endpoints: &endpoints
   BICNET_SCENARIO: ${BICNET_SCENARIO:-5m_vs_5m}
   BICNET_REDIS_URL: redis://redis:6379/0
+  BICNET_REDIS_PASSWORD_FILE: /keys/redis_password
+  BICNET_CURVE_DIR: /keys
   BICNET_REPLAY_INGEST: tcp://replay:5555
   BICNET_REPLAY_SAMPLE: tcp://replay:5556
   MLFLOW_TRACKING_URI: http://mlflow:5000
@@ -30,17 +35,37 @@ x-bicnet: &bicnet
   init: true
   restart: unless-stopped
 
+# The secrets every other service mounts read-only: made once, kept in the `keys` volume.
+x-keys: &keys
+  - keys:/keys:ro
+x-keys-made: &keys-made
+  keys:
+    condition: service_completed_successfully
+
 services:
+  keys:
+    <<: *bicnet
+    command: ["keys", "init", "/keys", "--exist-ok"]
+    restart: "no"
+    volumes:
+      - keys:/keys
+
   redis:
     image: redis:7-alpine
-    # An RDB snapshot at most a minute old, so that the run metadata and the latest weights
-    # survive a restart of this container.
-    command: ["redis-server", "--save", "60", "1"]
+    # The password from the keys volume, in a config file (not in argv); an RDB snapshot at most a
+    # minute old, so that the run metadata and the latest weights survive a restart of this container.
+    entrypoint: ["sh", "-c"]
+    command:
+      - >-
+        printf 'requirepass %s\n' "$$(cat /keys/redis_password)" > /tmp/redis.conf &&
+        exec redis-server /tmp/redis.conf --save 60 1
     volumes:
       - redis:/data
+      - keys:/keys:ro
+    depends_on: *keys-made
     restart: unless-stopped
     healthcheck:
-      test: ["CMD", "redis-cli", "ping"]
+      test: ["CMD-SHELL", "REDISCLI_AUTH=\"$$(cat /keys/redis_password)\" redis-cli ping | grep -q PONG"]
       interval: 5s
       timeout: 3s
       retries: 20
@@ -66,7 +91,7 @@ services:
       - --allowed-hosts
       - ${MLFLOW_ALLOWED_HOSTS:-mlflow,mlflow:*,localhost,localhost:*,127.0.0.1,127.0.0.1:*}
     ports:
-      - ${MLFLOW_PORT:-5000}:5000
+      - ${MLFLOW_HOST_IP:-127.0.0.1}:${MLFLOW_PORT:-5000}:5000
     volumes:
       - mlflow:/mlflow
     healthcheck:
@@ -88,6 +113,8 @@ services:
     expose: ["5555", "5556"]
     volumes:
       - snapshots:/snapshots
+      - keys:/keys:ro
+    depends_on: *keys-made
     # SIGTERM writes the snapshot before the server exits: give a full buffer time to reach disk.
     stop_grace_period: 2m
     healthcheck:
@@ -113,7 +140,10 @@ services:
       BICNET_RUN_DIR: /runs/learner
     volumes:
       - checkpoints:/runs
+      - keys:/keys:ro
     depends_on:
+      keys:
+        condition: service_completed_successfully
       redis:
         condition: service_healthy
       mlflow:
@@ -127,7 +157,10 @@ services:
     <<: *bicnet
     command: ["evaluator"]
     environment: *endpoints
+    volumes: *keys
     depends_on:
+      keys:
+        condition: service_completed_successfully
       redis:
         condition: service_healthy
       mlflow:
@@ -143,13 +176,17 @@ services:
       NUM_ACTORS: ${NUM_ACTORS:-2}
       # One torch thread per actor process: the actors share the container's cores.
       OMP_NUM_THREADS: "1"
+    volumes: *keys
     depends_on:
+      keys:
+        condition: service_completed_successfully
       redis:
         condition: service_healthy
       replay:
         condition: service_healthy
 
 volumes:
+  keys: {}
   checkpoints: {}
   snapshots: {}
   mlflow: {}

@@ -175,7 +175,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     settings = st.from_args(ActorSettings, args)
     process.setup_logging("actors")
-    options = {"redis_url": args.redis_url, "namespace": args.namespace, "ingest": settings.replay_ingest,
+    options = {"redis_url": co.redis_url(args), "namespace": args.namespace, "ingest": settings.replay_ingest,
                "noise_spread": settings.noise_spread, "heartbeat_every": settings.heartbeat_every,
                "heartbeat_ttl": settings.heartbeat_ttl, "chunk_kb": settings.chunk_kb,
                "chunk_delay": settings.chunk_delay, "curve_dir": settings.curve_dir}

@@ -38,6 +38,7 @@ import time
 import urllib.parse
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -347,7 +348,22 @@ class RedisSettings:
     redis_url: str = setting(DEFAULT_REDIS_URL, "Redis of the coordination plane (with a password: "
                              "redis://:PASSWORD@host:port/db; better given in the variable, which ps does not show)",
                              env="BICNET_REDIS_URL")
+    redis_password_file: str | None = setting(None, "a file holding Redis's password (a compose or Kubernetes "
+                                              "secret), put into the URL", env="BICNET_REDIS_PASSWORD_FILE")
     namespace: str = setting(NAMESPACE, "prefix of this run's Redis keys", env="BICNET_NAMESPACE")
+
+
+def redis_url(args) -> str:
+    """The Redis URL of a service's ``RedisSettings`` flags, with the password of ``--redis-password-file``."""
+    if not args.redis_password_file:
+        return args.redis_url
+    try:
+        password = Path(args.redis_password_file).read_text().strip()
+    except OSError as err:
+        raise ValueError(f"--redis-password-file {args.redis_password_file}: {err.strerror}") from None
+    if not password:
+        raise ValueError(f"--redis-password-file {args.redis_password_file} is empty")
+    return with_password(args.redis_url, password)
 
 
 def add_redis_flag(parser: argparse.ArgumentParser) -> None:

@@ -1,23 +1,26 @@
-"""CURVE keys of a deployment: the replay server's key pair and the client keys it admits.
+"""CURVE keys of a deployment: the replay server's key pair and the client keys it admits, and the
+password of the deployment's Redis.
 
 ZeroMQ's CURVE (``zmq.auth``) encrypts every connection and authenticates both ends: a client must
-know the server's public key, and the server admits only clients whose public key is on its
-allow-list. ``bicnet keys init DIR`` writes, in ZeroMQ's certificate format:
+know the server's public key, and the server admits only clients whose public key it holds.
+``bicnet keys init DIR`` writes, in ZeroMQ's certificate format (one flat directory, so that it can
+be a Kubernetes or compose secret as it is):
 
-    DIR/server.key_secret      the replay server's key pair (only the replay server reads it)
+    DIR/server.key_secret      the replay server's key pair (only the replay server needs it)
     DIR/server.key             its public key (every client needs it)
     DIR/client.key_secret      the clients' key pair (actors, learner, benchmarks)
-    DIR/allowed/client.key     the allow-list: the public keys the server admits (one file each)
+    DIR/client.key             its public key: every NAME.key but server.key is on the allow-list
+    DIR/redis_password         the password of the deployment's Redis (compose and Kubernetes)
 
-Another client of its own: ``bicnet keys add DIR NAME`` writes ``DIR/NAME.key_secret`` and puts its
-public key on the allow-list. Secret files are readable by their owner only. Under compose and
-Kubernetes the directory is mounted from a secret; ``bicnet up`` makes one per run in its run dir.
+Another client of its own: ``bicnet keys add DIR NAME`` writes ``DIR/NAME.key_secret`` and
+``DIR/NAME.key`` (admitted from the replay server's next start). Secret files are readable by their
+owner only. ``bicnet up`` makes a directory per run in its run dir.
 """
 
 from __future__ import annotations
 
 import logging
-import shutil
+import secrets
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +31,7 @@ from zmq.utils import z85
 
 log = logging.getLogger("bicnet.keys")
 
-SERVER, CLIENT, ALLOWED = "server", "client", "allowed"
+SERVER, CLIENT, REDIS_PASSWORD = "server", "client", "redis_password"
 ZAP_ENDPOINT = "inproc://zeromq.zap.01"  # where libzmq asks a process whether to admit a peer (RFC 27)
 
 
@@ -54,15 +57,21 @@ class ClientKeys:
         socket.curve_secretkey, socket.curve_publickey, socket.curve_serverkey = self.secret, self.public, self.server
 
 
-def init_keys(directory: str | Path) -> Path:
-    """A new server key pair, the clients' key pair and the allow-list holding it; refuses to overwrite."""
+def init_keys(directory: str | Path, *, exist_ok: bool = False) -> Path:
+    """A new server key pair, the clients' key pair and a Redis password; refuses to overwrite keys
+    (``exist_ok``: leaves a complete directory as it is, so that a deployment's start can run it)."""
     directory = Path(directory)
     if (directory / f"{SERVER}.key_secret").exists():
+        if exist_ok:
+            server_keys(directory)  # complete and readable, or an error naming what is wrong
+            return directory
         raise KeyFileError(f"{directory} already holds keys (server.key_secret): remove it first to make new ones")
     directory.mkdir(parents=True, exist_ok=True)
-    (directory / ALLOWED).mkdir(exist_ok=True)
     _create(directory, SERVER)
     add_client(directory, CLIENT)
+    password = directory / REDIS_PASSWORD
+    password.touch(mode=0o600)
+    password.write_text(secrets.token_urlsafe(24) + "\n")
     return directory
 
 
@@ -77,12 +86,11 @@ def run_keys(directory: str | Path) -> Path:
 def add_client(directory: str | Path, name: str) -> Path:
     """A key pair for client ``name`` (``DIR/name.key_secret``), its public key on the allow-list."""
     directory = Path(directory)
-    if not name.replace("-", "").replace("_", "").isalnum() or name in (SERVER, ALLOWED):
+    if not name.replace("-", "").replace("_", "").isalnum() or name == SERVER:
         raise KeyFileError(f"client name must be letters, digits, - or _ (and not {SERVER!r}), got {name!r}")
     if not (directory / f"{SERVER}.key").exists():
         raise KeyFileError(f"{directory} holds no server key: run `bicnet keys init {directory}` first")
     _create(directory, name)
-    shutil.copy(directory / f"{name}.key", directory / ALLOWED / f"{name}.key")
     return directory / f"{name}.key_secret"
 
 
@@ -105,9 +113,9 @@ def _load(path: Path, *, secret: bool) -> tuple[bytes, bytes | None]:
 def server_keys(directory: str | Path) -> ServerKeys:
     directory = Path(directory)
     public, secret = _load(directory / f"{SERVER}.key_secret", secret=True)
-    listed = sorted((directory / ALLOWED).glob("*.key"))
+    listed = sorted(path for path in directory.glob("*.key") if path.name != f"{SERVER}.key")
     if not listed:
-        raise KeyFileError(f"{directory / ALLOWED} lists no client key: no client could connect")
+        raise KeyFileError(f"{directory} holds no client key (NAME.key): no client could connect")
     return ServerKeys(public, secret, frozenset(z85.decode(_load(path, secret=False)[0]) for path in listed))
 
 
@@ -188,21 +196,24 @@ def handshake_failures(monitor: zmq.Socket) -> list[int]:
 # ---------------------------------------------------------------------------------------- the command
 def add_arguments(p) -> None:
     sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
-    init = sub.add_parser("init", help="a new key directory: the server's key pair, a client key pair, the allow-list")
+    init = sub.add_parser("init", help="a new key directory: the server's key pair, a client key pair, a Redis "
+                          "password")
     init.add_argument("dir", help="the key directory to create (refused if it holds keys)")
-    add = sub.add_parser("add", help="one more client: its key pair in DIR, its public key on the allow-list")
+    init.add_argument("--exist-ok", action="store_true", help="leave a complete key directory as it is")
+    add = sub.add_parser("add", help="one more client: its key pair in DIR (admitted from the server's next start)")
     add.add_argument("dir", help="a key directory made by `bicnet keys init`")
     add.add_argument("name", help="the client's name (letters, digits, - and _): DIR/NAME.key_secret")
 
 
 def run(args) -> int:
     if args.action == "init":
-        directory = init_keys(args.dir)
-        print(f"bicnet keys: CURVE keys in {directory}: server.key_secret (the replay server's; keep it there), "
-              f"server.key (its public key), client.key_secret (actors' and learners'), allowed/ (the clients it "
-              f"admits). Give every service --curve-dir {directory} (or BICNET_CURVE_DIR).")
+        existed = (Path(args.dir) / f"{SERVER}.key_secret").exists()
+        directory = init_keys(args.dir, exist_ok=args.exist_ok)
+        print(f"bicnet keys: {directory} already holds keys: left as they are" if existed else
+              f"bicnet keys: CURVE keys in {directory}: server.key_secret (the replay server's), server.key (its "
+              f"public key), client.key_secret (actors' and learners'), redis_password. Give the replay server, the "
+              f"actors and the learner --curve-dir {directory} (or BICNET_CURVE_DIR).")
     else:
         path = add_client(args.dir, args.name)
-        print(f"bicnet keys: {path} made; its public key is on the allow-list of {args.dir} (restart the replay "
-              f"server to admit it)")
+        print(f"bicnet keys: {path} made; the replay server admits it from its next start")
     return 0

@@ -43,8 +43,8 @@ RUN pip install .
 # An unprivileged user. The data directories exist in the image, owned by that user, so that the
 # named volumes docker creates over them start with the same owner (Kubernetes: fsGroup 1000).
 RUN useradd --create-home --uid 1000 bicnet \
-    && mkdir -p /runs /snapshots /mlflow \
-    && chown bicnet:bicnet /runs /snapshots /mlflow
+    && mkdir -p /runs /snapshots /mlflow /keys \
+    && chown bicnet:bicnet /runs /snapshots /mlflow /keys
 USER bicnet
 WORKDIR /home/bicnet
 

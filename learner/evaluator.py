@@ -236,7 +236,7 @@ def run(args) -> int:
 
     torch.set_num_threads(1)
     stop = process.stop_on_signals()
-    coord = co.Coordinator(args.redis_url, namespace=args.namespace)
+    coord = co.Coordinator(co.redis_url(args), namespace=args.namespace)
     meta = coord.wait_run_metadata(stop)
     if meta is None:
         return 0

@@ -483,7 +483,7 @@ def run(args) -> int:
 
     Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
     tracker = Tracker(settings.mlflow_uri or default_uri(cfg.run_dir), settings.experiment)
-    coord = co.Coordinator(args.redis_url, namespace=args.namespace)
+    coord = co.Coordinator(co.redis_url(args), namespace=args.namespace)
     curve = client_keys(settings.curve_dir) if settings.curve_dir else None
     replay = RemoteReplay(settings.replay_sample, prefetch=settings.prefetch, timeout=SAMPLE_TIMEOUT, curve=curve)
     service = LearnerService(cfg, coord, replay, tracker, settings)

@@ -192,3 +192,21 @@ def test_a_urls_password_is_never_shown(url, shown):
 def test_a_password_put_into_a_url_round_trips_through_redis_py(redis_server):
     url = co.with_password(redis_server.url.replace(f":{redis_server.password}@", ""), redis_server.password)
     assert url == redis_server.url and co.Coordinator(url).ping()
+
+
+def test_a_service_takes_redis_password_from_a_file(redis_server, tmp_path):
+    """Compose and Kubernetes mount the password as a secret file; the URL itself carries none."""
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    co.add_redis_flag(parser)
+    bare = redis_server.url.replace(f":{redis_server.password}@", "")
+    secret = tmp_path / "redis_password"
+    secret.write_text(redis_server.password + "\n")
+    args = parser.parse_args(["--redis-url", bare, "--redis-password-file", str(secret)])
+    assert co.Coordinator(co.redis_url(args)).ping()
+    secret.write_text("")
+    with pytest.raises(ValueError, match="is empty"):
+        co.redis_url(args)
+    with pytest.raises(ValueError, match="No such file"):
+        co.redis_url(parser.parse_args(["--redis-password-file", str(tmp_path / "none")]))

@@ -539,13 +539,22 @@ def test_bicnet_keys_writes_a_key_directory_and_refuses_to_overwrite_it(tmp_path
     assert main(["keys", "init", str(keys)]) == 0
     assert main(["keys", "add", str(keys), "bench-1"]) == 0
     names = sorted(str(p.relative_to(keys)) for p in keys.rglob("*") if p.is_file())
-    assert names == ["allowed/bench-1.key", "allowed/client.key", "bench-1.key", "bench-1.key_secret", "client.key",
-                     "client.key_secret", "server.key", "server.key_secret"]
-    for secret in keys.glob("*.key_secret"):
+    assert names == ["bench-1.key", "bench-1.key_secret", "client.key", "client.key_secret", "redis_password",
+                     "server.key", "server.key_secret"]
+    for secret in [*keys.glob("*.key_secret"), keys / "redis_password"]:
         assert stat.S_IMODE(secret.stat().st_mode) == 0o600, secret
+    from control.keys import server_keys
+
+    assert len(server_keys(keys).allowed) == 2  # client and bench-1
     capsys.readouterr()
+    before = {p.name: p.read_bytes() for p in keys.iterdir()}
     assert main(["keys", "init", str(keys)]) == 2
     assert "already holds keys" in capsys.readouterr().err
+    assert main(["keys", "init", str(keys), "--exist-ok"]) == 0  # what a deployment's start runs: nothing changes
+    assert {p.name: p.read_bytes() for p in keys.iterdir()} == before
+    (keys / "server.key_secret").write_text("garbage")
+    assert main(["keys", "init", str(keys), "--exist-ok"]) == 2
+    assert "cannot read the CURVE key" in capsys.readouterr().err
     assert main(["keys", "add", str(tmp_path / "none"), "x"]) == 2
     assert "holds no server key" in capsys.readouterr().err
 

@@ -20,6 +20,7 @@ spec:
       securityContext:
         runAsNonRoot: true
         runAsUser: 1000
+        fsGroup: 1000
       containers:
         - name: actors
           image: bicnet
@@ -36,3 +37,12 @@ spec:
             requests:
               cpu: "2"
               memory: 2Gi
+          volumeMounts:
+            - name: keys
+              mountPath: /keys
+              readOnly: true
+      volumes:
+        - name: keys
+          secret:
+            secretName: bicnet-keys
+            defaultMode: 0440  # owner root, group the pod's fsGroup: readable by the container's user

@@ -55,7 +55,14 @@ spec:
           volumeMounts:
             - name: checkpoints
               mountPath: /runs
+            - name: keys
+              mountPath: /keys
+              readOnly: true
       volumes:
         - name: checkpoints
           persistentVolumeClaim:
             claimName: learner-checkpoints
+        - name: keys
+          secret:
+            secretName: bicnet-keys
+            defaultMode: 0440  # owner root, group the pod's fsGroup: readable by the container's user

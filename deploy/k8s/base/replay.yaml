@@ -69,10 +69,17 @@ spec:
           volumeMounts:
             - name: snapshots
               mountPath: /snapshots
+            - name: keys
+              mountPath: /keys
+              readOnly: true
       volumes:
         - name: snapshots
           persistentVolumeClaim:
             claimName: replay-snapshots
+        - name: keys
+          secret:
+            secretName: bicnet-keys
+            defaultMode: 0440  # owner root, group the pod's fsGroup: readable by the container's user
 ---
 apiVersion: v1
 kind: Service
