@@ -3,6 +3,7 @@ child process that is stopped, killed and restarted."""
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import sys
@@ -591,3 +592,108 @@ def test_a_curve_server_admits_listed_keys_only_and_says_why_to_the_others(tmp_p
         assert info["refused_unauthenticated"] >= 3
     finally:
         server.stop()
+
+
+# ---------------------------------------------------------------------------- a wire fuzz run
+def _hostile_messages(rng: np.random.Generator, valid: list, count: int):
+    """``count`` messages no server may store or choke on: random bytes, damaged and lying headers
+    (shapes, dtypes, kinds, versions), too many frames, deep msgpack, and well-formed batches that
+    carry NaN or an action outside the action space. Each is refused by construction."""
+    header = msgpack.unpackb(valid[0])
+
+    def lie(change) -> list:
+        h = copy.deepcopy(header)
+        change(h)
+        return [msgpack.packb(h), *valid[1:]]
+
+    def pick(options: list):  # not rng.choice: a numpy string drops a trailing NUL, and "TransitionBatch\0" is meant
+        return options[int(rng.integers(0, len(options)))]
+
+    def nested(depth: int) -> bytes:
+        return b"\x91" * depth + b"\xc0"  # a list in a list in ... (msgpack fixarray of one)
+
+    kinds = [
+        lambda: [rng.bytes(int(rng.integers(0, 300)))],
+        lambda: [rng.bytes(40), *valid[1:]],
+        lambda: lie(lambda h: h[4][int(rng.integers(0, 7))].__setitem__(2, [int(rng.integers(3, 9)), 99])),
+        lambda: lie(lambda h: h[4][int(rng.integers(0, 7))].__setitem__(1, pick(["<f8", "|O", "<U4"]))),
+        lambda: lie(lambda h: h.__setitem__(2, pick(["Weights", "Nope", "", "TransitionBatch\x00"]))),
+        lambda: lie(lambda h: h.__setitem__(1, int(rng.integers(2, 10**6)))),
+        lambda: lie(lambda h: h[3].__setitem__("seq", str(rng.bytes(4)))),
+        lambda: lie(lambda h: h.__setitem__(4, h[4][: int(rng.integers(0, 6))])),
+        lambda: [valid[0], *valid[1:], *([b"x"] * int(rng.integers(1, 300)))],
+        lambda: [nested(int(rng.integers(200, 5000)))],
+        lambda: [msgpack.packb(["bicnet", PROTOCOL_VERSION, "TransitionBatch", {}, [["batch/obs", "<f4", [10**12]]]]),
+                 b"\x00" * 16],
+    ]
+    for i in range(count):
+        yield kinds[i % len(kinds)]()
+
+
+def _poisoned(spec, rng, actor_id: int) -> list:
+    """A well-formed batch, the first of its actor (so not taken for a resend), with NaN or inf or an action
+    out of range."""
+    batch = make_batch(0, 3, spec=spec)
+    if rng.random() < 0.5:
+        batch["reward"][1, 0] = rng.choice([np.nan, np.inf, -np.inf])
+    else:
+        batch["action"][2, 0, 0] = 7.5
+    return encode(TransitionBatch(actor_id=actor_id, seq=0, batch=batch))
+
+
+@pytest.mark.slow(15)
+def test_a_real_replay_server_refuses_thousands_of_hostile_messages_and_serves_on(tmp_path):
+    """Issue 20's fuzz run, bounded: 2,000 hostile messages at each socket of a real ``bicnet replay``
+    process (loopback), a few hundred of them well-formed batches with NaN or an action out of range.
+    The server stays up, refuses and counts every one, stores none, then answers stats and stores a
+    valid batch."""
+    from replay.cli import spec_for_scenario
+
+    spec = spec_for_scenario("2m_vs_1sz")
+    rng = np.random.default_rng(20)
+    service = replay_service(tmp_path, free_port(), free_port())
+    ingest, sample = service.argv[service.argv.index("--ingest") + 1], service.argv[service.argv.index("--sample") + 1]
+    supervisor = Supervisor(tmp_path / "logs", echo=lambda line: None, max_restarts=0)
+    supervisor.start(service)
+    sockets = []
+    try:
+        valid = encode(TransitionBatch(actor_id=0, seq=0, batch=make_batch(0, 3, spec=spec)))
+        sent = 0
+        deadline = time.monotonic() + 120
+        for endpoint in (ingest, sample):
+            sock = zmq.Context.instance().socket(zmq.DEALER)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.setsockopt(zmq.SNDTIMEO, 10_000)
+            sock.connect(endpoint)
+            sockets.append(sock)
+            messages = list(_hostile_messages(rng, valid, 2000))
+            if endpoint == ingest:
+                messages += [_poisoned(spec, rng, 100 + i) for i in range(300)]
+            for frames in messages:
+                sock.send_multipart(frames)
+                sent += 1
+                while sock.poll(0):  # take the replies as they come: the server answers every message
+                    sock.recv_multipart()
+            assert time.monotonic() < deadline, "the fuzz run took too long"
+        assert supervisor.alive("replay")
+        probe = sockets[0]
+        for _ in range(100):  # until every message has been handled (the probe is answered after them)
+            counts = ask(probe, encode(StatsRequest(request_id=1)))
+            while not isinstance(counts, Stats):
+                counts = decode(probe.recv_multipart())
+            if counts.values["refused"] >= sent:
+                break
+            time.sleep(0.1)
+        values = counts.values
+        assert values["refused"] == sent and values["size"] == 0 and values["internal_errors"] == 0, values
+        assert values["refused_nonfinite"] + values["refused_range"] == 300
+        with ReplayAdder(ingest, actor_id=3, timeout=30) as adder:  # business as usual
+            adder.add(make_batch(0, 5, spec=spec))
+            adder.flush()
+        with RemoteReplay(sample, timeout=30) as remote:
+            assert remote.stats()["size"] == 5
+        assert "Traceback" not in (tmp_path / "logs" / "replay.log").read_text()
+    finally:
+        for sock in sockets:
+            sock.close()
+        supervisor.stop_all()
