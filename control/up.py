@@ -62,6 +62,9 @@ class UpSettings:
     mlflow_uri: str | None = setting(None, "log to this MLflow tracking URI instead of starting an MLflow server",
                                      env="BICNET_UP_MLFLOW_URI")
     live: bool = setting(True, "a live view (--no-live: a status line every 10 s)", env="BICNET_UP_LIVE")
+    keys: bool = setting(True, "the replay server admits the run's own processes only (CURVE keys in RUN_DIR/keys) "
+                         "and Redis asks for a password (--no-keys: both open to every local process, for a single "
+                         "trusted host)", env="BICNET_UP_KEYS")
     keep_dashboard: bool = setting(False, "when training ends, keep the MLflow dashboard up until Ctrl-C (later: "
                                    "bicnet ui RUN_DIR)", env="BICNET_UP_KEEP_DASHBOARD")
     dashboard_port: int | None = setting(None, "serve the MLflow dashboard on this port, kept for the run (none: "
@@ -101,9 +104,10 @@ def versions_between_evaluations(cfg) -> int:
 
 
 def services(cfg, *, num_actors: int, redis_url: str, mlflow_uri: str, rate_limit: bool = True,
-             actor_flags: tuple[str, ...] = ()) -> dict[str, Service]:
+             actor_flags: tuple[str, ...] = (), keys: bool = True) -> dict[str, Service]:
     """The four services of a run, wired to each other by freshly chosen loopback ports, the replay
-    server's sockets under CURVE with the run's keys (``RUN_DIR/keys``), Redis's URL in the environment.
+    server's sockets under CURVE with the run's keys (``RUN_DIR/keys``; not without ``keys``), Redis's
+    URL in the environment.
 
     With ``rate_limit`` the replay server keeps Reverb's samples-per-insert ratio at the serial
     trainer's (batch_size x updates_per_step per num_envs transitions), so actors never outrun
@@ -112,7 +116,8 @@ def services(cfg, *, num_actors: int, redis_url: str, mlflow_uri: str, rate_limi
     run_dir = Path(cfg.run_dir)
     ingest, sample = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     redis_env = {"BICNET_REDIS_URL": redis_url}  # it carries Redis's password: not in argv, which ps shows
-    curve = {"BICNET_CURVE_DIR": str(run_keys(run_dir / "keys"))}  # the replay server admits this run's clients only
+    # the replay server admits this run's clients only
+    curve = {"BICNET_CURVE_DIR": str(run_keys(run_dir / "keys"))} if keys else {}
     spi = cfg.batch_size * cfg.updates_per_step / cfg.num_envs
     limit = ("--samples-per-insert", f"{spi:g}") if rate_limit else ()
     return {
@@ -200,14 +205,16 @@ def run(args: argparse.Namespace) -> int:
     failure, status, redis_url, evaluating, dashboard_uri = None, None, settings.redis_url, False, None
     try:
         if not redis_url:  # the private Redis has a new password at every start: only this run's processes know it
-            redis_url = _start(supervisor, *redis_service(run_dir / "redis", password=secrets.token_urlsafe(24)))
+            password = secrets.token_urlsafe(24) if settings.keys else None
+            redis_url = _start(supervisor, *redis_service(run_dir / "redis", password=password))
         _clear_final_test(redis_url)  # a stopped part's request, kept by Redis: this part goes on
         if settings.mlflow_uri:
             mlflow_uri = settings.mlflow_uri
         else:
             service, mlflow_uri = mlflow_service(dashboard.store_dir(run_dir), port)
             supervisor.start(service, wait=False)  # it takes a while: start the rest meanwhile
-        parts = services(cfg, num_actors=settings.num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri)
+        parts = services(cfg, num_actors=settings.num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri,
+                         keys=settings.keys)
         supervisor.start(parts["replay"])
         supervisor.start(parts["actors"], wait=False)
         supervisor.start(parts["evaluator"], wait=False)

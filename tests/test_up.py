@@ -267,3 +267,30 @@ print("learner ready", flush=True)
     assert len(messages) == 1 and "learner stopped at 400 of 1000 env steps; restarting it" in messages[0], messages
     assert redis_server.client().get("test:starts") == b"2"
     supervisor.stop_all()
+
+
+def test_the_services_of_a_run_use_its_keys_and_no_keys_is_the_old_open_wiring(tmp_path):
+    """Issue 20: by default the replay server, the actors and the learner get the run's CURVE key directory
+    (made once, the same on a resume) and Redis's URL only in their environment; ``--no-keys`` (one
+    trusted host) leaves them as they were."""
+    from bicnet import config as cfgmod
+    from control.keys import server_keys
+    from control.up import services
+
+    cfg = cfgmod.from_dict({"scenario": SCENARIO, "run_dir": str(tmp_path / "run")})
+    url = "redis://:pw-123@127.0.0.1:6399/0"
+    keyed = services(cfg, num_actors=1, redis_url=url, mlflow_uri="http://127.0.0.1:1")
+    keys = tmp_path / "run" / "keys"
+    assert {name for name, s in keyed.items() if s.env.get("BICNET_CURVE_DIR") == str(keys)} == \
+        {"replay", "actors", "learner"}
+    assert len(server_keys(keys).allowed) == 1
+    first = (keys / "server.key_secret").read_bytes()
+    services(cfg, num_actors=1, redis_url=url, mlflow_uri="http://127.0.0.1:1")
+    assert (keys / "server.key_secret").read_bytes() == first  # a resume keeps the run's keys
+    assert all("pw-123" not in " ".join(s.argv) for s in keyed.values())
+    assert {name for name, s in keyed.items() if s.env.get("BICNET_REDIS_URL") == url} == \
+        {"actors", "evaluator", "learner"}
+    cfg2 = cfgmod.from_dict({"scenario": SCENARIO, "run_dir": str(tmp_path / "open")})
+    open_ = services(cfg2, num_actors=1, redis_url="redis://127.0.0.1:6399/0", mlflow_uri="http://127.0.0.1:1",
+                     keys=False)
+    assert not any("BICNET_CURVE_DIR" in s.env for s in open_.values()) and not (tmp_path / "open" / "keys").exists()
