@@ -335,6 +335,7 @@ class ReplayServer:
             size=len(self.table), capacity=self.table.capacity, inserted=self.table.inserted,
             refused=sum(v for k, v in self.counters.items() if k.startswith("refused_")),
             actors=len({actor for actor, _ in self.sequences}), sessions=len(self.sequences),
+            numbered=sum(seq + 1 for seq in self.sequences.values()),  # batches the senders numbered so far
             pending_inserts=len(self._pending_inserts), pending_samples=len(self._pending_samples),
             stale_priority_updates=self.table.stale_updates, credit=self.credit,
             prioritized=int(isinstance(self.table, PrioritizedReplay)),
