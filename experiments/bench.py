@@ -138,6 +138,12 @@ def add_arguments(p) -> None:
     system.add_argument("--scenario", default="5m_vs_5m")
     system.add_argument("--seconds", type=float, default=20.0, help="measurement window per actor count")
     system.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    soak = sub.add_parser("soak", help="the service as bicnet up runs it, for a long while: memory of every process "
+                          "each minute (its slope), restarts, replay gaps and duplicates, broadcast latency")
+    soak.add_argument("--num-actors", type=int, default=16)
+    soak.add_argument("--minutes", type=float, default=30.0)
+    soak.add_argument("--scenario", default="3m_vs_1sz")
+    soak.add_argument("--out", help="write the samples and the summary here (JSON)")
     sim = sub.add_parser("sim", help="simulator speed and memory per scenario and batch size")
     sim.add_argument("--scenario", action="append", help="only these scenarios (repeatable; default all)")
     sim.add_argument("--batch", type=int, action="append", help=f"only these batch sizes (default {BATCHES})")
@@ -154,6 +160,19 @@ def run(args) -> int:
         results = bench_system.bench_system(counts, scenario=args.scenario, seconds=args.seconds,
                                             show_progress=not args.json)
         print(json.dumps(results, indent=1)) if args.json else bench_system.print_table(results)
+        return 0
+    if args.what == "soak":
+        from bicnet.outputs import output_file
+        from experiments import soak
+
+        _check_positive(num_actors=args.num_actors)
+        if not args.minutes > 0:
+            raise ValueError(f"--minutes must be positive, got {args.minutes}")
+        out = output_file(args.out, "--out") if args.out else None
+        result = soak.soak(args.num_actors, args.minutes, scenario=args.scenario)
+        if out is not None:
+            out.write_text(json.dumps(result, indent=1))
+        soak.print_summary(result)
         return 0
     if args.what == "learner":
         import torch

@@ -33,3 +33,18 @@ def test_the_ingest_benchmark_runs_under_curve_too():
     result = bench.ingest_benchmark(seconds=0.2, repeats=2, capacity=2000, chunk_kb=0, curve=True)
     assert result["curve"] and result["replay_ingest_mb_s"] > 0 and result["sample_minibatches_s"] > 0
     assert result["gaps"] == 0 and result["refused"] == 0
+
+
+@pytest.mark.slow(30)
+def test_a_tiny_soak_samples_every_process_and_reports_slopes_and_latency(tmp_path):
+    """``bicnet bench soak`` end to end on a tiny budget (its figures are for docs/service.md)."""
+    from experiments import soak
+
+    result = soak.soak(1, minutes=0.1, every=2.0, warmup_minutes=0.0, work_dir=tmp_path, show_progress=False,
+                       hidden=16, num_envs=4, max_steps=30, learning_starts=64)
+    assert len(result["samples"]) >= 3
+    for sample in result["samples"]:
+        assert all(sample["rss_mb"][name] > 1 for name in soak.SERVICES), sample
+    assert all(v is not None for v in result["memory_slope_mb_per_min"].values())
+    assert result["restarts"] == {name: 0 for name in soak.SERVICES} and result["final_replay"]["refused"] == 0
+    assert result["final_replay"]["inserted"] > 0 and result["min_actors_alive"] == 1

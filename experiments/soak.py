@@ -1,0 +1,165 @@
+"""``bicnet bench soak``: the service as ``bicnet up`` runs it (rate limiter, keys, restarts on), for
+a long while, sampled every minute: does anything grow, stall or fall over?
+
+Each sample: every service's resident memory (its whole process tree: the actors' parent and its
+children), the replay server's gaps, duplicates and size, the learner's updates and its share of
+time waiting for minibatches, restarts, and between samples the weights broadcast latency (from a
+version's publication, ``weights:info``, to the last actor's heartbeat reporting it). The summary
+gives each service's memory slope (MB per minute, least squares over the samples after the first
+``warmup_minutes``: flat is the goal) and the latency percentiles. Results: JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import psutil
+from rich.progress import Progress
+
+from bicnet import config as cfgmod
+from control.coordination import Coordinator
+from control.keys import client_keys
+from control.supervisor import Supervisor, redis_service
+from experiments.bench_system import POLL, _warm_up, bench_config
+
+SERVICES = ("redis", "replay", "learner", "actors")
+
+
+def tree_rss_mb(pid: int) -> float:
+    """Resident memory of a process and all its descendants, in MB (0 if it is gone)."""
+    try:
+        root = psutil.Process(pid)
+        procs = [root, *root.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return 0.0
+    total = 0
+    for proc in procs:
+        try:
+            total += proc.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return total / 2**20
+
+
+def slope_mb_per_min(samples: list[dict], name: str, warmup_minutes: float) -> float | None:
+    points = [(s["minute"], s["rss_mb"][name]) for s in samples if s["minute"] >= warmup_minutes]
+    if len(points) < 3:
+        return None
+    x, y = np.array(points).T
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def soak(num_actors: int = 16, minutes: float = 30.0, *, scenario: str = "3m_vs_1sz", warmup_minutes: float = 5.0,
+         every: float = 60.0, work_dir: Path | None = None, show_progress: bool = True, **config) -> dict:
+    """``config``: TrainConfig fields to change (a smoke test's smaller networks and earlier start)."""
+    from control.up import services
+    from replay.client import RemoteReplay
+
+    with tempfile.TemporaryDirectory(prefix="bicnet-soak-") as tmp:
+        run_dir = Path(work_dir or tmp) / "soak"
+        cfg = replace(bench_config(scenario, run_dir), **config)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        cfgmod.save(cfg, run_dir / "config.toml")
+        supervisor = Supervisor(run_dir / "logs")  # crashed services come back, as under bicnet up; counted
+        mlflow_uri = f"sqlite:///{(run_dir / 'mlflow.db').resolve()}"
+        samples: list[dict] = []
+        latencies: list[float] = []
+        try:
+            service, redis_url = redis_service(run_dir / "redis", password="soak")
+            supervisor.start(service)
+            parts = services(cfg, num_actors=num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri,
+                             actor_flags=("--heartbeat-every", "0.2", "--heartbeat-ttl", "5"))
+            for name in ("replay", "actors", "learner"):
+                supervisor.start(parts[name], wait=name == "replay")
+            for name in ("learner", "actors"):
+                supervisor.wait_ready(name)
+            coord = Coordinator(redis_url)
+            replay = RemoteReplay(parts["replay"].argv[parts["replay"].argv.index("--sample") + 1], timeout=30,
+                                  curve=client_keys(parts["replay"].env["BICNET_CURVE_DIR"]))
+            try:
+                _warm_up(coord, supervisor, num_actors)
+                start = time.monotonic()
+                with Progress(disable=not show_progress, transient=True) as progress:
+                    task = progress.add_task(f"soak, {num_actors} actors", total=minutes * 60)
+                    while (elapsed := time.monotonic() - start) < minutes * 60:
+                        latencies += _watch_broadcasts(coord, supervisor, every)
+                        samples.append(_sample(elapsed / 60, supervisor, coord, replay))
+                        progress.update(task, completed=min(time.monotonic() - start, minutes * 60))
+            finally:
+                replay.close()
+                coord.close()
+        finally:
+            supervisor.stop_all()
+    return _summary(samples, latencies, num_actors, minutes, scenario, warmup_minutes)
+
+
+def _watch_broadcasts(coord: Coordinator, supervisor: Supervisor, seconds: float) -> list[float]:
+    published: dict[int, float] = {}
+    reached: dict[int, float] = {}
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        supervisor.check()
+        info = coord.weights_info()
+        if info and int(info["version"]) not in published:
+            published[int(info["version"])] = float(info["time"])
+        beats = coord.actors()
+        if beats:
+            lowest = min(b.weights_version for b in beats.values())
+            for version in published:
+                if version <= lowest and version not in reached:
+                    reached[version] = time.time()
+        time.sleep(max(POLL, 0.05))
+    first = min(published, default=0)
+    return [reached[v] - published[v] for v in reached if v > first]
+
+
+def _sample(minute: float, supervisor: Supervisor, coord: Coordinator, replay) -> dict:
+    stats, status = replay.stats(), coord.status()
+    return {
+        "minute": round(minute, 2),
+        "rss_mb": {name: round(tree_rss_mb(supervisor.running[name].process.pid), 1) for name in SERVICES},
+        "restarts": {name: supervisor.running[name].restarts for name in SERVICES},
+        "replay": {k: stats[k] for k in ("size", "inserted", "gaps", "duplicates", "refused", "late")},
+        "learner": {"updates": int(float(status.get("updates") or 0)),
+                    "env_steps": int(float(status.get("env_steps") or 0))},
+        "actors_alive": len(coord.actors()),
+    }
+
+
+def _summary(samples, latencies, num_actors, minutes, scenario, warmup_minutes) -> dict:
+    ms = sorted(1000 * x for x in latencies)
+    pct = (lambda q: ms[min(len(ms) - 1, int(q * len(ms)))] if ms else None)  # noqa: E731
+    return {
+        "scenario": scenario, "num_actors": num_actors, "minutes": minutes, "warmup_minutes": warmup_minutes,
+        "memory_slope_mb_per_min": {name: slope_mb_per_min(samples, name, warmup_minutes) for name in SERVICES},
+        "broadcast_latency_ms": {"p50": pct(0.5), "p90": pct(0.9), "p99": pct(0.99), "max": ms[-1] if ms else None,
+                                 "versions": len(ms)},
+        "restarts": samples[-1]["restarts"] if samples else None,
+        "final_replay": samples[-1]["replay"] if samples else None,
+        "min_actors_alive": min((s["actors_alive"] for s in samples), default=None),
+        "updates_per_s": _rate(samples, "updates"), "env_steps_per_s": _rate(samples, "env_steps"),
+        "samples": samples,
+    }
+
+
+def _rate(samples, key) -> float | None:
+    if len(samples) < 2:
+        return None
+    a, b = samples[0], samples[-1]
+    return (b["learner"][key] - a["learner"][key]) / max(60 * (b["minute"] - a["minute"]), 1e-9)
+
+
+def print_summary(result: dict) -> None:
+    slopes = ", ".join(f"{k} {v:+.2f}" if v is not None else f"{k} -" for k, v in
+                       result["memory_slope_mb_per_min"].items())
+    lat = result["broadcast_latency_ms"]
+    print(f"bicnet bench soak: {result['num_actors']} actors on {result['scenario']} for {result['minutes']:g} min; "
+          f"memory slope (MB/min after {result['warmup_minutes']:g} min): {slopes}; broadcast latency p50/p90/p99 "
+          f"{lat['p50']:.0f}/{lat['p90']:.0f}/{lat['p99']:.0f} ms over {lat['versions']} versions; restarts "
+          f"{result['restarts']}; replay {result['final_replay']}; {result['updates_per_s']:.1f} updates/s, "
+          f"{result['env_steps_per_s']:.0f} env steps/s" if lat["versions"] else json.dumps(result)[:2000])
