@@ -46,8 +46,12 @@ def tree_rss_mb(pid: int) -> float:
     return total / 2**20
 
 
-def slope_mb_per_min(samples: list[dict], name: str, warmup_minutes: float) -> float | None:
-    points = [(s["minute"], s["rss_mb"][name]) for s in samples if s["minute"] >= warmup_minutes]
+def slope_mb_per_min(samples: list[dict], name: str, warmup_minutes: float, *, full: bool = False) -> float | None:
+    """Least-squares MB per minute of ``name`` over the samples after ``warmup_minutes`` (with ``full``:
+    over those taken once the replay stopped growing, which leaves out the table filling up)."""
+    largest = max((s["replay"]["size"] for s in samples), default=0)
+    points = [(s["minute"], s["rss_mb"][name]) for s in samples if s["minute"] >= warmup_minutes
+              and (not full or s["replay"]["size"] == largest)]
     if len(points) < 3:
         return None
     x, y = np.array(points).T
@@ -137,6 +141,8 @@ def _summary(samples, latencies, num_actors, minutes, scenario, warmup_minutes) 
     return {
         "scenario": scenario, "num_actors": num_actors, "minutes": minutes, "warmup_minutes": warmup_minutes,
         "memory_slope_mb_per_min": {name: slope_mb_per_min(samples, name, warmup_minutes) for name in SERVICES},
+        "memory_slope_replay_full_mb_per_min": {name: slope_mb_per_min(samples, name, warmup_minutes, full=True)
+                                                for name in SERVICES},
         "broadcast_latency_ms": {"p50": pct(0.5), "p90": pct(0.9), "p99": pct(0.99), "max": ms[-1] if ms else None,
                                  "versions": len(ms)},
         "restarts": samples[-1]["restarts"] if samples else None,
@@ -157,9 +163,12 @@ def _rate(samples, key) -> float | None:
 def print_summary(result: dict) -> None:
     slopes = ", ".join(f"{k} {v:+.2f}" if v is not None else f"{k} -" for k, v in
                        result["memory_slope_mb_per_min"].items())
+    full = ", ".join(f"{k} {v:+.2f}" if v is not None else f"{k} -" for k, v in
+                     result["memory_slope_replay_full_mb_per_min"].items())
     lat = result["broadcast_latency_ms"]
     print(f"bicnet bench soak: {result['num_actors']} actors on {result['scenario']} for {result['minutes']:g} min; "
-          f"memory slope (MB/min after {result['warmup_minutes']:g} min): {slopes}; broadcast latency p50/p90/p99 "
+          f"memory slope (MB/min after {result['warmup_minutes']:g} min): {slopes}; once the replay is full: {full}; "
+          f"broadcast latency p50/p90/p99 "
           f"{lat['p50']:.0f}/{lat['p90']:.0f}/{lat['p99']:.0f} ms over {lat['versions']} versions; restarts "
           f"{result['restarts']}; replay {result['final_replay']}; {result['updates_per_s']:.1f} updates/s, "
           f"{result['env_steps_per_s']:.0f} env steps/s" if lat["versions"] else json.dumps(result)[:2000])

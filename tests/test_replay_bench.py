@@ -46,5 +46,6 @@ def test_a_tiny_soak_samples_every_process_and_reports_slopes_and_latency(tmp_pa
     for sample in result["samples"]:
         assert all(sample["rss_mb"][name] > 1 for name in soak.SERVICES), sample
     assert all(v is not None for v in result["memory_slope_mb_per_min"].values())
+    assert set(result["memory_slope_replay_full_mb_per_min"]) == set(soak.SERVICES)
     assert result["restarts"] == {name: 0 for name in soak.SERVICES} and result["final_replay"]["refused"] == 0
     assert result["final_replay"]["inserted"] > 0 and result["min_actors_alive"] == 1
