@@ -19,9 +19,11 @@ this run (``replay.bench``). Everything shares this machine's cores: compare rat
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,38 +46,86 @@ def bench_config(scenario: str, run_dir: Path) -> cfgmod.TrainConfig:
                    eval_every=10**12, checkpoint_every=10**12)
 
 
-def end_to_end(num_actors: int, *, scenario: str = "5m_vs_5m", seconds: float = 20.0, work_dir: Path,
-               progress=None) -> dict:
-    """One measurement with ``num_actors`` actor processes (see the module docstring)."""
+@contextlib.contextmanager
+def running(cfg: cfgmod.TrainConfig, num_actors: int, *, rate_limit: bool, heartbeat: float, heartbeat_ttl: float,
+            max_restarts: int = 0, redis_password: str | None = None) -> Iterator[tuple]:
+    """Redis, the replay server, ``num_actors`` actors and the learner of ``cfg`` (wired as ``bicnet up``
+    wires them, in ``cfg.run_dir``), warmed up (the learner updating, every actor beating); yields
+    ``(supervisor, coord, replay stats client, MLflow URI)`` and stops them all after."""
     from control.up import services
     from replay.client import RemoteReplay
 
-    run_dir = work_dir / f"actors-{num_actors}"
-    cfg = bench_config(scenario, run_dir)
-    run_dir.mkdir(parents=True)
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
     cfgmod.save(cfg, run_dir / "config.toml")
-    supervisor = Supervisor(run_dir / "logs", max_restarts=0)
+    supervisor = Supervisor(run_dir / "logs", max_restarts=max_restarts)
     mlflow_uri = f"sqlite:///{(run_dir / 'mlflow.db').resolve()}"
     try:
-        service, redis_url = redis_service(run_dir / "redis")
+        service, redis_url = redis_service(run_dir / "redis", password=redis_password)
         supervisor.start(service)
-        parts = services(cfg, num_actors=num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri, rate_limit=False,
-                         actor_flags=("--heartbeat-every", str(HEARTBEAT), "--heartbeat-ttl", "3"))
+        parts = services(cfg, num_actors=num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri, rate_limit=rate_limit,
+                         actor_flags=("--heartbeat-every", str(heartbeat), "--heartbeat-ttl", str(heartbeat_ttl)))
         for name in ("replay", "actors", "learner"):
             supervisor.start(parts[name], wait=name == "replay")
         for name in ("learner", "actors"):
             supervisor.wait_ready(name)
         coord = Coordinator(redis_url)
-        stats_client = RemoteReplay(parts["replay"].argv[parts["replay"].argv.index("--sample") + 1], timeout=10,
+        stats_client = RemoteReplay(parts["replay"].argv[parts["replay"].argv.index("--sample") + 1], timeout=30,
                                     curve=client_keys(parts["replay"].env["BICNET_CURVE_DIR"]))
         try:
             _warm_up(coord, supervisor, num_actors)
-            return _measure(coord, stats_client, supervisor, num_actors, seconds, mlflow_uri, progress)
+            yield supervisor, coord, stats_client, mlflow_uri
         finally:
             stats_client.close()
             coord.close()
     finally:
         supervisor.stop_all()
+
+
+def end_to_end(num_actors: int, *, scenario: str = "5m_vs_5m", seconds: float = 20.0, work_dir: Path,
+               progress=None) -> dict:
+    """One measurement with ``num_actors`` actor processes (see the module docstring)."""
+    cfg = bench_config(scenario, work_dir / f"actors-{num_actors}")
+    with running(cfg, num_actors, rate_limit=False, heartbeat=HEARTBEAT, heartbeat_ttl=3) as (supervisor, coord,
+                                                                                             stats_client, uri):
+        return _measure(coord, stats_client, supervisor, num_actors, seconds, uri, progress)
+
+
+class BroadcastWatch:
+    """Weights broadcast latency: for each version the learner publishes (``weights:info`` holds its
+    publication time), the time until the last actor's heartbeat reports it or a later one; only
+    versions published after the watch began count. ``poll`` once per look at Redis."""
+
+    def __init__(self, coord: Coordinator, num_actors: int | None = None):
+        self.coord, self.num_actors, self.since = coord, num_actors, time.time()
+        self.published: dict[int, float] = {}  # version -> publication time (wall clock)
+        self.reached: dict[int, float] = {}  # version -> when every actor first reported it (or a later one)
+
+    def poll(self) -> None:
+        info = self.coord.weights_info()
+        if info and int(info["version"]) not in self.published:
+            self.published[int(info["version"])] = float(info["time"])
+        beats = self.coord.actors()
+        if beats and (self.num_actors is None or len(beats) == self.num_actors):
+            lowest = min(b.weights_version for b in beats.values())
+            for version in self.published:
+                if version <= lowest and version not in self.reached:
+                    self.reached[version] = time.time()
+
+    def latencies(self) -> list[float]:
+        return [self.reached[v] - self.published[v] for v in self.reached if self.published[v] >= self.since]
+
+
+def broadcast_latencies(coord: Coordinator, seconds: float, *, every: float = 0.05,
+                        check: Callable[[], object] = lambda: None) -> list[float]:
+    """The broadcast latencies (s) of the versions published within the next ``seconds`` (``BroadcastWatch``);
+    ``check`` runs between looks (a supervisor's restarts)."""
+    watch, end = BroadcastWatch(coord), time.monotonic() + seconds
+    while time.monotonic() < end:
+        check()
+        watch.poll()
+        time.sleep(every)
+    return watch.latencies()
 
 
 def _warm_up(coord: Coordinator, supervisor: Supervisor, num_actors: int) -> None:
@@ -92,32 +142,22 @@ def _warm_up(coord: Coordinator, supervisor: Supervisor, num_actors: int) -> Non
 def _measure(coord, stats_client, supervisor, num_actors, seconds, mlflow_uri, progress) -> dict:
     inserted0, updates0 = stats_client.stats()["inserted"], float(coord.status()["updates"])
     t0 = time.monotonic()
-    wall0 = time.time()
-    published: dict[int, float] = {}  # version -> publication time (wall clock, from weights:info)
-    reached: dict[int, float] = {}  # version -> when every actor first reported it (or a later one)
+    watch = BroadcastWatch(coord, num_actors)
     task = progress.add_task(f"{num_actors} actor(s)", total=seconds) if progress else None
     while (elapsed := time.monotonic() - t0) < seconds:
         supervisor.check()
-        info = coord.weights_info()
-        if info and int(info["version"]) not in published:
-            published[int(info["version"])] = float(info["time"])
-        beats = coord.actors()
-        if len(beats) == num_actors:
-            lowest = min(b.weights_version for b in beats.values())
-            for version in published:
-                if version <= lowest and version not in reached:
-                    reached[version] = time.time()
+        watch.poll()
         if progress:
             progress.update(task, completed=elapsed)
         time.sleep(POLL)
     dt = time.monotonic() - t0
     inserted, updates = stats_client.stats()["inserted"], float(coord.status()["updates"])
-    latencies = [reached[v] - published[v] for v in reached if published[v] >= wall0]  # published in the window
+    latencies = watch.latencies()
     return {
         "actors": num_actors,
         "env_steps_per_s": (inserted - inserted0) / dt,
         "updates_per_s": (updates - updates0) / dt,
-        "learner_wait_share": _median_metric(mlflow_uri, "replay_wait_share", since=wall0),
+        "learner_wait_share": _median_metric(mlflow_uri, "replay_wait_share", since=watch.since),
         "broadcast_latency_ms_median": 1000 * statistics.median(latencies) if latencies else None,
         "broadcast_latency_ms_max": 1000 * max(latencies) if latencies else None,
         "versions_measured": len(latencies),

@@ -11,7 +11,6 @@ gives each service's memory slope (MB per minute, least squares over the samples
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from dataclasses import replace
@@ -21,11 +20,9 @@ import numpy as np
 import psutil
 from rich.progress import Progress
 
-from bicnet import config as cfgmod
 from control.coordination import Coordinator
-from control.keys import client_keys
-from control.supervisor import Supervisor, redis_service
-from experiments.bench_system import POLL, _warm_up, bench_config
+from control.supervisor import Supervisor
+from experiments.bench_system import bench_config, broadcast_latencies, running
 
 SERVICES = ("redis", "replay", "learner", "actors")
 
@@ -61,65 +58,21 @@ def slope_mb_per_min(samples: list[dict], name: str, warmup_minutes: float, *, f
 def soak(num_actors: int = 16, minutes: float = 30.0, *, scenario: str = "3m_vs_1sz", warmup_minutes: float = 5.0,
          every: float = 60.0, work_dir: Path | None = None, show_progress: bool = True, **config) -> dict:
     """``config``: TrainConfig fields to change (a smoke test's smaller networks and earlier start)."""
-    from control.up import services
-    from replay.client import RemoteReplay
-
+    samples: list[dict] = []
+    latencies: list[float] = []
     with tempfile.TemporaryDirectory(prefix="bicnet-soak-") as tmp:
-        run_dir = Path(work_dir or tmp) / "soak"
-        cfg = replace(bench_config(scenario, run_dir), **config)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        cfgmod.save(cfg, run_dir / "config.toml")
-        supervisor = Supervisor(run_dir / "logs")  # crashed services come back, as under bicnet up; counted
-        mlflow_uri = f"sqlite:///{(run_dir / 'mlflow.db').resolve()}"
-        samples: list[dict] = []
-        latencies: list[float] = []
-        try:
-            service, redis_url = redis_service(run_dir / "redis", password="soak")
-            supervisor.start(service)
-            parts = services(cfg, num_actors=num_actors, redis_url=redis_url, mlflow_uri=mlflow_uri,
-                             actor_flags=("--heartbeat-every", "0.2", "--heartbeat-ttl", "5"))
-            for name in ("replay", "actors", "learner"):
-                supervisor.start(parts[name], wait=name == "replay")
-            for name in ("learner", "actors"):
-                supervisor.wait_ready(name)
-            coord = Coordinator(redis_url)
-            replay = RemoteReplay(parts["replay"].argv[parts["replay"].argv.index("--sample") + 1], timeout=30,
-                                  curve=client_keys(parts["replay"].env["BICNET_CURVE_DIR"]))
-            try:
-                _warm_up(coord, supervisor, num_actors)
-                start = time.monotonic()
-                with Progress(disable=not show_progress, transient=True) as progress:
-                    task = progress.add_task(f"soak, {num_actors} actors", total=minutes * 60)
-                    while (elapsed := time.monotonic() - start) < minutes * 60:
-                        latencies += _watch_broadcasts(coord, supervisor, every)
-                        samples.append(_sample(elapsed / 60, supervisor, coord, replay))
-                        progress.update(task, completed=min(time.monotonic() - start, minutes * 60))
-            finally:
-                replay.close()
-                coord.close()
-        finally:
-            supervisor.stop_all()
+        cfg = replace(bench_config(scenario, Path(work_dir or tmp) / "soak"), **config)
+        # crashed services come back, as under bicnet up, and are counted
+        with running(cfg, num_actors, rate_limit=True, heartbeat=0.2, heartbeat_ttl=5, max_restarts=3,
+                     redis_password="soak") as (supervisor, coord, replay, _), \
+                Progress(disable=not show_progress, transient=True) as progress:
+            task = progress.add_task(f"soak, {num_actors} actors", total=minutes * 60)
+            start = time.monotonic()
+            while (elapsed := time.monotonic() - start) < minutes * 60:
+                latencies += broadcast_latencies(coord, every, check=supervisor.check)
+                samples.append(_sample(elapsed / 60, supervisor, coord, replay))
+                progress.update(task, completed=min(time.monotonic() - start, minutes * 60))
     return _summary(samples, latencies, num_actors, minutes, scenario, warmup_minutes)
-
-
-def _watch_broadcasts(coord: Coordinator, supervisor: Supervisor, seconds: float) -> list[float]:
-    published: dict[int, float] = {}
-    reached: dict[int, float] = {}
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        supervisor.check()
-        info = coord.weights_info()
-        if info and int(info["version"]) not in published:
-            published[int(info["version"])] = float(info["time"])
-        beats = coord.actors()
-        if beats:
-            lowest = min(b.weights_version for b in beats.values())
-            for version in published:
-                if version <= lowest and version not in reached:
-                    reached[version] = time.time()
-        time.sleep(max(POLL, 0.05))
-    first = min(published, default=0)
-    return [reached[v] - published[v] for v in reached if v > first]
 
 
 def _sample(minute: float, supervisor: Supervisor, coord: Coordinator, replay) -> dict:
@@ -160,15 +113,18 @@ def _rate(samples, key) -> float | None:
     return (b["learner"][key] - a["learner"][key]) / max(60 * (b["minute"] - a["minute"]), 1e-9)
 
 
+def _slopes(values: dict) -> str:
+    return ", ".join(f"{k} {v:+.2f}" if v is not None else f"{k} -" for k, v in values.items())
+
+
 def print_summary(result: dict) -> None:
-    slopes = ", ".join(f"{k} {v:+.2f}" if v is not None else f"{k} -" for k, v in
-                       result["memory_slope_mb_per_min"].items())
-    full = ", ".join(f"{k} {v:+.2f}" if v is not None else f"{k} -" for k, v in
-                     result["memory_slope_replay_full_mb_per_min"].items())
     lat = result["broadcast_latency_ms"]
+    latency = (f"{lat['p50']:.0f}/{lat['p90']:.0f}/{lat['p99']:.0f} ms over {lat['versions']} versions"
+               if lat["versions"] else "no version measured")
+    rates = (f"{result['updates_per_s']:.1f} updates/s, {result['env_steps_per_s']:.0f} env steps/s"
+             if result["updates_per_s"] is not None else "too short for rates")
     print(f"bicnet bench soak: {result['num_actors']} actors on {result['scenario']} for {result['minutes']:g} min; "
-          f"memory slope (MB/min after {result['warmup_minutes']:g} min): {slopes}; once the replay is full: {full}; "
-          f"broadcast latency p50/p90/p99 "
-          f"{lat['p50']:.0f}/{lat['p90']:.0f}/{lat['p99']:.0f} ms over {lat['versions']} versions; restarts "
-          f"{result['restarts']}; replay {result['final_replay']}; {result['updates_per_s']:.1f} updates/s, "
-          f"{result['env_steps_per_s']:.0f} env steps/s" if lat["versions"] else json.dumps(result)[:2000])
+          f"memory slope (MB/min after {result['warmup_minutes']:g} min): "
+          f"{_slopes(result['memory_slope_mb_per_min'])}; once the replay is full: "
+          f"{_slopes(result['memory_slope_replay_full_mb_per_min'])}; broadcast latency p50/p90/p99 {latency}; "
+          f"restarts {result['restarts']}; replay {result['final_replay']}; {rates}")

@@ -10,7 +10,7 @@ import copy
 import numpy as np
 import pytest
 import torch
-from tolerances import assert_float32_close
+from tolerances import FLOAT32_ATOL, assert_float32_close
 from torch import nn
 
 from bicnet.algorithm import Learner, saturation_penalty, soft_update
@@ -568,6 +568,12 @@ def test_target_noise_wraps_a_circular_angle_around():
 
 
 # ---------------------------------------------------------------------------- non-finite minibatches
+def untouched(before: list[torch.Tensor], after: list[torch.Tensor]) -> bool:
+    """The same bits: a skipped update takes no step, so no arithmetic touched these tensors at all,
+    and exactness holds on any CPU (this is not a comparison of two computations)."""
+    return all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
+
+
 @pytest.mark.parametrize("field, twin", [("reward", False), ("next_obs", False), ("obs", True)])
 def test_a_minibatch_with_one_nan_leaves_the_networks_and_optimisers_as_they_were(field, twin):
     """One NaN anywhere in a minibatch would make every weight NaN for good (issue 20): the update
@@ -581,17 +587,19 @@ def test_a_minibatch_with_one_nan_leaves_the_networks_and_optimisers_as_they_wer
     metrics = learner.update(poisoned)
     assert metrics.skipped and learner.skipped == 1 and learner.updates == 2
     after = all_params(learner)
-    for name, values in before.items():  # no step taken: no arithmetic touched them, so they are the same bits
-        assert all(torch.equal(a, b) for a, b in zip(values, after[name], strict=True)), name
+    for name, values in before.items():
+        assert untouched(values, after[name]), name
     for saved, opt in zip(moments, (learner.critic_opt, learner.actor_opt), strict=True):
         for state, kept in zip(opt.state_dict()["state"].values(), saved["state"].values(), strict=True):
-            assert all(torch.equal(state[k], kept[k]) for k in ("exp_avg", "exp_avg_sq", "step")), opt
+            assert untouched([state[k] for k in ("exp_avg", "exp_avg_sq", "step")],
+                             [kept[k] for k in ("exp_avg", "exp_avg_sq", "step")]), opt
 
     clean = learner.update(make_batch(3))
     assert not clean.skipped and learner.skipped == 1 and np.isfinite(clean.critic_loss)
     changed = all_params(learner)
     assert all(torch.isfinite(p).all() for values in changed.values() for p in values)
-    assert any(not torch.equal(a, b) for a, b in zip(after["actor"], changed["actor"], strict=True))
+    moved = [(a - b).abs().max().item() for a, b in zip(after["actor"], changed["actor"], strict=True)]
+    assert max(moved) > 100 * FLOAT32_ATOL, moved  # a real step (Adam's is about the learning rate), not rounding
 
 
 def test_a_finite_loss_with_a_non_finite_gradient_is_not_stepped_either():
@@ -603,7 +611,7 @@ def test_a_finite_loss_with_a_non_finite_gradient_is_not_stepped_either():
     before = all_params(learner)
     metrics = learner.update(make_batch(1))
     assert metrics.skipped and np.isfinite(metrics.critic_loss), metrics
-    assert all(torch.equal(a, b) for a, b in zip(before["critic"], params(learner.critic), strict=True))
+    assert untouched(before["critic"], params(learner.critic))
 
 
 def test_the_skip_count_is_saved_and_restored():

@@ -374,7 +374,7 @@ def test_poisoned_batches_are_refused_by_a_real_replay_server_and_training_goes_
         assert service.status()["replay_refused_values"] == refused  # what its status in Redis (the live view) shows
         service.log_metrics()
         history = MlflowClient(mlflow_uri).get_metric_history(service.mlflow_run_id, "service/replay_refused_values")
-        assert history[-1].value == refused
+        assert int(history[-1].value) == refused  # a count, which MLflow keeps as a float
     finally:
         for closable in (honest, hostile, replay):
             closable.close()
@@ -396,4 +396,4 @@ def test_a_poisoned_minibatch_skips_its_update_logs_it_and_counts_it_in_mlflow(t
     assert any("skipped: its minibatch gave a non-finite loss" in r.getMessage() for r in caplog.records)
     service.log_metrics()
     history = MlflowClient(mlflow_uri).get_metric_history(service.mlflow_run_id, "service/skipped_updates")
-    assert history[-1].value == service.learner.skipped
+    assert int(history[-1].value) == service.learner.skipped  # a count, which MLflow keeps as a float

@@ -28,10 +28,12 @@ import threading
 import time
 
 import pytest
+import waiting
 
 from control import coordination as co
 from control.keys import client_keys, init_keys
 from control.supervisor import Service, Supervisor, free_port, redis_service
+from experiments.bench_system import broadcast_latencies
 from replay.client import RemoteReplay
 
 pytestmark = pytest.mark.slow(70)
@@ -156,36 +158,7 @@ def _usable() -> str | None:
 
 
 def until(predicate, what: str, sup: Supervisor, timeout: float = WAIT):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        sup.check()
-        try:
-            value = predicate()
-        except co.REDIS_ERRORS:
-            value = None
-        if value:
-            return value
-        time.sleep(0.2)
-    logs = "\n".join(f"--- {name}\n{sup.log_tail(name, 15)}" for name in list(sup.running))
-    raise AssertionError(f"not within {timeout:.0f} s: {what}\n{logs}")
-
-
-def _broadcast_latencies(coord: co.Coordinator, seconds: float) -> list[float]:
-    """Seconds from a weights version's publication to the actor's heartbeat reporting it (or a later one)."""
-    published, reached, end = {}, {}, time.monotonic() + seconds
-    while time.monotonic() < end:
-        info = coord.weights_info()
-        if info and int(info["version"]) not in published:
-            published[int(info["version"])] = float(info["time"])
-        beats = coord.actors()
-        if beats:
-            lowest = min(b.weights_version for b in beats.values())
-            for version in published:
-                if version <= lowest and version not in reached:
-                    reached[version] = time.time()
-        time.sleep(0.05)
-    first = min(published) if published else 0
-    return [reached[v] - published[v] for v in reached if v > first]  # versions published while we watched
+    return waiting.until(predicate, what, timeout, check=sup.check, logs=lambda: waiting.service_logs(sup))
 
 
 @pytest.mark.skipif(bool(reason := _usable()), reason=reason or "")
@@ -230,7 +203,7 @@ def test_actors_behind_a_slow_lossy_link_that_is_cut_reconnect_and_nothing_is_st
             if netem:
                 ns.netem("delay", "50ms", "loss", "2%")  # 100 ms round trip, lost packets resent by TCP
             before = stats()["inserted"]
-            latencies = _broadcast_latencies(coord, 12.0)
+            latencies = broadcast_latencies(coord, 12.0)
             assert stats()["inserted"] > before, "nothing came through the slow link"
             assert latencies, "no weights version reached the actor under delay"
 

@@ -17,6 +17,7 @@ import sys
 import time
 
 import pytest
+import waiting
 from mlflow.tracking import MlflowClient
 
 from bicnet.checkpoint import load_checkpoint
@@ -38,19 +39,9 @@ def bicnet(*args: str) -> list[str]:
 
 
 def until(predicate, what: str, timeout: float = WAIT):
-    """Poll ``predicate`` until it returns something true (returned) or ``timeout`` passes (then the
-    services' last log lines go into the failure message)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            value = predicate()
-        except co.REDIS_ERRORS:
-            value = None
-        if value:
-            return value
-        time.sleep(0.25)
-    logs = Cluster.current.logs() if Cluster.current is not None else ""
-    raise AssertionError(f"not within {timeout:.0f} s: {what}\n{logs}")
+    """``waiting.until``, a failure showing the running cluster's last log lines."""
+    return waiting.until(predicate, what, timeout,
+                         logs=lambda: Cluster.current.logs() if Cluster.current is not None else "")
 
 
 class Cluster:
@@ -88,7 +79,7 @@ class Cluster:
         return self.coord.status()
 
     def logs(self) -> str:
-        return "\n".join(f"--- {name}\n{self.sup.log_tail(name, 15)}" for name in list(self.sup.running))
+        return waiting.service_logs(self.sup)
 
 
 @pytest.fixture(scope="module")
