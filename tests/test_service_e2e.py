@@ -115,8 +115,8 @@ def test_transitions_flow_versions_rise_actors_follow_and_metrics_land_in_mlflow
     status = until(lambda: (s := c.status()) and int(s["env_steps"]) > 0 and s["actors_alive"] == "2" and s,
                    "episodes counted, both actors in the learner's status")
     assert int(status["replay_size"]) > 0
-    episodes, _ = c.coord.read_episodes()
-    assert {e.actor_id for e in episodes} == {0, 1}
+    # both actors' episodes in the stream (one may still be in its first episode when the status says 2 alive)
+    until(lambda: {e.actor_id for e in c.coord.read_episodes()[0]} == {0, 1}, "episodes of both actors")
     evals = until(lambda: c.coord.read_evals()[0], "an evaluation")
     assert evals[0]["episodes"] == 10 and os.path.exists(evals[0]["gif"])
 
