@@ -9,7 +9,6 @@ from bicnet import networks
 from bicnet.algorithm import Learner, ZeroOrderExploration
 from bicnet.policy import Policy
 from combat.env import CombatEnv
-from proto.transitions import ReplaySpec
 
 # What a checkpoint's networks are tied to: another value of one of these cannot load into this run.
 RUN_KEYS = ("scenario", "model", "hidden", "rnn", "circular_angle")
@@ -20,12 +19,6 @@ SERIAL_KEYS = (*RUN_KEYS, "num_envs", "replay_size", "n_step")
 def build_env(cfg, batch: int, *, seed: int, stochastic_attack: bool) -> CombatEnv:
     return CombatEnv(cfg.scenario, batch, seed=seed, frame_skip=cfg.frame_skip, max_steps=cfg.max_steps,
                      reward=cfg.reward, reward_k=cfg.reward_k, stochastic_attack=stochastic_attack)
-
-
-def replay_spec(env: CombatEnv) -> ReplaySpec:
-    """What ``env``'s transitions look like, its action space included: what every replay checks."""
-    space = env.action_space
-    return ReplaySpec(env.n_agents, env.obs_dim, space.size, tuple(space.low), tuple(space.high))
 
 
 def build_learner(cfg, env: CombatEnv) -> Learner:

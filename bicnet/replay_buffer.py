@@ -15,6 +15,13 @@ import numpy as np
 from proto.transitions import Batch, ReplaySpec, check_batch
 
 
+def replay_spec(env) -> ReplaySpec:
+    """What the transitions of ``env`` (a ``combat.env.CombatEnv``) look like, its action space
+    included: what every replay checks. Here, away from torch, so that a replay server starts light."""
+    space = env.action_space
+    return ReplaySpec(env.n_agents, env.obs_dim, space.size, tuple(space.low), tuple(space.high))
+
+
 @runtime_checkable
 class Replay(Protocol):
     """What a trainer needs from a replay: add transition batches, sample, feed back priorities."""

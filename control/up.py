@@ -218,11 +218,12 @@ def run(args: argparse.Namespace) -> int:
         supervisor.start(parts["replay"])
         supervisor.start(parts["actors"], wait=False)
         supervisor.start(parts["evaluator"], wait=False)
+        supervisor.start(parts["learner"], wait=False)  # it waits for MLflow itself, its start-up overlapping
         if port is not None:
             supervisor.wait_ready("mlflow")
             dashboard_uri = mlflow_uri
             print(f"bicnet up: MLflow dashboard at {dashboard_uri} (run dir {run_dir})", flush=True)
-        supervisor.start(parts["learner"])
+        supervisor.wait_ready("learner")
         if dashboard_uri:
             _print_run_page(dashboard_uri)
         supervisor.wait_ready("actors")

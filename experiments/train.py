@@ -31,7 +31,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bicnet import config as cfgmod
 from bicnet import diagnostics
-from bicnet.agent import SERIAL_KEYS, build_env, build_learner, replay_spec
+from bicnet.agent import SERIAL_KEYS, build_env, build_learner
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.evaluation import BEST_POLICY, EVAL_SEED, BestPolicy, evaluate_policy, held_out_test
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
@@ -40,7 +40,7 @@ from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
 from bicnet.outputs import output_dir
 from bicnet.plots import plot_curve
-from bicnet.replay_buffer import UniformReplay
+from bicnet.replay_buffer import UniformReplay, replay_spec
 from bicnet.report import evaluation_line, summary_lines
 from combat.env import CombatEnv
 

@@ -18,6 +18,7 @@ from typing import Any
 from control.process import Backoff
 
 log = logging.getLogger("bicnet.tracking")
+SERVER_TIMEOUT = 180.0  # seconds a starting tracking server may take (a first start migrates its database)
 
 EXPERIMENT = "bicnet"
 # MLflow 3's UI shows an experiment of no declared kind as a GenAI app's (evaluation runs, an
@@ -116,8 +117,31 @@ class Tracker:
                 self.client.set_experiment_tag(found.experiment_id, key, value)
         return found.experiment_id
 
+    def wait_for_server(self, timeout: float = SERVER_TIMEOUT) -> None:
+        """Until an HTTP tracking server answers its health check (``bicnet up`` starts the learner
+        while the server is still starting); a store on disk needs no wait. ConnectionError after
+        ``timeout`` seconds."""
+        if not self.uri.startswith(("http://", "https://")):
+            return
+        from control.supervisor import http_ok
+
+        deadline, said = time.monotonic() + timeout, False
+        while True:
+            try:
+                if http_ok(f"{self.uri}/health"):
+                    return
+            except OSError:
+                pass
+            if time.monotonic() > deadline:
+                raise ConnectionError(f"MLflow at {self.uri} did not answer its health check within {timeout:.0f} s")
+            if not said:
+                log.info("waiting for MLflow at %s", self.uri)
+                said = True
+            time.sleep(0.25)
+
     def start(self, *, params: dict[str, Any], name: str, run_id: str | None = None) -> str:
         """Open a new run with ``params``, or (``run_id``) resume that run; returns the run id."""
+        self.wait_for_server()
         if run_id is not None:
             self.client.get_run(run_id)  # an unknown id fails here, clearly, before training starts
             self.client.update_run(run_id, status="RUNNING")

@@ -56,7 +56,7 @@ class ReplaySettings:
 
 def spec_for_scenario(scenario: str) -> ReplaySpec:
     """The transitions of ``scenario`` (a name or a TOML path), as the actors' env produces them."""
-    from bicnet.agent import replay_spec
+    from bicnet.replay_buffer import replay_spec
     from combat.env import CombatEnv
 
     return replay_spec(CombatEnv(scenario, 1))

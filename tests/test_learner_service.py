@@ -397,3 +397,45 @@ def test_a_poisoned_minibatch_skips_its_update_logs_it_and_counts_it_in_mlflow(t
     service.log_metrics()
     history = MlflowClient(mlflow_uri).get_metric_history(service.mlflow_run_id, "service/skipped_updates")
     assert int(history[-1].value) == service.learner.skipped  # a count, which MLflow keeps as a float
+
+
+def test_the_tracker_waits_for_a_tracking_server_that_is_still_starting(caplog):
+    """``bicnet up`` starts the learner beside the MLflow server: the learner waits for its health check."""
+    import http.server
+    import threading
+    import time
+
+    from control.supervisor import free_port
+
+    class Health(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 (the name http.server calls)
+            self.send_response(200 if self.path == "/health" else 404)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    caplog.set_level("INFO", logger="bicnet.tracking")
+    port = free_port()
+    tracker = Tracker(f"http://127.0.0.1:{port}")
+    with pytest.raises(ConnectionError, match=rf"MLflow at http://127.0.0.1:{port} did not answer"):
+        tracker.wait_for_server(timeout=0.3)  # nobody listens yet
+
+    server = None
+
+    def start_late():
+        nonlocal server
+        time.sleep(1.0)
+        server = http.server.HTTPServer(("127.0.0.1", port), Health)
+        server.serve_forever()
+
+    threading.Thread(target=start_late, daemon=True).start()
+    started = time.monotonic()
+    try:
+        tracker.wait_for_server(timeout=30)
+        assert time.monotonic() - started >= 0.9  # it did wait for the server to come up
+        assert f"waiting for MLflow at http://127.0.0.1:{port}" in caplog.text
+    finally:
+        while server is None:
+            time.sleep(0.05)
+        server.shutdown()
