@@ -25,12 +25,10 @@ x-endpoints: &endpoints
   BICNET_REPLAY_SAMPLE: tcp://replay:5556
   MLFLOW_TRACKING_URI: http://mlflow:5000
 
-# One image for every bicnet service, built once from deploy/Dockerfile.
+# One image for every bicnet service, built once from deploy/Dockerfile, by the `keys` service (were
+# each service to build it, `up` would build it six times at once).
 x-bicnet: &bicnet
   image: bicnet:latest
-  build:
-    context: .
-    dockerfile: deploy/Dockerfile
   # tini as PID 1: forwards SIGTERM to bicnet and reaps the actors' child processes.
   init: true
   restart: unless-stopped
@@ -45,13 +43,21 @@ x-keys-made: &keys-made
 services:
   keys:
     <<: *bicnet
+    build:
+      context: .
+      dockerfile: deploy/Dockerfile
+      # Defaults for a machine with internet; deploy/smoke.sh shows a machine without a registry.
+      args:
+        BASE_IMAGE: ${BICNET_BASE_IMAGE:-python:3.11-slim}
+        TORCH_FIND_LINKS: ${TORCH_FIND_LINKS:-}
     command: ["keys", "init", "/keys", "--exist-ok"]
     restart: "no"
     volumes:
       - keys:/keys
 
   redis:
-    image: redis:7-alpine
+    # Any image with redis-server, redis-cli and sh (deploy/smoke.sh builds one where none can be pulled).
+    image: ${REDIS_IMAGE:-redis:7-alpine}
     # The password from the keys volume, in a config file (not in argv); an RDB snapshot at most a
     # minute old, so that the run metadata and the latest weights survive a restart of this container.
     entrypoint: ["sh", "-c"]

@@ -555,6 +555,41 @@ def test_the_dockerfile_installs_every_package_with_pyprojects_torch():
     assert exit_.value.code == 0
 
 
+def test_the_build_context_lets_through_what_the_dockerfile_copies_and_no_more():
+    """.dockerignore keeps the context small (no .venv, runs/, .git) but must not drop a COPY source:
+    Docker's rule, the last pattern that matches a path decides, ``!`` letting it through."""
+    import fnmatch
+
+    patterns = [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()
+                if line.strip() and not line.startswith("#")]
+
+    def sent(path: str) -> bool:
+        decision = True
+        for pattern in patterns:
+            negated = pattern.startswith("!")
+            if fnmatch.fnmatch(path, pattern.lstrip("!")):
+                decision = negated
+        return decision
+
+    for value in _dockerfile()["COPY"]:
+        for source in value[:-1]:
+            assert sent(source), f"the Dockerfile copies {source}, which .dockerignore leaves out of the context"
+    for heavy in (".venv", "runs", ".git", "docs", "tests"):
+        assert not sent(heavy), f"{heavy} would be sent to the Docker daemon at every build"
+
+
+def test_compose_builds_the_bicnet_image_once_for_every_service_that_runs_it():
+    """One service builds bicnet:latest, the others run that image (were each to build it, `docker
+    compose up` would build it six times at once; it builds every image before it starts a container)."""
+    services = load_compose()["services"]
+    builders = [name for name, service in services.items() if "build" in service]
+    assert builders == ["keys"], builders
+    image = services["keys"]["image"]
+    users = [name for name, service in services.items() if service.get("image") == image]
+    assert set(users) == set(services) - {"redis"}
+    assert services["keys"]["build"]["dockerfile"] == "deploy/Dockerfile"
+
+
 def test_the_image_user_owns_every_volume_mount_point():
     """Docker gives a new named volume the owner of the image's folder under it: each mount point
     must exist in the image, owned by the user the services run as."""
