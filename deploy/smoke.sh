@@ -52,7 +52,7 @@ trap cleanup EXIT
 if [ -n "${WHEELS_DIR:-}" ]; then
   gateway=$(docker network inspect bridge -f '{{range .IPAM.Config}}{{.Gateway}}{{end}}')
   [ -n "$gateway" ] || gateway=$(ip -4 -o addr show docker0 | awk '{sub(/\/.*/, "", $4); print $4}')
-  port=$(python3 -c "import socket; s = socket.socket(); s.bind(('', 0)); print(s.getsockname()[1])")
+  port=${WHEELS_PORT:-48765}  # fixed: the URL is a build argument, and a new one would void the build cache
   python3 -m http.server "$port" --bind "$gateway" --directory "$WHEELS_DIR" >/dev/null 2>&1 &
   server=$!
   export TORCH_FIND_LINKS="http://$gateway:$port/"

@@ -590,6 +590,21 @@ def test_compose_builds_the_bicnet_image_once_for_every_service_that_runs_it():
     assert services["keys"]["build"]["dockerfile"] == "deploy/Dockerfile"
 
 
+def test_compose_and_kubernetes_hold_actors_to_the_serial_trainers_replay_ratio():
+    """As `bicnet up` does: the replay server's samples per insert is the default config's
+    batch_size x updates_per_step / num_envs (found missing when the compose file first ran: two
+    actors made 45,801 env steps while the learner made 281 updates)."""
+    from bicnet.config import TrainConfig
+
+    cfg = TrainConfig()
+    ratio = cfg.batch_size * cfg.updates_per_step / cfg.num_envs
+    compose_replay = load_compose()["services"]["replay"]["command"]
+    k8s_replay = only_container(workloads(k8s_resources())["replay"])["args"]
+    for where, argv in (("compose", compose_replay), ("k8s", k8s_replay)):
+        assert "--samples-per-insert" in argv, where
+        assert float(argv[argv.index("--samples-per-insert") + 1]) == ratio, where
+
+
 def test_the_image_user_owns_every_volume_mount_point():
     """Docker gives a new named volume the owner of the image's folder under it: each mount point
     must exist in the image, owned by the user the services run as."""
