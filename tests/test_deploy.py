@@ -602,7 +602,7 @@ def test_compose_and_kubernetes_hold_actors_to_the_serial_trainers_replay_ratio(
     k8s_replay = only_container(workloads(k8s_resources())["replay"])["args"]
     for where, argv in (("compose", compose_replay), ("k8s", k8s_replay)):
         assert "--samples-per-insert" in argv, where
-        assert float(argv[argv.index("--samples-per-insert") + 1]) == ratio, where
+        assert argv[argv.index("--samples-per-insert") + 1] == f"{ratio:g}", where  # as `bicnet up` writes it
 
 
 def test_the_image_user_owns_every_volume_mount_point():
