@@ -199,6 +199,13 @@ class LearnerService:
     def finished(self) -> bool:
         return self.env_steps >= self.cfg.total_steps
 
+    def state(self) -> str:
+        """What the status tells the others. "finished" only from stop(), after the final weights are
+        published: the evaluator tests the latest weights as soon as it reads it."""
+        if not self.stopping:
+            return "running"
+        return "finished" if self.finished else "stopped"
+
     def _train(self) -> bool:
         if not self.replay_backoff.ready():
             return False
@@ -301,7 +308,7 @@ class LearnerService:
     def status(self) -> dict:
         rates = self._status_rates()
         return {
-            "state": "finished" if self.finished else "stopped" if self.stopping else "running", "run_id": self.run_id,
+            "state": self.state(), "run_id": self.run_id,
             "mlflow_run_id": self.mlflow_run_id or "", "mlflow_uri": self.tracker.uri,
             "env_steps": self.env_steps, "updates": self.learner.updates,
             "updates_s": rates["updates_s"], "env_steps_s": rates["env_steps_s"], "replay_size": self.replay_size(),

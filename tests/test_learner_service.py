@@ -222,8 +222,11 @@ def test_learner_finishes_at_total_steps_with_final_model_and_curve(tmp_path, re
         if not service.step():
             break
     assert service.finished and service.env_steps >= 60
+    # past its total, but not "finished" to the evaluator before stop() has published the final weights
+    assert service.coord.learner_state() == "running"
     service.run(stop)  # returns at once: finished
     assert service.coord.learner_state() == "finished"
+    assert int(service.coord.weights_info()["updates"]) == service.learner.updates  # the final weights are out
     actor.step()
     assert actor.stopped  # actors read it from the status and stop
     client = MlflowClient(mlflow_uri)
