@@ -151,6 +151,7 @@ class ActorWorker:
             except TimeoutError as err:  # the adder waited its timeout: server down, or holding back
                 self.replay_backoff.failed(err)
                 self.report()  # heartbeats go on: a waiting actor is alive
+                self.refresh_weights()  # and it acts on the newest weights once the batch is taken
                 if self.stop is not None and self.stop.is_set():
                     return False
 

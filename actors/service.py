@@ -29,7 +29,9 @@ from control.settings import setting
 log = logging.getLogger("bicnet.actors")
 
 DEFAULT_INGEST = "tcp://127.0.0.1:5555"
-ADD_TIMEOUT = 5.0  # seconds an add may wait for the replay server before the actor logs and retries
+# seconds an add may wait for the replay server before the actor reports (heartbeat, weights) and retries:
+# below the heartbeat's time to live (5 s), so that an actor the rate limiter holds stays in the registry
+ADD_TIMEOUT = 2.0
 DEFAULT_CHUNK_KB = 256  # transitions gathered per message: a few env steps' worth (docs/replay.md, "Throughput")
 
 

@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from waiting import until
 
 import proto
 from actors.actor import ActorWorker, noise_scale
@@ -206,6 +207,42 @@ def test_actor_waits_out_a_replay_server_restart_and_loses_no_batch(caplog):
         actor.stop.set()
         adder.close()
         server.stop()
+
+
+def test_an_actor_held_by_the_replay_server_keeps_beating_and_takes_up_new_weights(redis_server):
+    """Blocked in its add (here: no server yet; the rate limiter holds an actor the same way), the actor
+    stays in the registry past the heartbeat's time to live and loads a version published meanwhile."""
+    import threading
+
+    from control.supervisor import free_port
+    from replay.client import ReplayAdder
+    from replay.server import ReplayServer
+
+    coord = co.Coordinator(redis_server.url)
+    source = _actor().policy.network
+    coord.publish_weights(co.weights_message(source, version=0, model="bicnet"), env_steps=0, updates=0)
+    ingest, sample = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    adder = ReplayAdder(ingest, 0, timeout=0.3)
+    actor = ActorWorker(CFG, 0, adder, coord, heartbeat_every=0.2, heartbeat_ttl=1.0, stop=threading.Event())
+    server = None
+    try:
+        assert actor.wait_for_weights(threading.Event()) and actor.weights_version == 0
+        steps = adder.credit + 2  # past the send window: the adder blocks
+        done = threading.Thread(target=lambda: [actor.step() for _ in range(steps)])
+        done.start()
+        until(lambda: actor.replay_backoff.down, "the actor blocked in its add", 30)
+        coord.publish_weights(co.weights_message(source, version=1, model="bicnet"), env_steps=8, updates=4)
+        until(lambda: actor.weights_version == 1, "version 1 loaded while held", 10)
+        time.sleep(1.5)  # longer than the heartbeat's time to live
+        assert done.is_alive() and 0 in coord.actors()  # still held, still registered
+        server = ReplayServer(ReplaySpec(3, 227, 3), 1_000, ingest, sample).start()
+        done.join(60)
+        assert not done.is_alive()
+    finally:
+        actor.stop.set()
+        adder.close()
+        if server is not None:
+            server.stop()
 
 
 def test_an_actor_sends_chunks_of_several_steps_and_hands_over_the_rest_at_close():
