@@ -1,6 +1,6 @@
 """Across machines, simulated here (issue 20): the actors in a network namespace of their own, joined
-to Redis and the replay server by a veth pair; 50 ms of delay each way, then the link cut for 10 s
-and restored.
+to Redis and the replay server by a veth pair; 50 ms of delay each way, then the link cut for 6 s
+(longer than the actors' heartbeat TTL of 5 s) and restored.
 
 The delay: ``tc netem`` where the kernel has it (with 2 % loss); this machine's kernel has no netem
 ("Specified qdisc kind is unknown"), so there the actors' connections go through a proxy on the
@@ -39,6 +39,7 @@ from replay.client import RemoteReplay
 pytestmark = pytest.mark.slow(70)
 
 WAIT = 120.0
+CUT_S = 6.0  # the link is down longer than the actors' heartbeat TTL (5 s): they drop out and come back
 TRAIN_FLAGS = ["--scenario", "3m_vs_1sz", "--hidden", "16", "--num-envs", "4", "--max-steps", "30",
                "--batch-size", "32", "--learning-starts", "64", "--total-steps", "10000000",
                "--checkpoint-every", "100000", "--eval-episodes", "4", "--test-episodes", "4", "--seed", "7"]
@@ -203,12 +204,12 @@ def test_actors_behind_a_slow_lossy_link_that_is_cut_reconnect_and_nothing_is_st
             if netem:
                 ns.netem("delay", "50ms", "loss", "2%")  # 100 ms round trip, lost packets resent by TCP
             before = stats()["inserted"]
-            latencies = broadcast_latencies(coord, 12.0)
+            latencies = broadcast_latencies(coord, 6.0)
             assert stats()["inserted"] > before, "nothing came through the slow link"
             assert latencies, "no weights version reached the actor under delay"
 
             ns.link(False)
-            time.sleep(10.0)
+            time.sleep(CUT_S)
             cut = stats()
             ns.link(True)
             back = time.monotonic()
@@ -223,7 +224,7 @@ def test_actors_behind_a_slow_lossy_link_that_is_cut_reconnect_and_nothing_is_st
         print(f"\nnetns fault test ({'netem, 2 % loss' if netem else 'delay proxy'}): weights broadcast latency "
               f"under 50 ms delay each way: median "
               f"{1000 * statistics.median(latencies):.0f} ms, max {1000 * max(latencies):.0f} ms over "
-              f"{len(latencies)} versions; first batch {reconnect_s:.1f} s after the 10 s cut ended; {counts}")
+              f"{len(latencies)} versions; first batch {reconnect_s:.1f} s after the {CUT_S:.0f} s cut ended; {counts}")
         assert final["refused"] == 0 and final["gaps"] == 0
         # nothing stored twice, nothing lost: with no gap left, every batch the actor numbered is stored once
         assert final["batches"] == final["numbered"] > 0 and final["inserted"] == final["size"]
