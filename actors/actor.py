@@ -31,6 +31,7 @@ from bicnet.agent import build_env, build_policy
 from bicnet.exploration import Explorer, action_noise_sigma
 from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
+from bicnet.param_noise import parameter_noise
 from control.coordination import REDIS_ERRORS, Coordinator, load_weights
 from control.process import Backoff
 from proto.transitions import Batch
@@ -75,7 +76,7 @@ class ActorWorker:
         noise = OUNoise(shape, theta=self.cfg.ou_theta, sigma=self.cfg.ou_sigma, seed=self.seed)
         self.explorer = Explorer(self.env, self.policy, noise, self.send,
                                  NStepTransitions(self.cfg.n_step, self.cfg.gamma), self.cfg.executed_decisions,
-                                 self.cfg.decision_flip)
+                                 self.cfg.decision_flip, parameter_noise(self.cfg, self.policy.network, self.seed))
         self.weights_version = -1  # -1: the network's random initialisation, never published
         self.env_steps = 0
         self.episodes = 0

@@ -22,6 +22,7 @@ from combat.env import CombatEnv, StepResult
 from proto.transitions import Batch
 
 if TYPE_CHECKING:
+    from bicnet.param_noise import ParameterNoise
     from bicnet.policy import Policy
 
 TRAIN_WINDOW = 100  # finished training episodes in a run's running win rate (the serial trainer's and the service's)
@@ -97,16 +98,23 @@ class Explorer:
     the transition batches; ``n_step`` makes n-step transitions of them."""
 
     def __init__(self, env: CombatEnv, policy: Policy, noise: OUNoise, add: Callable[[Batch], Any],
-                 n_step: NStepTransitions, executed_decisions: bool = False, decision_flip: float = 0.0):
+                 n_step: NStepTransitions, executed_decisions: bool = False, decision_flip: float = 0.0,
+                 param_noise: ParameterNoise | None = None):
         self.env, self.policy, self.noise, self.add, self.n_step = env, policy, noise, add, n_step
         self.executed_decisions, self.decision_flip = executed_decisions, decision_flip  # ``explore``'s
+        self.param_noise = param_noise  # plays a perturbed copy of the policy's network instead, when given
         self.obs, self.alive = env.observe(), env.alive
         self.noise_flips = [0, 0]  # agent-steps whose attack decision the noise flipped, agent-steps acted
 
     def step(self, sigma: float) -> tuple[StepResult, Batch, list[FinishedEpisode]]:
         """One env step with noise ``sigma``: its result, its one-step transitions, the finished episodes."""
         self.noise.sigma = sigma
-        r, batch, greedy = explore(self.env, self.policy.act, self.noise, self.obs, self.alive, self.policy.periodic,
+        act = self.policy.act
+        if self.param_noise is not None:
+            space = self.env.action_space
+            self.param_noise.step(self.policy.network, self.obs, self.alive, space.low, space.high)
+            act = self.param_noise.act
+        r, batch, greedy = explore(self.env, act, self.noise, self.obs, self.alive, self.policy.periodic,
                                     self.executed_decisions, self.decision_flip)
         flipped = (greedy[..., 0] > 0.5) != (batch["action"][..., 0] > 0.5)
         self.noise_flips[0] += int(flipped[self.alive].sum())
@@ -128,14 +136,19 @@ class Explorer:
     # ------------------------------------------------------------------ save / restore
     def state_dict(self) -> dict:
         """The noise, the n-step window, the combats and what the policy acts on next."""
-        return {"noise": self.noise.state_dict(), "n_step": self.n_step.state_dict(), "env": _env_state(self.env),
-                "obs": self.obs, "alive": self.alive}
+        state = {"noise": self.noise.state_dict(), "n_step": self.n_step.state_dict(), "env": _env_state(self.env),
+                 "obs": self.obs, "alive": self.alive}
+        if self.param_noise is not None:
+            state["param_noise"] = self.param_noise.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.noise.load_state_dict(state["noise"])
         self.n_step.load_state_dict(state.get("n_step", {"n": 1, "window": []}))  # older checkpoints: one-step
         _load_env_state(self.env, state["env"])
         self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
+        if self.param_noise is not None and "param_noise" in state:  # else: a fresh draw at the next step
+            self.param_noise.load_state_dict(state["param_noise"])
 
 
 _ENV_FIELDS = ("steps", "episode", "finished", "_returns")

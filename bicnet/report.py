@@ -64,4 +64,6 @@ def evaluation_line(entry: dict) -> str:
             f"vs return {num('mean_return')} (bias {num('q_bias')}) | attack {pct('attack_share')}, near 0.5 "
             f"{pct('near_threshold')}, flipped since last {pct('flip_share')}, saturated {pct('saturated')} | "
             f"replay from won games {pct('replay_won_share')} | noise flips {pct('noise_flip_share')} of "
-            f"decisions (std {pct('noise_std')} of the range)")
+            f"decisions (std {pct('noise_std')} of the range)"
+            + (f" | weight noise {pct('param_noise_distance')} of the range, changes {pct('param_noise_changed')} "
+               f"of the attack decisions" if "param_noise_distance" in d else ""))

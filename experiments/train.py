@@ -39,6 +39,7 @@ from bicnet.learning import UpdateLoop
 from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
 from bicnet.outputs import output_dir
+from bicnet.param_noise import parameter_noise
 from bicnet.plots import plot_curve
 from bicnet.replay_buffer import UniformReplay, replay_spec
 from bicnet.report import evaluation_line, summary_lines
@@ -63,7 +64,7 @@ class SerialTrainer:
         self.replay = UniformReplay(cfg.replay_size, replay_spec(self.env))
         self.explorer = Explorer(self.env, self.learner.exploring, noise, self.replay.insert,
                                  NStepTransitions(cfg.n_step, cfg.gamma), cfg.executed_decisions,
-                                 cfg.decision_flip)
+                                 cfg.decision_flip, parameter_noise(cfg, self.learner.actor, cfg.seed))
         self.updates = UpdateLoop(cfg, self.learner, self.replay)
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
@@ -102,7 +103,12 @@ class SerialTrainer:
                 "flip_share": probe.flip_share(self.learner.delivered),
                 "replay_won_share": diagnostics.won_share(self.episodes, len(self.replay)),
                 "noise_flip_share": self.explorer.noise_flip_share(),
-                "noise_std": self.explorer.noise.stationary_std}
+                "noise_std": self.explorer.noise.stationary_std, **self._param_noise_stats()}
+
+    def _param_noise_stats(self) -> dict:
+        """The weight noise's latest draw: its distance from the actor and the decisions it changed."""
+        noise = self.explorer.param_noise
+        return {} if noise is None else {"param_noise_distance": noise.distance, "param_noise_changed": noise.changed}
 
     def decision_probe(self) -> diagnostics.DecisionProbe:
         """The fixed states on which the attack decisions of successive evaluations are compared:
