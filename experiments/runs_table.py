@@ -6,11 +6,14 @@
 
 A run's JSON holds what the docs show and nothing heavy: its flags (config.toml), every evaluation
 with its diagnostics (evaluations.json) and the held-out test (test.json); never the checkpoints.
+``bicnet reproduce`` (experiments/reproduce.py) writes the same JSON, run by run, and summarises it
+with ``mean_interval`` and ``scheduled``.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import re
 import statistics
 import sys
@@ -19,26 +22,43 @@ from pathlib import Path
 
 RUN_NAME = re.compile(r"(?P<scenario>.+)-s(?P<seed>\d+)$")
 
+# t(0.975, df) for df = 1 ... 30: the half-width of a 95 % interval of a mean over a few seeds
+T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def run_result(run: Path, variant: str | None = None) -> dict | None:
+    """The small result of the run directory ``run`` (named SCENARIO-sSEED, in a folder named after
+    its variant unless ``variant`` says otherwise): None if it has not evaluated yet. A run without a
+    held-out test (stopped, or still going) has ``test`` None."""
+    match = RUN_NAME.match(run.name)
+    evaluations, test = run / "evaluations.json", run / "test.json"
+    if match is None or not evaluations.exists():
+        return None
+    return {"variant": variant or run.parent.name, "scenario": match["scenario"], "seed": int(match["seed"]),
+            "config": tomllib.loads((run / "config.toml").read_text()),
+            "evaluations": json.loads(evaluations.read_text()),
+            "test": json.loads(test.read_text()) if test.exists() else None}
+
+
+def result_path(out: Path, variant: str, scenario: str, seed: int) -> Path:
+    """Where a run's result lies under ``out``: OUT/VARIANT/SCENARIO-sSEED.json."""
+    return out / variant / f"{scenario}-s{seed}.json"
+
+
+def write_result(result: dict, out: Path) -> Path:
+    """``result`` written under ``out`` (folders made); its path."""
+    path = result_path(out, result["variant"], result["scenario"], result["seed"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    return path
+
 
 def collect(root: Path, out: Path) -> list[Path]:
-    """One JSON per run under ``root`` that has evaluated at least once; a run without a held-out
-    test (stopped, or still going) has ``test`` None. Returns the files written."""
-    written = []
-    for evaluations in sorted(root.glob("*/*/evaluations.json")):
-        run = evaluations.parent
-        match = RUN_NAME.match(run.name)
-        if match is None:
-            continue
-        test = run / "test.json"
-        result = {"variant": run.parent.name, "scenario": match["scenario"], "seed": int(match["seed"]),
-                  "config": tomllib.loads((run / "config.toml").read_text()),
-                  "evaluations": json.loads(evaluations.read_text()),
-                  "test": json.loads(test.read_text()) if test.exists() else None}
-        path = out / run.parent.name / f"{run.name}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=1) + "\n")
-        written.append(path)
-    return written
+    """One JSON per run under ``root`` that has evaluated at least once (see ``run_result``).
+    Returns the files written."""
+    results = (run_result(evaluations.parent) for evaluations in sorted(root.glob("*/*/evaluations.json")))
+    return [write_result(result, out) for result in results if result is not None]
 
 
 def table(out: Path) -> str:
@@ -64,6 +84,27 @@ def table(out: Path) -> str:
                          f"{len(tested)} | **{statistics.mean(finals):.2f}** | "
                          f"{statistics.mean(t['best']['test_win_rate'] for t in tested):.2f} |")
     return "\n".join(lines)
+
+
+def mean_interval(values: list[float]) -> tuple[float, float | None]:
+    """The mean of ``values`` and the half-width of its 95 % t-interval (None for a single value):
+    t(0.975, n - 1) s / sqrt(n), with s the sample standard deviation; past 30 degrees of freedom
+    t is taken as 1.96 + 2.4 / df (within 0.003 of the exact quantile)."""
+    mean = statistics.fmean(values)
+    if len(values) < 2:
+        return mean, None
+    df = len(values) - 1
+    t = T975[df - 1] if df <= len(T975) else 1.96 + 2.4 / df
+    return mean, t * statistics.stdev(values) / math.sqrt(len(values))
+
+
+def scheduled(evaluations: list[dict], config: dict) -> list[dict]:
+    """The evaluations a run makes on its schedule, those of an uninterrupted run: each one's last
+    batched step (``num_envs`` env steps) crossed a multiple of ``eval_every``. A run stopped by
+    Ctrl-C also evaluates where it stopped; that one is left out here, so that the evaluations of
+    several seeds line up."""
+    every, batch = config["eval_every"], config["num_envs"]
+    return [e for e in evaluations if e["env_steps"] // every > (e["env_steps"] - batch) // every]
 
 
 def main(argv: list[str]) -> int:

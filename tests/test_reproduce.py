@@ -1,0 +1,323 @@
+"""``bicnet reproduce``: a grid of real child trainers, killed and resumed, ends with the results of a
+grid that was not; finished runs are skipped; bad grids are refused before anything starts; the
+report renders from result files alone. Tiny runs only (3 Marines, 4 combats, a few hundred steps)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from bicnet import cli
+from bicnet import config as cfgmod
+from experiments import reproduce, runs_table
+
+BUDGET, EVERY = 768, 384
+# two runs; a checkpoint every 8 batched steps, so that a kill lands after one, far from the end
+GRID = f"""\
+name = "tiny"
+budget = {BUDGET}
+eval_every = {EVERY}
+test_episodes = 4
+combats = ["3m_vs_1sz"]
+models = ["bicnet"]
+seeds = [0, 1]
+results = "results"
+report = "report/tiny.md"
+
+[config]
+num_envs = 4
+batch_size = 8
+learning_starts = 16
+hidden = 16
+max_steps = 30
+replay_size = 1000
+eval_episodes = 4
+checkpoint_every = 32
+updates_per_step = 1
+"""
+RUNS = ("3m_vs_1sz-s0", "3m_vs_1sz-s1")
+SINCE_LAST = ("flip_share", "noise_flip_share")  # diagnostics counted since the previous evaluation
+
+
+def write_grid(folder, text: str = GRID):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "tiny.toml").write_text(text)
+    return folder / "tiny.toml"
+
+
+def launch(grid, *extra) -> subprocess.Popen:
+    """``bicnet reproduce`` as a user runs it, in a session of its own (its process group is killable)."""
+    argv = [sys.executable, "-m", "bicnet.cli", "reproduce", str(grid), "--jobs", "2",
+            "--runs-dir", str(grid.parent / "runs"), *extra]
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def finish(process: subprocess.Popen, timeout: float = 150) -> tuple[int, str]:
+    out, _ = process.communicate(timeout=timeout)
+    return process.returncode, out
+
+
+def run_dirs(grid):
+    return [grid.parent / "runs" / "tiny" / "bicnet" / name for name in RUNS]
+
+
+def results(grid) -> dict[str, dict]:
+    return {name: json.loads((grid.parent / "results" / "bicnet" / f"{name}.json").read_text()) for name in RUNS}
+
+
+def wait_until(condition, what: str, process: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if process.poll() is not None:
+            pytest.fail(f"bicnet reproduce exited ({process.returncode}) before {what}:\n{process.stdout.read()}")
+        assert time.monotonic() < deadline, f"no {what} after {timeout} s"
+        time.sleep(0.05)
+
+
+def trainers(grid) -> list[psutil.Process]:
+    """The live trainers of the grid's runs (zombies, whose parent died, do not count)."""
+    runs = str(grid.parent / "runs")
+    found = []
+    for p in psutil.process_iter(["cmdline", "status"]):
+        cmdline = p.info["cmdline"] or []
+        if "train" in cmdline and any(runs in part for part in cmdline) and p.info["status"] != psutil.STATUS_ZOMBIE:
+            found.append(p)
+    return found
+
+
+class Uninterrupted:
+    """The tiny grid run once from start to end, in the background: it trains beside the first
+    phases of the interrupted grid, and ``grid()`` waits for it where it is needed."""
+
+    def __init__(self, folder):
+        self.folder = write_grid(folder)
+        self.process = launch(self.folder)
+        self.out: str | None = None
+
+    def grid(self):
+        if self.out is None:
+            code, self.out = finish(self.process)
+            assert code == 0, self.out
+            assert self.out.count("done bicnet/3m_vs_1sz-s") == 2 and "all 2 runs of tiny done" in self.out, self.out
+        return self.folder
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    background = Uninterrupted(tmp_path_factory.mktemp("uninterrupted"))
+    yield background
+    if background.process.poll() is None:  # a test failed before it waited
+        background.process.send_signal(signal.SIGINT)
+        background.process.communicate(timeout=120)
+
+
+# ---------------------------------------------------------------------- killed, resumed == uninterrupted
+@pytest.mark.slow(40)
+def test_a_killed_and_interrupted_grid_resumes_to_the_results_of_an_uninterrupted_one(tmp_path, uninterrupted):
+    grid = write_grid(tmp_path)
+    dirs = run_dirs(grid)
+
+    # 1. SIGKILL of the whole process group of reproduce, once both runs have a checkpoint: its
+    # trainers die with it (they live in sessions of their own, and get SIGTERM when it dies)
+    process = launch(grid)
+    wait_until(lambda: all((d / "checkpoint.pt").exists() for d in dirs), "a checkpoint of each run", process)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait(30)
+    deadline = time.monotonic() + 30
+    while trainers(grid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert trainers(grid) == [], "trainers outlived their killed reproduce"
+    assert not any((d / "test.json").exists() for d in dirs), "a run finished before the kill: nothing to resume"
+    assert not (tmp_path / "results").exists() or not list((tmp_path / "results").rglob("*.json"))
+
+    # 2. resumed from the checkpoints, then Ctrl-C (SIGINT to reproduce alone): each run stops at a
+    # step boundary, evaluates, checkpoints and tests what it has
+    started = time.time()
+    process = launch(grid)
+    wait_until(lambda: all(d.joinpath("checkpoint.pt").stat().st_mtime > started for d in dirs),
+               "a new checkpoint of each resumed run", process)
+    process.send_signal(signal.SIGINT)
+    code, out = finish(process)
+    assert code == 130, out
+    assert out.count("resuming from its checkpoint") == 2, out
+    assert "stopping 2 run(s)" in out and f"resume with: bicnet reproduce {grid}" in out, out
+    stopped_at = {}
+    for name, d in zip(RUNS, dirs, strict=True):
+        stopped_at[name] = json.loads((d / "test.json").read_text())["final"]["env_steps"]
+        assert 0 < stopped_at[name] < BUDGET, (name, stopped_at[name], out)
+    assert trainers(grid) == []
+
+    # 3. resumed to the end
+    code, out = finish(launch(grid))
+    assert code == 0 and out.count("resuming from its checkpoint") == 2, out
+    for d in dirs:  # each start of a trainer, as train.log has it: from scratch once, then twice resumed
+        starts = [line for line in (d / "train.log").read_text().splitlines() if line.startswith("--- bicnet")]
+        assert ["--resume" in line for line in starts] == [False, True, True], starts
+
+    want, got = results(uninterrupted.grid()), results(grid)
+    for name in RUNS:
+        assert_same_result(got[name], want[name], stopped_at[name])
+
+
+def assert_same_result(got: dict, want: dict, stopped_at: int) -> None:
+    """Equal but for what the trainer's resume does not promise: a run stopped by Ctrl-C evaluates
+    where it stopped (one evaluation more, which may become its best), and the next evaluation's
+    counts since the previous one then differ (tests/test_train.py excludes the same)."""
+    assert got["config"] == {**want["config"], "run_dir": got["config"]["run_dir"]}
+    assert got["grid"] == want["grid"] and (got["variant"], got["scenario"], got["seed"]) == \
+        (want["variant"], want["scenario"], want["seed"])
+    assert got["test"]["final"] == want["test"]["final"]
+    assert got["test"]["builtin_win_rate"] == want["test"]["builtin_win_rate"]
+    if got["test"]["best"]["env_steps"] != want["test"]["best"]["env_steps"]:
+        assert got["test"]["best"]["env_steps"] == stopped_at, (got["test"], want["test"])
+    want_steps = [e["env_steps"] for e in want["evaluations"]]
+    assert want_steps == [EVERY, BUDGET]
+    got_steps = [e["env_steps"] for e in got["evaluations"]]
+    assert [s for s in got_steps if s not in want_steps] == ([] if stopped_at in want_steps else [stopped_at])
+    assert runs_table.scheduled(got["evaluations"], got["config"]) == \
+        [e for e in got["evaluations"] if e["env_steps"] in want_steps]
+    whole = 0
+    for k, step in enumerate(want_steps):
+        mine = got["evaluations"][got_steps.index(step)]
+        theirs = want["evaluations"][k]
+        before_mine = got_steps[got_steps.index(step) - 1] if got_steps.index(step) else None
+        before_theirs = want_steps[k - 1] if k else None
+        if before_mine != before_theirs:
+            mine, theirs = without_since_last(mine), without_since_last(theirs)
+        else:
+            whole += 1
+        assert mine == theirs, step
+    assert whole >= 1  # the last evaluation follows the same one in both runs: equal in everything
+
+
+def without_since_last(evaluation: dict) -> dict:
+    return dict(evaluation, diagnostics={k: v for k, v in evaluation["diagnostics"].items() if k not in SINCE_LAST})
+
+
+# ---------------------------------------------------------------------- finished runs are skipped
+@pytest.mark.slow(12)
+def test_a_finished_grid_is_skipped_without_recomputing_anything(uninterrupted):
+    grid = uninterrupted.grid()
+    files = sorted(p for p in grid.parent.rglob("*") if p.is_file())
+    before = {p: (p.stat().st_mtime_ns, p.stat().st_size) for p in files}
+    code, out = finish(launch(grid))
+    assert code == 0, out
+    assert "tiny: all 2 runs done, nothing to run" in out and "start " not in out, out
+    assert {p: (p.stat().st_mtime_ns, p.stat().st_size) for p in files} == before
+    listed = subprocess.run([sys.executable, "-m", "bicnet.cli", "reproduce", str(grid), "--list",
+                             "--runs-dir", str(grid.parent / "runs")], capture_output=True, text=True)
+    assert listed.returncode == 0 and f"bicnet/3m_vs_1sz-s1: done at {BUDGET}" in listed.stdout, listed
+    assert "tiny: 2 of 2 runs done, 0 to run" in listed.stdout
+
+
+# ---------------------------------------------------------------------- bad grids
+@pytest.mark.parametrize("change, message", [
+    (('models = ["bicnet"]', 'models = ["bicnett"]'), "models: unknown model 'bicnett'; models: bicnet, commnet"),
+    (('combats = ["3m_vs_1sz"]', 'combats = ["3m_vs_1zz"]'), "combats: unknown scenario '3m_vs_1zz'; known"),
+    (('combats = ["3m_vs_1sz"]', 'combats = ["nowhere.toml"]'), "nowhere.toml"),
+    (("hidden = 16", "hiden = 16"), "[config]: unknown key 'hiden' (did you mean 'hidden'?)"),
+    (("hidden = 16", 'hidden = "16"'), "[config]: key 'hidden' must be an integer, got str '16'"),
+    (("hidden = 16", "seed = 3"), "[config]: 'seed' is set by the grid, per run: give seeds instead"),
+    (("hidden = 16", "keep_best = false"), "keep_best = false leaves a run without its held-out test"),
+    (("seeds = [0, 1]", "seed = [0, 1]"), "unknown key 'seed' (did you mean 'seeds'?)"),
+    (("seeds = [0, 1]", "seeds = [0, 0]"), "seeds [0, 0] repeat a seed"),
+    (("seeds = [0, 1]", "seeds = []"), "seeds is an empty list"),
+    ((f"budget = {BUDGET}", "budget = 400"), f"budget 400 is not a multiple of eval_every {EVERY}"),
+    ((f"budget = {BUDGET}", "budget = 0"), "budget must be an integer >= 1, got 0"),
+    (('results = "results"\n', ""), "missing 'results'"),
+    ((f"budget = {BUDGET}", "budget = "), "not valid TOML: Invalid value (at line 2"),
+    (("[config]", '[variants]\navg = {policy_averag = 0.1}\n[config]'),
+     "[variants.avg]: unknown key 'policy_averag' (did you mean 'policy_average'?)"),
+    (("[config]", '[paper]\n3m_vs_1sz = {comnet = 0.5}\n[config]'), "'comnet' is not a model of the grid"),
+    (("[config]", '[paper]\n5m_vs_5m = {bicnet = 0.5}\n[config]'), "'5m_vs_5m' is not a combat of the grid"),
+])
+def test_a_bad_grid_is_refused_naming_the_problem_before_anything_runs(tmp_path, capsys, change, message):
+    grid = write_grid(tmp_path, GRID.replace(*change))
+    assert cli.main(["reproduce", str(grid), "--runs-dir", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"bicnet reproduce: error: {grid}") and message in err, err
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "results").exists()
+
+
+def test_a_missing_grid_file_is_named(tmp_path, capsys):
+    assert cli.main(["reproduce", str(tmp_path / "nope.toml")]) == 2
+    assert f"error: {tmp_path / 'nope.toml'}: no such grid file" in capsys.readouterr().err
+
+
+def test_a_run_or_a_result_of_another_config_is_an_error_naming_it(tmp_path, capsys):
+    grid = write_grid(tmp_path)
+    run = reproduce.load_grid(grid).runs(tmp_path / "runs")[1]
+    cfgmod.save(cfgmod.apply_overrides(run.cfg, {"hidden": 32}), run.dir / "config.toml")
+    argv = ["reproduce", str(grid), "--runs-dir", str(tmp_path / "runs")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{run.dir}: trained with another config than the grid's now: hidden 32 (the grid: 16)" in err, err
+    assert not list((tmp_path / "runs").rglob("train.log"))  # nothing started
+
+    (run.dir / "config.toml").unlink()
+    result = fake_result(run, [0.5, 0.5], final=0.5, best=0.5)
+    result["config"]["actor_lr"] = 0.001
+    runs_table.write_result(result, tmp_path / "results")
+    assert cli.main(argv) == 2
+    path = tmp_path / "results" / "bicnet" / "3m_vs_1sz-s1.json"
+    assert f"{path}: trained with another config than the grid's now: actor_lr 0.001 (the grid: 0.002)" in \
+        capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------- the report, from result files alone
+def fake_result(run, curve: list[float], *, final: float, best: float, extra: dict | None = None) -> dict:
+    """A finished run's result file as reproduce writes it, with ``curve`` evaluated every EVERY steps."""
+    evaluations = [{"env_steps": EVERY * (k + 1), "win_rate": w, "diagnostics": {}} for k, w in enumerate(curve)]
+    if extra:  # an evaluation off the schedule (where a Ctrl-C stopped the run)
+        evaluations.insert(0, {"env_steps": 100, "diagnostics": {}, **extra})
+    steps = evaluations[-1]["env_steps"]
+    return {"variant": run.label, "scenario": run.combat, "seed": run.seed, "config": cfgmod.to_dict(run.cfg),
+            "evaluations": evaluations,
+            "test": {"episodes": 4, "seed": 2_000_000, "builtin_win_rate": 0.25,
+                     "final": {"env_steps": steps, "evaluation_win_rate": curve[-1], "test_win_rate": final},
+                     "best": {"env_steps": steps, "evaluation_win_rate": max(curve), "test_win_rate": best}},
+            "grid": {"name": "tiny", "model": run.model, "variant": run.variant, "label": run.label,
+                     "budget": steps}}
+
+
+def test_the_report_renders_markdown_and_a_png_from_result_files_alone(tmp_path):
+    text = GRID.replace("seeds = [0, 1]", "seeds = [0, 1, 2]").replace('models = ["bicnet"]',
+                                                                       'models = ["bicnet", "commnet"]')
+    grid = write_grid(tmp_path, text + '\n[paper]\nsource = "the paper, Table 1"\n3m_vs_1sz = {bicnet = 0.64}\n')
+    runs = {(r.model, r.seed): r for r in reproduce.load_grid(grid).runs(tmp_path / "runs")}
+    for seed, final, best in ((0, 0.6, 0.9), (1, 0.7, 1.0), (2, 0.8, 0.8)):
+        extra = {"win_rate": 1.0} if seed == 0 else None
+        runs_table.write_result(fake_result(runs["bicnet", seed], [0.2, final], final=final, best=best, extra=extra),
+                                tmp_path / "results")
+    runs_table.write_result(fake_result(runs["commnet", 0], [0.1, 0.5], final=0.5, best=0.5), tmp_path / "results")
+
+    argv = ["reproduce", str(grid), "--report", "--runs-dir", str(tmp_path / "runs")]
+    assert cli.main(argv) == 0
+    assert not (tmp_path / "runs").exists()  # no runs needed, none made
+    report = (tmp_path / "report" / "tiny.md").read_text()
+    assert "**4 of 6 runs finished**" in report and "the paper, Table 1" in report
+    assert "The built-in AI on the same held-out games: 0.25." in report
+    # mean 0.70, s 0.10, t(0.975, 2) = 4.303: +- 0.248
+    assert f"| bicnet | {BUDGET} | 3 of 3 | **0.70** [0.45, 0.95] | 0.90 | 0.64 | 0.60 0.70 0.80 |" in report, report
+    assert f"| commnet | {BUDGET} | 1 of 3 | 0.50 (one seed) | 0.50 | - | 0.50 |" in report, report
+    assert f"- `commnet/3m_vs_1sz-s1` to {BUDGET} env steps: not started here" in report
+    assert "![3m_vs_1sz](tiny-3m_vs_1sz.png)" in report
+    assert (tmp_path / "report" / "tiny-3m_vs_1sz.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_t_interval_and_the_schedule():
+    assert runs_table.mean_interval([0.5]) == (0.5, None)
+    mean, half = runs_table.mean_interval([0.6, 0.7, 0.8])
+    assert mean == pytest.approx(0.7) and half == pytest.approx(4.303 * 0.1 / 3 ** 0.5)
+    mean, half = runs_table.mean_interval([0.0, 1.0] * 30)  # 59 degrees of freedom: t 2.001
+    assert half == pytest.approx(2.001 * (60 / 59) ** 0.5 * 0.5 / 60 ** 0.5, rel=1e-3)
+    evaluations = [{"env_steps": s} for s in (96, 100, 192, 196, 384)]
+    kept = runs_table.scheduled(evaluations, {"eval_every": 96, "num_envs": 4})
+    assert [e["env_steps"] for e in kept] == [96, 192, 384]
