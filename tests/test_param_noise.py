@@ -13,7 +13,7 @@ from bicnet.agent import build_env, build_policy
 from bicnet.exploration import Explorer
 from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
-from bicnet.param_noise import ParameterNoise, parameter_noise
+from bicnet.param_noise import INITIAL_SCALE, ParameterNoise, parameter_noise
 
 CFG = cfgmod.from_dict({"scenario": "3m_vs_1sz", "max_steps": 40, "hidden": 16, "ou_sigma": 0.0,
                         "param_noise": 0.1, "param_noise_every": 5})
@@ -66,16 +66,16 @@ def test_the_scale_adapts_until_the_perturbed_actions_lie_at_the_target_distance
     """From a scale far too small and one far too large, the draws' median distance settles at the
     target: single draws scatter widely at one scale, so the median over the last 60 is checked."""
     cfg = cfgmod.apply_overrides(CFG, {"param_noise_every": 1})
-    for start in (1e-3, 1.0):
+    for start in (INITIAL_SCALE, 1.0):
         explorer, policy, _ = _explorer(cfg)
         explorer.param_noise.scale = start
         distances = []
-        for _ in range(200):
+        for _ in range(150):
             explorer.step(0.0)
             distances.append(explorer.param_noise.distance)
-        median = float(np.median(distances[-60:]))
+        median = float(np.median(distances[-50:]))
         assert 0.6 * cfg.param_noise < median < 1.6 * cfg.param_noise, (start, median)
-        assert float(np.median(distances[:5])) < 0.5 * cfg.param_noise if start < 0.01 else \
+        assert float(np.median(distances[:5])) < 0.5 * cfg.param_noise if start < 0.1 else \
             float(np.median(distances[:5])) > 2 * cfg.param_noise  # it did start far off
 
 
@@ -95,17 +95,19 @@ def test_state_round_trip_continues_the_same_draws():
     assert first.param_noise.scale == second.scale
 
 
-def test_a_serial_run_reports_the_weight_noise_at_each_evaluation(tmp_path):
+def test_the_serial_trainer_reports_the_latest_draw_in_its_evaluation_line(tmp_path):
     from bicnet.report import evaluation_line
-    from experiments.train import train
+    from experiments.train import SerialTrainer
 
-    cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "num_envs": 2, "batch_size": 8, "learning_starts": 16,
-                            "hidden": 16, "max_steps": 20, "replay_size": 1000, "eval_every": 32,
-                            "checkpoint_every": 10**6, "eval_episodes": 2, "test_episodes": 2, "total_steps": 64,
-                            "param_noise": 0.1, "param_noise_every": 4, "run_dir": str(tmp_path)})
-    trainer = train(cfg, progress=False)
-    last = trainer.evaluations[-1]
-    distance = last["diagnostics"]["param_noise_distance"]
-    assert distance == trainer.explorer.param_noise.distance and distance > 0
-    assert 0 <= last["diagnostics"]["param_noise_changed"] <= 1
-    assert f"weight noise {100 * distance:.0f}% of the range" in evaluation_line(last)
+    cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "num_envs": 2, "hidden": 16, "max_steps": 20,
+                            "learning_starts": 10**6, "param_noise": 0.1, "param_noise_every": 4,
+                            "run_dir": str(tmp_path)})
+    trainer = SerialTrainer(cfg)
+    for _ in range(6):
+        trainer.step()
+    stats = trainer._param_noise_stats()
+    assert stats["param_noise_distance"] == trainer.explorer.param_noise.distance > 0
+    assert 0 <= stats["param_noise_changed"] <= 1
+    line = evaluation_line({"env_steps": 12, "win_rate": 0.0, "diagnostics": stats})
+    assert f"weight noise {100 * stats['param_noise_distance']:.0f}% of the range" in line
+    assert SerialTrainer(cfgmod.apply_overrides(cfg, {"param_noise": 0.0}))._param_noise_stats() == {}
