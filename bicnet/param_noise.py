@@ -22,9 +22,10 @@ from bicnet.policy import Policy
 
 INITIAL_SCALE = 0.01  # std of the first draw, per weight; the adaptation takes it from there
 # The paper's rule: the scale grows by this factor after a draw nearer than the target, shrinks by it
-# after one farther. The distances of single draws scatter by 10x at one scale, so the steps are
-# small and fixed; the scale settles where half the draws are nearer (the paper: 1.01 per episode).
-ADAPT = 1.05
+# after one farther, so it settles where half the draws are nearer (single draws scatter by 10x at
+# one scale). The paper adapts by 1.01 every episode; a run here draws about 100 times in 40k env
+# steps, and at 1.05 the scale had not reached a target of 0.3 by 24k steps (distance 0.03).
+ADAPT = 1.2
 
 
 class ParameterNoise:
@@ -84,7 +85,7 @@ class ParameterNoise:
     def load_state_dict(self, state: dict) -> None:
         self.perturbed.load_state_dict(state["perturbed"])
         self.scale, self.distance, self.steps = float(state["scale"]), state["distance"], int(state["steps"])
-        self.changed = state["changed"]
+        self.changed = state.get("changed")  # not in the first checkpoints with it
         self.generator.set_state(state["generator"])
 
 
