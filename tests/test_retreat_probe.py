@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from bicnet import config as cfgmod
 from bicnet.agent import build_env, build_learner
@@ -40,11 +41,18 @@ def test_the_rule_replaces_only_the_retreating_agents_actions_with_a_move_away()
 
 
 def test_the_probe_measures_an_actor_and_its_critic():
+    """On an actor made to attack always (its last layer's attack bias high, whatever the random
+    initialisation), so that the Zealots close in and the rule has states to act in."""
     env = build_env(CFG, 1, seed=0, stochastic_attack=False)
     learner = build_learner(CFG, env)
+    with torch.no_grad():
+        [m for m in learner.actor.modules() if isinstance(m, torch.nn.Linear)][-1].bias[0] = 20.0
+    assert (learner.act(env.observe(), env.alive)[..., 0] > 0.5).all()
     alone, ruled = retreat_probe.win_rate(learner, CFG, 4, None), retreat_probe.win_rate(learner, CFG, 4, 1.0)
     assert 0 <= alone <= 1 and 0 <= ruled <= 1
     pref = retreat_probe.critic_preference(learner, cfgmod.apply_overrides(CFG, {"max_steps": 200}), 8)
     assert pref["agent_steps"] > 0 and 0 <= pref["prefers_retreat"] <= 1 and np.isfinite(pref["median_gap"])
-    moves = retreat_probe.exploring_moves(learner, CFG, 0, combats=4, steps=40)
-    assert 0 < moves["move_share"] <= 1 and moves["away_while_cooling_share"] <= moves["away_share"] <= 1
+    # exploring with decision flips: a sure attacker moves where the flips say so, a tenth of the time
+    flips = cfgmod.apply_overrides(CFG, {"executed_decisions": True, "decision_flip": 0.1})
+    moves = retreat_probe.exploring_moves(learner, flips, 0, combats=4, steps=40)
+    assert 0.03 < moves["move_share"] < 0.3 and moves["away_while_cooling_share"] <= moves["away_share"] <= 1
