@@ -116,13 +116,15 @@ class Grid:
     paper_source: str
 
     def runs(self, runs_root: Path) -> list[Run]:
-        """Every run, in the grid's order (combat, model, variant, seed), under ``runs_root``."""
+        """Every run under ``runs_root``, in the order they start: seed by seed (a grid cut short has
+        every cell at its first seeds rather than a few cells at all of them), and within a seed the
+        models, variants and combats in the grid's order."""
         runs = []
-        for combat in self.combats:
+        for seed in self.seeds:
             for model in self.models:
                 for variant, overrides in self.variants.items():
                     label = model if variant == DEFAULT_VARIANT else f"{model}-{variant}"
-                    for seed in self.seeds:
+                    for combat in self.combats:
                         run_dir = runs_root.resolve() / self.name / label / f"{combat_name(combat)}-s{seed}"
                         cfg = _run_config(self, combat, model, seed, overrides, run_dir)
                         runs.append(Run(label, model, variant, combat_name(combat), seed, cfg))
