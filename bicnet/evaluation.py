@@ -25,6 +25,7 @@ from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.policy import Policy
 from combat.env import CombatEnv
 from combat.policies import POLICIES
+from combat.tactics import TacticsMeter
 
 EVAL_SEED = 1_000_000  # the evaluations' combats (keys 1,000,000 on, far above any actor's): they pick the best
 TEST_SEED = 2_000_000  # held-out test combats: they judge the best and the final policy
@@ -71,6 +72,16 @@ def play(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batc
     ``interval``: env steps between the script's decisions; by default ``SCRIPT_INTERVAL`` for the
     paper's rule scripts and 1 (every step) for the others, such as the hit-and-run script.
     """
+    return _play_script(scenario, policy, episodes, seed, batch, interval, on_episode, False, env_kwargs)[0]
+
+
+def play_with_tactics(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batch: int = 100,
+                      interval: int | None = None, **env_kwargs) -> tuple[WinRate, dict[str, float | None]]:
+    """``play`` with the tactic metrics of its games (``combat.tactics.METRICS``)."""
+    return _play_script(scenario, policy, episodes, seed, batch, interval, None, True, env_kwargs)
+
+
+def _play_script(scenario, policy, episodes, seed, batch, interval, on_episode, tactics, env_kwargs):
     if interval is None:
         interval = SCRIPT_INTERVAL if policy in RULES else 1
     if policy not in POLICIES:
@@ -78,34 +89,62 @@ def play(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batc
     if episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     env = CombatEnv(scenario, min(batch, episodes), seed=seed, **env_kwargs)
+    meter = TacticsMeter(env.combat, env.frame_skip) if tactics else None
+    won, length = _episodes(env, episodes, lambda: env.step_policy(policy, interval), meter, on_episode)
+    wins = int(won.sum())
+    low, high = wilson_interval(wins, episodes)
+    result = WinRate(env.scenario.name, policy, episodes, wins, wins / episodes, low, high, float(length.mean()))
+    return result, None if meter is None else meter.result()
+
+
+def _episodes(env: CombatEnv, episodes: int, step, meter: TacticsMeter | None = None,
+              on_episode=None) -> tuple[np.ndarray, np.ndarray]:
+    """The one episode loop of every evaluation: ``step()`` steps ``env`` until its episodes
+    ``0 .. episodes - 1`` have ended (later ones, begun in freed slots, are left unfinished);
+    ``(won, length)`` of each. ``meter`` watches every step, counting those episodes."""
     won = np.full(episodes, -1, np.int8)
     length = np.zeros(episodes, np.int64)
     while (won < 0).any():
         episode = env.episode.copy()
-        r = env.step_policy(policy, interval)
-        for slot in np.flatnonzero(r.done & (episode < episodes)):
+        if meter is not None:
+            meter.before_step()
+        r = step()
+        counted = r.done & (episode < episodes)
+        if meter is not None:
+            meter.after_step(r.done, counted)
+        for slot in np.flatnonzero(counted):
             won[episode[slot]], length[episode[slot]] = r.won[slot], r.length[slot]
             if on_episode:
                 on_episode()
-    wins = int(won.sum())
-    low, high = wilson_interval(wins, episodes)
-    return WinRate(env.scenario.name, policy, episodes, wins, wins / episodes, low, high, float(length.mean()))
+    return won, length
 
 
 def evaluate_policy(policy: Policy, cfg, episodes: int, seed: int = EVAL_SEED, scenario: str | None = None) -> float:
     """Greedy win rate of ``policy`` (anything with ``act(obs, alive)``, e.g. ``Learner.delivered``)
     against the built-in AI over ``episodes`` combats (attack when p > 0.5)."""
+    return _evaluate(policy, cfg, episodes, seed, scenario, tactics=False)[0]
+
+
+def evaluate_with_tactics(policy: Policy, cfg, episodes: int, seed: int = EVAL_SEED,
+                          scenario: str | None = None) -> tuple[float, dict[str, float | None]]:
+    """``(win_rate, tactics)``: ``evaluate_policy``'s win rate (the same games, the same number) and
+    the tactic metrics of those games (``combat.tactics.METRICS``)."""
+    return _evaluate(policy, cfg, episodes, seed, scenario, tactics=True)
+
+
+def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | None, tactics: bool):
     env = build_env(cfg if scenario is None else replace(cfg, scenario=scenario), min(episodes, 100), seed=seed,
                     stochastic_attack=False)
-    obs, alive = env.observe(), env.alive
-    won = np.full(episodes, -1, np.int8)
-    while (won < 0).any():
-        episode = env.episode.copy()
-        step = env.step(policy.act(obs, alive))
-        for slot in np.flatnonzero(step.done & (episode < episodes)):
-            won[episode[slot]] = step.won[slot]
-        obs, alive = step.obs, step.alive
-    return float(won.mean())
+    meter = TacticsMeter(env.combat, env.frame_skip) if tactics else None
+    last = [env.observe(), env.alive]  # what the next action is chosen on
+
+    def greedy_step():
+        r = env.step(policy.act(*last))
+        last[:] = r.obs, r.alive
+        return r
+
+    won, _ = _episodes(env, episodes, greedy_step, meter)
+    return float(won.mean()), None if meter is None else meter.result()
 
 
 @functools.lru_cache(maxsize=16)

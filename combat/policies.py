@@ -104,18 +104,27 @@ def closest(combat: Combat, team: int) -> Commands:
 KITE_MARGIN = 40.0  # px beyond an enemy's reach at which a kiting unit feels safe (chosen)
 
 
-def hit_and_run(combat: Combat, team: int) -> Commands:
-    cmd = closest(combat, team)
+def kite_danger(combat: Combat, team: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(threat, run)``: threat (B, me, enemy), whether the enemy can attack me; run (B, U), the units
+    of ``team`` on the map whose weapon is still cooling down after this step while an enemy is within
+    ``KITE_MARGIN`` plus a step's move of reaching them: those that ``hit_and_run`` moves away (and
+    that ``combat.tactics`` watches for moving away)."""
     t = combat.table
-    dx, dy, _, edge = combat.geometry()
+    _, _, _, edge = combat.geometry()
     mine = (t.team == team)[None, :] & combat.on_map
     # Enemies that can hit me, and how far they are from being able to.
-    threat_to_me = np.swapaxes(combat.attackable(), 1, 2)  # (B, me, enemy): enemy can attack me
+    threat = np.swapaxes(combat.attackable(), 1, 2)
     reach = np.swapaxes(combat.by_mode(t.max_range, combat.mode), 1, 2)  # enemy's range against me
-    slack = np.where(threat_to_me, edge - reach, _INF)
+    slack = np.where(threat, edge - reach, _INF)
     danger = slack.min(2) < KITE_MARGIN + t.speed.max() * combat.scenario.frame_skip
     cooling = combat.cooldown > combat.scenario.frame_skip
-    run = mine & danger & cooling
+    return threat, mine & danger & cooling
+
+
+def hit_and_run(combat: Combat, team: int) -> Commands:
+    cmd = closest(combat, team)
+    dx, dy, _, edge = combat.geometry()
+    threat_to_me, run = kite_danger(combat, team)
     if run.any():
         # Flee along the sum of directions away from the threats, bent toward the map centre near walls.
         w = np.where(threat_to_me, 1.0 / np.maximum(edge, 8.0), 0.0)

@@ -1,5 +1,6 @@
-"""``bicnet eval``: win rates against the built-in AI (``bicnet.evaluation``), and the paper's
-rule-based Table 1."""
+"""``bicnet eval``: win rates against the built-in AI (``bicnet.evaluation``), the paper's
+rule-based Table 1, and the tactic metrics of the games (``--tactics``, ``--table tactics``:
+``combat.tactics``, docs/tactics.md)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from bicnet import evaluation as ev
 from bicnet.evaluation import RULES, WinRate, builtin_win_rate, evaluate_policy, load_policy, play, wilson_interval
 from bicnet.outputs import output_file
 from combat.policies import POLICIES
+from combat.tactics import METRICS
 
 # Table 1 of the paper: win rates of the rule-based scripts against the built-in AI.
 PAPER_RULES = {
@@ -25,6 +28,9 @@ PAPER_RULES = {
 }
 EASY = ("2m_vs_1sz", "3m_vs_1sz", "3m_vs_1zl", "4d_vs_1u")
 EASY_POLICIES = ("builtin", "weakest", "closest", "hit_and_run")
+# The combats of the paper's tactics figures (6 to 10), which ``--table tactics`` plays.
+TACTICS_COMBATS = {"3m_vs_1sz": "Fig. 6", "3m_vs_1zl": "Fig. 7", "4d_vs_1u": "Fig. 8", "15m_vs_16m": "Fig. 9",
+                   "2ds_2t_vs_1u": "Fig. 10"}
 
 
 
@@ -58,20 +64,37 @@ def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, default=100, help="games to play (default 100, as the paper)")
     p.add_argument("--seed", type=int, default=0, help="episode e plays the combat keyed seed + e")
     p.add_argument("--batch", type=int, default=100, help="combats simulated at once (does not change results)")
-    p.add_argument("--table", choices=("rule", "easy"),
-                   help="rule: the paper's Table 1 rule grid beside its numbers; easy: plain scripts vs hit-and-run")
+    p.add_argument("--table", choices=("rule", "easy", "tactics"),
+                   help="rule: the paper's Table 1 rule grid beside its numbers; easy: plain scripts vs hit-and-run; "
+                   "tactics: the tactic metrics of the scripts on the combats of the paper's Figures 6-10")
+    p.add_argument("--tactics", action="store_true", help="also measure the tactic metrics of the games "
+                   "(combat.tactics, docs/tactics.md)")
     p.add_argument("--png", help="with --table: also draw the grid as a bar chart into this PNG file")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
 
 
 def run(args) -> int:
+    if args.table == "tactics":
+        return _run_tactics_table(args)
     if args.table:
         return _run_table(args)
     if args.checkpoint:
         return _run_checkpoint(args)
-    result = play(args.scenario or "5m_vs_5m", args.policy, args.episodes, seed=args.seed, batch=args.batch)
+    scenario = args.scenario or "5m_vs_5m"
+    if args.tactics:
+        result, tactics = ev.play_with_tactics(scenario, args.policy, args.episodes, seed=args.seed, batch=args.batch)
+        print(json.dumps(asdict(result) | {"tactics": tactics}) if args.json else
+              "\n".join([result.line(), *tactics_lines(tactics)]))
+        return 0
+    result = play(scenario, args.policy, args.episodes, seed=args.seed, batch=args.batch)
     print(json.dumps(asdict(result)) if args.json else result.line())
     return 0
+
+
+def tactics_lines(tactics: dict[str, float | None]) -> list[str]:
+    """One line per tactic metric: its value ("-" where it does not apply) and what it counts."""
+    return [f"  {name:<17} {'-' if value is None else f'{value:.3f}':>8}  {METRICS[name]}"
+            for name, value in tactics.items()]
 
 
 
@@ -80,15 +103,47 @@ def _run_checkpoint(args) -> int:
     """A trained policy's greedy win rate, on its own scenario or another, beside the built-in AI's
     own on the same games (a set of games is a sample: compare on the same one)."""
     policy, cfg = load_policy(args.checkpoint, args.scenario)
-    win = evaluate_policy(policy, cfg, args.episodes, seed=args.seed)
+    tactics = None
+    if args.tactics:
+        win, tactics = ev.evaluate_with_tactics(policy, cfg, args.episodes, seed=args.seed)
+    else:
+        win = evaluate_policy(policy, cfg, args.episodes, seed=args.seed)
     wins = round(win * args.episodes)
     low, high = wilson_interval(wins, args.episodes)
     builtin = builtin_win_rate(cfg, args.episodes, args.seed)
     result = {"scenario": cfg.scenario, "checkpoint": args.checkpoint, "model": cfg.model, "episodes": args.episodes,
               "wins": wins, "win_rate": win, "ci_low": low, "ci_high": high, "builtin_win_rate": builtin}
+    if tactics is not None:
+        result["tactics"] = tactics
     print(json.dumps(result) if args.json else
           f"{cfg.scenario}, {cfg.model} from {args.checkpoint}: win rate {win:.3f} (95% CI {low:.3f}-{high:.3f}) "
-          f"over {args.episodes} episodes; the built-in AI wins {builtin:.3f} of the same games")
+          f"over {args.episodes} episodes; the built-in AI wins {builtin:.3f} of the same games"
+          + "".join(f"\n{line}" for line in tactics_lines(tactics or {})))
+    return 0
+
+
+def _run_tactics_table(args) -> int:
+    """The tactic metrics of every script on each combat of the paper's tactics figures."""
+    rows = []
+    with Progress(disable=args.json, transient=True) as bar:
+        task = bar.add_task("playing", total=len(TACTICS_COMBATS) * len(EASY_POLICIES))
+        for name in TACTICS_COMBATS:
+            for policy in EASY_POLICIES:
+                bar.update(task, description=f"{name} {policy}")
+                result, tactics = ev.play_with_tactics(name, policy, args.episodes, seed=args.seed, batch=args.batch)
+                rows.append(asdict(result) | {"tactics": tactics})
+                bar.advance(task)
+    if args.json:
+        print(json.dumps({"table": "tactics", "episodes": args.episodes, "seed": args.seed, "results": rows}, indent=1))
+        return 0
+    table = Table(title=f"Tactic metrics of the scripts, {args.episodes} games each (docs/tactics.md)")
+    for column in ("combat", "policy", "win", *METRICS):
+        table.add_column(column.replace("_", " "), justify="left" if column in ("combat", "policy") else "right")
+    for row in rows:
+        cells = ["-" if v is None else f"{v:.2f}" for v in row["tactics"].values()]
+        table.add_row(f"{row['scenario']} ({TACTICS_COMBATS[row['scenario']]})", row["policy"],
+                      f"{row['win_rate']:.2f}", *cells)
+    Console(width=max(Console().width, 200)).print(table)
     return 0
 
 

@@ -33,7 +33,7 @@ from bicnet import config as cfgmod
 from bicnet import diagnostics
 from bicnet.agent import SERIAL_KEYS, build_env, build_learner
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from bicnet.evaluation import BEST_POLICY, EVAL_SEED, BestPolicy, evaluate_policy, held_out_test
+from bicnet.evaluation import BEST_POLICY, EVAL_SEED, BestPolicy, evaluate_with_tactics, held_out_test
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
 from bicnet.learning import UpdateLoop
 from bicnet.noise import OUNoise
@@ -68,7 +68,7 @@ class SerialTrainer:
         self.updates = UpdateLoop(cfg, self.learner, self.replay)
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
-        self.evaluations: list[dict] = []  # env_steps, win_rate
+        self.evaluations: list[dict] = []  # env_steps, win_rate, diagnostics, tactics
         self.best = BestPolicy(Path(cfg.run_dir) / BEST_POLICY)  # the policy of the best evaluation so far
         self.test: dict | None = None  # the held-out test of the final and the best policy, once the run is done
         self.stopped_early = False  # by Ctrl-C
@@ -220,11 +220,11 @@ def _stop_at_a_step_boundary():
 
 
 def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
-    """An evaluation of the delivered policy now, with the run's diagnostics: recorded, offered as
-    the best, drawn and written; the evaluation's entry."""
+    """An evaluation of the delivered policy now, with the run's diagnostics and the tactic metrics of
+    its games (``combat.tactics``): recorded, offered as the best, drawn and written; the evaluation's entry."""
     cfg = trainer.cfg
-    win = evaluate_policy(trainer.learner.delivered, cfg, cfg.eval_episodes)
-    entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose()}
+    win, tactics = evaluate_with_tactics(trainer.learner.delivered, cfg, cfg.eval_episodes)
+    entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose(), "tactics": tactics}
     trainer.evaluations.append(entry)
     if cfg.keep_best:
         trainer.best.offer(win, trainer.env_steps, cfg, trainer.learner.policy)

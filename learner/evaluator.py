@@ -4,9 +4,11 @@ A process of its own, so that training never waits for evaluation. It reads the 
 Redis, then whenever a weights version at least ``--every`` versions past the last one it evaluated
 is announced (it always takes the latest, skipping versions published while it was busy), it
 plays ``eval_episodes`` greedy games (100 by default, the paper's count) with
-``bicnet.evaluation.evaluate_policy``, records one more greedy episode as a GIF, and writes the result
+``bicnet.evaluation.evaluate_with_tactics``, records one more greedy episode as a GIF, and writes the result
 to the Redis ``evals`` stream, from which the learner logs ``eval_win_rate`` to MLflow. The GIF goes
-to MLflow as an artifact of the run (``eval/``) directly from here, when a tracking URI is known.
+to MLflow as an artifact of the run (``eval/``) directly from here, when a tracking URI is known, and
+so do the tactic metrics of those games (``tactics/``, ``combat.tactics``) and the decisions'
+diagnostics (``diagnostics/``).
 
 Like the serial trainer it keeps the best policy it has evaluated (``keep_best``):
 ``OUT_DIR/best_policy.pt`` (also to MLflow, ``best/``), which a restarted evaluator of the same run
@@ -29,7 +31,7 @@ from bicnet import config as cfgmod
 from bicnet import diagnostics
 from bicnet.agent import build_env, build_policy
 from bicnet.checkpoint import CheckpointError
-from bicnet.evaluation import BEST_POLICY, EVAL_SEED, TEST_RESULT, BestPolicy, evaluate_policy, held_out_test
+from bicnet.evaluation import BEST_POLICY, EVAL_SEED, TEST_RESULT, BestPolicy, evaluate_with_tactics, held_out_test
 from combat.env import CombatEnv
 from control import coordination as co
 from control import process
@@ -100,9 +102,10 @@ class Evaluator:
         return version is not None and (self.last_version is None or version >= self.last_version + self.every)
 
     def evaluate(self, weights: proto.Weights, env_steps: int) -> dict:
-        """Play the games, record the GIF, write the result to Redis (and the GIF to MLflow)."""
+        """Play the games, record the GIF, write the result to Redis (and the GIF, the tactic metrics and
+        the diagnostics to MLflow); the result, with the tactic metrics under ``tactics``."""
         co.load_weights(self.policy.network, weights, model=self.cfg.model, delivered=True)
-        win = evaluate_policy(self.policy, self.cfg, self.episodes)
+        win, tactics = evaluate_with_tactics(self.policy, self.cfg, self.episodes)
         gif = ""
         if self.gif:
             path = record_greedy_episode(self.policy, self.cfg, self.out_dir / f"eval_v{weights.version:05d}.gif")
@@ -113,9 +116,11 @@ class Evaluator:
         if self.cfg.keep_best:
             self._keep_if_best(win, env_steps, weights.version)
         self._log_diagnostics(env_steps)
+        self._log_tactics(tactics, env_steps)
         result = {"version": weights.version, "env_steps": env_steps, "win_rate": win, "episodes": self.episodes,
                   "gif": gif}
         self.coord.report_eval(**result)
+        result["tactics"] = tactics  # not in the Redis stream: the learner logs nothing of it
         self.results.append(result)
         self.last_version = weights.version
         log.info("weights version %d (%d env steps): win rate %.2f over %d greedy games", weights.version,
@@ -137,6 +142,13 @@ class Evaluator:
                                          self.policy.periodic)
         stats["flip_share"] = self.probe.flip_share(self.policy)
         tracker.log_metrics({f"diagnostics/{k}": v for k, v in stats.items()}, step=env_steps)
+
+    def _log_tactics(self, tactics: dict[str, float | None], env_steps: int) -> None:
+        """The tactic metrics of the evaluation's games (``combat.tactics.METRICS``) to MLflow, ``tactics/``;
+        those that do not apply to the combat (None) are left out."""
+        tracker = self._tracker()
+        if tracker is not None:
+            tracker.log_metrics({f"tactics/{k}": v for k, v in tactics.items()}, step=env_steps)
 
     def _keep_if_best(self, win: float, env_steps: int, version: int) -> None:
         if self.best.offer(win, env_steps, self.cfg, self.policy.network, run_id=self.run_id,
