@@ -5,7 +5,8 @@ Episode ``e`` of an evaluation seeded ``s`` is the combat keyed ``s + e`` whatev
 so a win rate is reproducible and the same with a batch of 1 or of 100. Evaluations play the
 combats keyed from ``EVAL_SEED`` (they choose the best policy), held-out tests those from
 ``TEST_SEED`` (they judge it): choosing a policy on some games and reporting it on the same ones
-would flatter it.
+would flatter it. ``evaluate_with_tactics`` and ``play_with_tactics`` also measure the tactics of
+the paper's Figures 6-10 on the same games (``combat.tactics``, docs/tactics.md).
 """
 
 from __future__ import annotations
@@ -72,16 +73,20 @@ def play(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batc
     ``interval``: env steps between the script's decisions; by default ``SCRIPT_INTERVAL`` for the
     paper's rule scripts and 1 (every step) for the others, such as the hit-and-run script.
     """
-    return _play_script(scenario, policy, episodes, seed, batch, interval, on_episode, False, env_kwargs)[0]
+    return _play_script(scenario, policy, episodes, seed=seed, batch=batch, interval=interval, on_episode=on_episode,
+                        tactics=False, env_kwargs=env_kwargs)[0]
 
 
 def play_with_tactics(scenario: str, policy: str, episodes: int = 100, *, seed: int = 0, batch: int = 100,
                       interval: int | None = None, **env_kwargs) -> tuple[WinRate, dict[str, float | None]]:
     """``play`` with the tactic metrics of its games (``combat.tactics.METRICS``)."""
-    return _play_script(scenario, policy, episodes, seed, batch, interval, None, True, env_kwargs)
+    return _play_script(scenario, policy, episodes, seed=seed, batch=batch, interval=interval, on_episode=None,
+                        tactics=True, env_kwargs=env_kwargs)
 
 
-def _play_script(scenario, policy, episodes, seed, batch, interval, on_episode, tactics, env_kwargs):
+def _play_script(scenario: str, policy: str, episodes: int, *, seed: int, batch: int, interval: int | None,
+                 on_episode, tactics: bool, env_kwargs: dict) -> tuple[WinRate, dict[str, float | None] | None]:
+    """``play``'s games, with their tactic metrics if ``tactics`` (else None)."""
     if interval is None:
         interval = SCRIPT_INTERVAL if policy in RULES else 1
     if policy not in POLICIES:
@@ -132,7 +137,9 @@ def evaluate_with_tactics(policy: Policy, cfg, episodes: int, seed: int = EVAL_S
     return _evaluate(policy, cfg, episodes, seed, scenario, tactics=True)
 
 
-def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | None, tactics: bool):
+def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | None,
+              tactics: bool) -> tuple[float, dict[str, float | None] | None]:
+    """``evaluate_policy``'s games, with their tactic metrics if ``tactics`` (else None)."""
     env = build_env(cfg if scenario is None else replace(cfg, scenario=scenario), min(episodes, 100), seed=seed,
                     stochastic_attack=False)
     meter = TacticsMeter(env.combat, env.frame_skip) if tactics else None

@@ -111,14 +111,17 @@ def kite_danger(combat: Combat, team: int) -> tuple[np.ndarray, np.ndarray]:
     that ``combat.tactics`` watches for moving away)."""
     t = combat.table
     _, _, _, edge = combat.geometry()
-    mine = (t.team == team)[None, :] & combat.on_map
-    # Enemies that can hit me, and how far they are from being able to.
+    # Enemies that can hit me, and how far they are from being able to, for the team's units alone
+    # (a team's units are consecutive: ours first, then the enemy's).
     threat = np.swapaxes(combat.attackable(), 1, 2)
     reach = np.swapaxes(combat.by_mode(t.max_range, combat.mode), 1, 2)  # enemy's range against me
-    slack = np.where(threat, edge - reach, _INF)
-    danger = slack.min(2) < KITE_MARGIN + t.speed.max() * combat.scenario.frame_skip
-    cooling = combat.cooldown > combat.scenario.frame_skip
-    return threat, mine & danger & cooling
+    units = np.flatnonzero(t.team == team)
+    rows = slice(units[0], units[-1] + 1)
+    slack = np.where(threat[:, rows], edge[:, rows] - reach[:, rows], _INF)
+    run = np.zeros(combat.alive.shape, bool)
+    run[:, rows] = ((slack.min(2) < KITE_MARGIN + t.speed.max() * combat.scenario.frame_skip)
+                    & (combat.cooldown[:, rows] > combat.scenario.frame_skip) & combat.on_map[:, rows])
+    return threat, run
 
 
 def hit_and_run(combat: Combat, team: int) -> Commands:
