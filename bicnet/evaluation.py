@@ -94,7 +94,7 @@ def _play_script(scenario: str, policy: str, episodes: int, *, seed: int, batch:
     if episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     env = CombatEnv(scenario, min(batch, episodes), seed=seed, **env_kwargs)
-    meter = TacticsMeter(env.combat, env.frame_skip) if tactics else None
+    meter = TacticsMeter.for_env(env) if tactics else None
     won, length = _episodes(env, episodes, lambda: env.step_policy(policy, interval), meter, on_episode)
     wins = int(won.sum())
     low, high = wilson_interval(wins, episodes)
@@ -142,7 +142,7 @@ def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | Non
     """``evaluate_policy``'s games, with their tactic metrics if ``tactics`` (else None)."""
     env = build_env(cfg if scenario is None else replace(cfg, scenario=scenario), min(episodes, 100), seed=seed,
                     stochastic_attack=False)
-    meter = TacticsMeter(env.combat, env.frame_skip) if tactics else None
+    meter = TacticsMeter.for_env(env) if tactics else None
     last = [env.observe(), env.alive]  # what the next action is chosen on
 
     def greedy_step():

@@ -20,6 +20,7 @@ episode ``e`` is the same combat whatever the batch size.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +68,9 @@ class CombatEnv:
         self.stochastic_attack = stochastic_attack
         self.enemy_policy = policies.get(enemy_policy or self.scenario.enemy.policy)
         self.auto_reset = auto_reset
+        # called with the slots about to be reset, while they still hold their episode's final state
+        # (a reset inside ``step`` happens before the caller sees it: combat.tactics keeps that state)
+        self.reset_listeners: list[Callable[[np.ndarray], None]] = []
         self.combat = Combat(self.scenario, batch_size)
         self.action_space = act.action_space(self.combat, team=0)
         self.n_agents = self.scenario.n_ours
@@ -98,6 +102,8 @@ class CombatEnv:
         self.steps[index] = 0
         self.finished[index] = False
         self._returns[index] = 0
+        for listener in self.reset_listeners:
+            listener(index)
         self.combat.reset(index, self.seed + episodes)
 
     # ------------------------------------------------------------ views

@@ -88,10 +88,14 @@ class TacticsMeter:
         self._pre: dict[str, np.ndarray] = {}
         self._final: tuple[np.ndarray, dict[str, np.ndarray]] | None = None
         self._reset_rows = np.zeros(b, bool)
-        # An env resets a finished combat inside its step, before the caller sees it: the meter keeps
-        # the final state of the combats that are reset, so that their last step counts too.
-        self._reset = c.reset
-        c.reset = self._keep_final_then_reset
+
+    @classmethod
+    def for_env(cls, env) -> TacticsMeter:
+        """A meter of ``env``'s combats that also sees how the episodes that ``env`` resets inside its
+        step ended (their last step counts too): it listens to the env's resets."""
+        meter = cls(env.combat, env.frame_skip)
+        env.reset_listeners.append(meter.keep_final)
+        return meter
 
     # ------------------------------------------------------------ watching
     def before_step(self) -> None:
@@ -190,15 +194,14 @@ class TacticsMeter:
         sums[:, _COL["rescues"]] += (loaded & (pre["since_hit"] <= UNDER_ATTACK_FRAMES)).sum(1)
 
     # ------------------------------------------------------------ episodes
-    def _keep_final_then_reset(self, index: np.ndarray, seed: np.ndarray) -> None:
-        """``Combat.reset``, after keeping the final state of the combats it resets."""
+    def keep_final(self, index: np.ndarray) -> None:
+        """Keep the final state of the combats ``index`` that are about to be reset."""
         index = np.asarray(index, np.int64)
         c = self.combat
         kept = {"pos": c.pos[index].copy(), "alive": c.alive[index].copy(), "carrier": c.carrier[index].copy(),
                 "hp": c.hp[index].copy(), "shield": c.shield[index].copy(), "shots": c.step_shots[index].copy()}
         self._final = (index, kept)
         self._reset_rows[index] = True
-        self._reset(index, seed)
 
     def _post_state(self) -> dict[str, np.ndarray]:
         """The state the step ended in: the combat's, with the final state of those reset since."""

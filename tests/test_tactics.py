@@ -47,7 +47,7 @@ def test_marines_walking_into_each_other_collide_and_marines_walking_apart_do_no
     def collisions(targets) -> float:
         env = CombatEnv(scenario([("marine", 100, 280), ("marine", 100, 360)], [("marine", 600, 600)]), 1,
                         max_steps=12, enemy_policy="hold")
-        meter = TacticsMeter(env.combat)
+        meter = TacticsMeter.for_env(env)
         for _ in range(12):
             cmd = Commands.noop(1, 3)
             cmd.order[0, :2] = MOVE
@@ -85,7 +85,7 @@ def test_three_shots_at_a_marine_with_one_hit_point_overkill_17_of_18(auto_reset
     env = CombatEnv(scenario([("marine", 100, 300), ("marine", 100, 320), ("marine", 100, 340)],
                              [("marine", 200, 320)]), 1, auto_reset=auto_reset)
     env.combat.hp[0, 3] = 1.0
-    meter = TacticsMeter(env.combat)
+    meter = TacticsMeter.for_env(env)
     meter.before_step()
     step = env.step_policy("closest")
     meter.after_step(step.done)
@@ -101,7 +101,7 @@ def play_transports(dropship_orders, tanks: str = "closest", steps: int = 400) -
     ``dropship_orders(combat, ship, tank)`` says for its Tank (units 2, 3) (NOOP: keeps its order); the metrics."""
     env = CombatEnv("2ds_2t_vs_1u", 2, seed=3, max_steps=steps, auto_reset=False)
     c = env.combat
-    meter = TacticsMeter(c)
+    meter = TacticsMeter.for_env(env)
     for _ in range(steps):
         cmd = policies.get(tanks)(c, 0)
         for ship, tank in ((0, 2), (1, 3)):
