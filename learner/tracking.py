@@ -69,6 +69,9 @@ Training of a multiagent policy on a combat scenario; every metric's step is env
   `near_threshold` (attack decisions within 0.1 of the 0.5 threshold), `flip_share` (decisions
   changed since the last evaluation), `saturated` (action entries whose pre-sigmoid value is beyond
   +-4), `mean_abs_logit`.
+- `tactics/` (the evaluator, over its greedy games; combat/tactics.py, docs/tactics.md): the paper's
+  Figures 6-10 as numbers, each of `combat.tactics.METRICS` that applies to the combat (collisions,
+  hit and run, damage spread and taken, enemy target switches, focus targets, overkill, loads, unloads, rescues).
 
 Artifacts: `eval/` a GIF per evaluation and the held-out test, `best/` the best policy, `checkpoints/`,
 `model/` the final checkpoint, `win_rate.png` the curve.
