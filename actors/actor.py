@@ -28,6 +28,7 @@ from dataclasses import replace
 
 import proto
 from bicnet.agent import build_env, build_policy
+from bicnet.decision_noise import decision_noise
 from bicnet.exploration import Explorer, action_noise_sigma
 from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
@@ -76,7 +77,8 @@ class ActorWorker:
         noise = OUNoise(shape, theta=self.cfg.ou_theta, sigma=self.cfg.ou_sigma, seed=self.seed)
         self.explorer = Explorer(self.env, self.policy, noise, self.send,
                                  NStepTransitions(self.cfg.n_step, self.cfg.gamma), self.cfg.executed_decisions,
-                                 self.cfg.decision_flip, parameter_noise(self.cfg, self.policy.network, self.seed))
+                                 self.cfg.decision_flip, parameter_noise(self.cfg, self.policy.network, self.seed),
+                                 decision_noise(self.cfg, self.env, self.seed))
         self.weights_version = -1  # -1: the network's random initialisation, never published
         self.env_steps = 0
         self.episodes = 0

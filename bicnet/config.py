@@ -67,6 +67,10 @@ class TrainConfig:
     """parameter-space exploration: the perturbed actor played is this far (RMS, share of range) from it; 0: off"""
     param_noise_every: int = 50
     """with param_noise: env steps (of each combat) between two draws of the actor's weight noise"""
+    decision_noise: float = 0.0
+    """state-dependent exploration of the yes/no decisions: the share of them it changes; 0: off"""
+    decision_noise_every: int = 50
+    """with decision_noise: env steps between two draws (and at each episode's start)"""
 
     # --- model ---
     model: Literal["bicnet", "commnet", "ind", "fc", "gmezo"] = "bicnet"
@@ -259,7 +263,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
 
     for name in ("max_steps", "frame_skip", "reward_k", "hidden", "batch_size", "updates_per_step", "policy_delay",
                  "replay_size", "n_step", "num_envs", "total_steps", "ou_decay_steps", "eval_every",
-                 "param_noise_every", "eval_episodes", "test_episodes", "checkpoint_every"):
+                 "param_noise_every", "decision_noise_every", "eval_episodes", "test_episodes", "checkpoint_every"):
         need(getattr(cfg, name) >= 1, f"{name} must be a positive integer, got {getattr(cfg, name)}")
     need(cfg.learning_starts >= 0, f"learning_starts must be >= 0, got {cfg.learning_starts}")
     need(cfg.seed >= 0, f"seed must be >= 0, got {cfg.seed}")
@@ -272,6 +276,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 <= cfg.policy_average < 1, f"policy_average must be in [0, 1), got {cfg.policy_average}")
     need(0 <= cfg.decision_flip < 0.5, f"decision_flip must be in [0, 0.5), got {cfg.decision_flip}")
     need(0 <= cfg.param_noise < 1, f"param_noise must be in [0, 1), got {cfg.param_noise}")
+    need(0 <= cfg.decision_noise < 0.5, f"decision_noise must be in [0, 0.5), got {cfg.decision_noise}")
     for name in ("reward_scale", "grad_clip", "action_reg", "zo_scale", "zo_lr", "target_noise", "target_noise_clip"):
         value = getattr(cfg, name)
         need(math.isfinite(value) and value >= 0, f"{name} must be a number >= 0, got {value}")

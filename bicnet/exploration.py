@@ -22,6 +22,7 @@ from combat.env import CombatEnv, StepResult
 from proto.transitions import Batch
 
 if TYPE_CHECKING:
+    from bicnet.decision_noise import StateDecisionNoise
     from bicnet.param_noise import ParameterNoise
     from bicnet.policy import Policy
 
@@ -99,10 +100,11 @@ class Explorer:
 
     def __init__(self, env: CombatEnv, policy: Policy, noise: OUNoise, add: Callable[[Batch], Any],
                  n_step: NStepTransitions, executed_decisions: bool = False, decision_flip: float = 0.0,
-                 param_noise: ParameterNoise | None = None):
+                 param_noise: ParameterNoise | None = None, decision_noise: StateDecisionNoise | None = None):
         self.env, self.policy, self.noise, self.add, self.n_step = env, policy, noise, add, n_step
         self.executed_decisions, self.decision_flip = executed_decisions, decision_flip  # ``explore``'s
         self.param_noise = param_noise  # plays a perturbed copy of the policy's network instead, when given
+        self.decision_noise = decision_noise  # moves the decisions as a function of the state, when given
         self.obs, self.alive = env.observe(), env.alive
         self.noise_flips = [0, 0]  # agent-steps whose attack decision the noise flipped, agent-steps acted
 
@@ -114,11 +116,15 @@ class Explorer:
             space = self.env.action_space
             self.param_noise.step(self.policy.network, self.obs, self.alive, space.low, space.high)
             act = self.param_noise.act
+        if self.decision_noise is not None:
+            act = self._with_decision_noise(act)
         r, batch, greedy = explore(self.env, act, self.noise, self.obs, self.alive, self.policy.periodic,
                                     self.executed_decisions, self.decision_flip)
         flipped = (greedy[..., 0] > 0.5) != (batch["action"][..., 0] > 0.5)
         self.noise_flips[0] += int(flipped[self.alive].sum())
         self.noise_flips[1] += int(self.alive.sum())
+        if self.decision_noise is not None:
+            self.decision_noise.reset(r.done)
         ready = self.n_step.push(batch, r.done)
         if ready is not None:
             self.add(ready)
@@ -126,6 +132,11 @@ class Explorer:
         finished = [FinishedEpisode(bool(r.won[slot]), float(r.episode_return[slot]), int(r.length[slot]))
                     for slot in np.flatnonzero(r.done)]
         return r, batch, finished
+
+    def _with_decision_noise(self, act):
+        def pushed(obs, alive):
+            return self.decision_noise.apply(act(obs, alive), obs, alive)
+        return pushed
 
     def noise_flip_share(self) -> float | None:
         """The share of agent-steps since the last call whose attack decision the noise flipped."""
@@ -140,6 +151,8 @@ class Explorer:
                  "obs": self.obs, "alive": self.alive}
         if self.param_noise is not None:
             state["param_noise"] = self.param_noise.state_dict()
+        if self.decision_noise is not None:
+            state["decision_noise"] = self.decision_noise.state_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -149,6 +162,8 @@ class Explorer:
         self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
         if self.param_noise is not None and "param_noise" in state:  # else: a fresh draw at the next step
             self.param_noise.load_state_dict(state["param_noise"])
+        if self.decision_noise is not None and "decision_noise" in state:
+            self.decision_noise.load_state_dict(state["decision_noise"])
 
 
 _ENV_FIELDS = ("steps", "episode", "finished", "_returns")

@@ -66,4 +66,5 @@ def evaluation_line(entry: dict) -> str:
             f"replay from won games {pct('replay_won_share')} | noise flips {pct('noise_flip_share')} of "
             f"decisions (std {pct('noise_std')} of the range)"
             + (f" | weight noise {pct('param_noise_distance')} of the range, changes {pct('param_noise_changed')} "
-               f"of the attack decisions" if "param_noise_distance" in d else ""))
+               f"of the attack decisions" if "param_noise_distance" in d else "")
+            + (f" | decision noise changes {pct('decision_noise_changed')}" if "decision_noise_changed" in d else ""))

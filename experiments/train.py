@@ -33,6 +33,7 @@ from bicnet import config as cfgmod
 from bicnet import diagnostics
 from bicnet.agent import SERIAL_KEYS, build_env, build_learner
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from bicnet.decision_noise import decision_noise
 from bicnet.evaluation import BEST_POLICY, EVAL_SEED, BestPolicy, evaluate_with_tactics, held_out_test
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
 from bicnet.learning import UpdateLoop
@@ -64,7 +65,8 @@ class SerialTrainer:
         self.replay = UniformReplay(cfg.replay_size, replay_spec(self.env))
         self.explorer = Explorer(self.env, self.learner.exploring, noise, self.replay.insert,
                                  NStepTransitions(cfg.n_step, cfg.gamma), cfg.executed_decisions,
-                                 cfg.decision_flip, parameter_noise(cfg, self.learner.actor, cfg.seed))
+                                 cfg.decision_flip, parameter_noise(cfg, self.learner.actor, cfg.seed),
+                                 decision_noise(cfg, self.env, cfg.seed))
         self.updates = UpdateLoop(cfg, self.learner, self.replay)
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps
@@ -108,7 +110,10 @@ class SerialTrainer:
     def _param_noise_stats(self) -> dict:
         """The weight noise's latest draw: its distance from the actor and the decisions it changed."""
         noise = self.explorer.param_noise
-        return {} if noise is None else {"param_noise_distance": noise.distance, "param_noise_changed": noise.changed}
+        stats = {} if noise is None else {"param_noise_distance": noise.distance, "param_noise_changed": noise.changed}
+        if self.explorer.decision_noise is not None:
+            stats["decision_noise_changed"] = self.explorer.decision_noise.changed
+        return stats
 
     def decision_probe(self) -> diagnostics.DecisionProbe:
         """The fixed states on which the attack decisions of successive evaluations are compared:

@@ -95,8 +95,9 @@ STABILISERS = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2, "pol
 @pytest.mark.slow(6)
 @pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", STABILISERS),
                                           ("bicnet", {"circular_angle": True}), ("bicnet", {"n_step": 3}),
-                                          ("bicnet", {"param_noise": 0.1, "param_noise_every": 5})],
-                         ids=["bicnet", "gmezo", "stabilisers", "circular", "nstep", "paramnoise"])
+                                          ("bicnet", {"param_noise": 0.1, "param_noise_every": 5}),
+                                          ("bicnet", {"decision_noise": 0.1, "decision_noise_every": 5})],
+                         ids=["bicnet", "gmezo", "stabilisers", "circular", "nstep", "paramnoise", "decisionnoise"])
 def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, model, extra):
     whole = train(tiny_cfg(tmp_path / "whole", model=model, **extra), steps=64, progress=False)
 
