@@ -25,6 +25,7 @@ import torch
 from bicnet import config as cfgmod
 from bicnet.agent import build_env, build_learner
 from bicnet.checkpoint import load_checkpoint
+from bicnet.decision_noise import decision_noise
 from bicnet.exploration import action_noise_sigma, explore
 from bicnet.noise import OUNoise
 from bicnet.param_noise import parameter_noise
@@ -109,6 +110,7 @@ def exploring_moves(learner, cfg, env_steps: int, weight_noise: dict | None = No
     perturbed = parameter_noise(cfg, learner.actor, seed)
     if perturbed is not None and weight_noise is not None:
         perturbed.load_state_dict(weight_noise)
+    pushed = decision_noise(cfg, env, seed)  # its scale adapts within the first hundred steps
     obs, alive = env.reset(), env.alive
     n, moves, acted, away, cooling_away = env.n_agents, 0, 0, 0, 0
     for _ in range(steps):
@@ -119,6 +121,8 @@ def exploring_moves(learner, cfg, env_steps: int, weight_noise: dict | None = No
         if perturbed is not None:
             perturbed.step(learner.actor, obs, alive, space.low, space.high)
             act = perturbed.act
+        if pushed is not None:
+            act = _pushed_by(pushed, act)
         r, batch, _ = explore(env, act, noise, obs, alive, learner.actor.periodic, cfg.executed_decisions,
                               cfg.decision_flip)
         move = alive & (batch["action"][..., 0] <= 0.5)
@@ -133,9 +137,17 @@ def exploring_moves(learner, cfg, env_steps: int, weight_noise: dict | None = No
             moves += 1
             away += int(heading_away)
             cooling_away += int(heading_away and cooling[b, i])
+        if pushed is not None:
+            pushed.reset(r.done)
         obs, alive = r.obs, r.alive
     return {"move_share": moves / max(acted, 1), "away_share": away / max(moves, 1),
             "away_while_cooling_share": cooling_away / max(moves, 1)}
+
+
+def _pushed_by(noise, act):
+    def pushed(obs, alive):
+        return noise.apply(act(obs, alive), obs, alive)
+    return pushed
 
 
 def load(checkpoint: str):
