@@ -55,7 +55,8 @@ def test_the_loop_plays_a_perturbed_copy_redrawn_every_k_steps_and_leaves_the_ac
     assert all(torch.equal(draws[i], draws[0]) for i in range(5))
     assert all(torch.equal(draws[i], draws[5]) for i in range(5, 10)) and not torch.equal(draws[5], draws[0])
     assert not torch.equal(draws[10], draws[5])
-    # what was stored is what the perturbed copy did (OU noise off): not the actor's greedy actions
+    # what was stored is what the perturbed copy did (OU noise off): not the actor's greedy actions; exact,
+    # as the copy's forward on the same batch is repeated as it was played
     batch = stored[-1]
     played = explorer.param_noise.act(batch["obs"], batch["alive"])
     np.testing.assert_array_equal(batch["action"], played)

@@ -151,6 +151,7 @@ def test_evaluate_with_tactics_has_the_win_rate_of_evaluate_policy():
     policy = Attacking(cfg)
     episodes = 104  # more than a batch of 100: slots that finish play the last 4
     win, tactics = evaluate_with_tactics(policy, cfg, episodes, seed=7)
+    # exact: one episode loop (_evaluate) plays both, the meter only reads: the same computation twice
     assert win == evaluate_policy(policy, cfg, episodes, seed=7)
     assert 0 < win < 1  # a win rate that could differ
     assert set(tactics) == set(METRICS) and tactics["overkill"] is not None and tactics["loads"] is None
@@ -171,7 +172,7 @@ def test_the_evaluator_logs_the_tactics_to_mlflow(tmp_path, redis_server, mlflow
     evaluator = Evaluator(cfg, co.Coordinator(redis_server.url), tmp_path / "eval", gif=False, tracker=tracker)
     weights = co.weights_message(evaluator.policy.network, version=0, model=cfg.model)
     result = evaluator.evaluate(weights, env_steps=640)
-    assert result["win_rate"] == evaluate_policy(evaluator.policy, evaluator.cfg, 3)
+    assert result["win_rate"] == evaluate_policy(evaluator.policy, evaluator.cfg, 3)  # the same games, same loop
     logged = MlflowClient(mlflow_uri).get_run(run_id).data.metrics
     tactics = {k.removeprefix("tactics/"): v for k, v in logged.items() if k.startswith("tactics/")}
     assert tactics == {k: v for k, v in result["tactics"].items() if v is not None}
@@ -185,5 +186,5 @@ def test_the_serial_trainers_evaluations_hold_the_tactics(tmp_path):
                             "eval_episodes": 3, "run_dir": str(tmp_path)})
     trainer = SerialTrainer(cfg)
     entry = _evaluate(trainer, tmp_path)
-    assert entry["win_rate"] == evaluate_policy(trainer.learner.delivered, cfg, 3)
+    assert entry["win_rate"] == evaluate_policy(trainer.learner.delivered, cfg, 3)  # the same policy, games, loop
     assert set(entry["tactics"]) == set(METRICS) and entry["tactics"]["hit_and_run"] is not None
