@@ -19,13 +19,16 @@ the actor's weights (Polyak averaging; Nikishin et al. 2018, "Improving Stabilit
 Reinforcement Learning with Weight Averaging"). Exploration still uses the actor itself.
 
 ``Learner`` is what the serial trainer and the distributed learner both run; it knows nothing of
-environments, replay or processes.
+environments, replay or processes. With ``compile`` its update calls the networks through
+``torch.compile`` (``compiled``): the same parameters and the same arithmetic in fewer, fused kernels.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
+import os
+import shutil
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +58,25 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
         torch._foreach_add_(targets, sources, alpha=tau)
         for t, s in zip(target.buffers(), source.buffers(), strict=True):
             t.copy_(s)
+
+
+# torch.compile's backend: "inductor" generates and builds C++ kernels (the speed); "aot_eager" traces the
+# same graphs, forward and backward, and runs them with torch's own kernels (fast to build: tests, debugging)
+COMPILE_BACKEND = os.environ.get("BICNET_COMPILE_BACKEND", "inductor")
+
+
+def compiled(module: nn.Module) -> nn.Module:
+    """``module`` under ``torch.compile``, sharing its parameters and buffers (its state dict is
+    untouched). Shapes are static: an update's minibatch always has the same size. torch caches the
+    kernels it builds on disk (TORCHINDUCTOR_CACHE_DIR, by default /tmp/torchinductor_USER), so a run
+    of an architecture compiled before starts in seconds rather than minutes."""
+    import torch._dynamo
+
+    if COMPILE_BACKEND == "inductor" and shutil.which("g++") is None and shutil.which("c++") is None:
+        raise RuntimeError("compile needs a C++ compiler (g++ or c++ on PATH) to build its kernels; install one "
+                           "or train without --compile")
+    torch._dynamo.config.allow_rnn = True  # nn.GRU / nn.LSTM traced into the graph, not run eagerly between pieces
+    return torch.compile(module, backend=COMPILE_BACKEND, dynamic=False)
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -101,7 +123,7 @@ class Learner:
                  gamma: float = 0.99, tau: float = 0.01, device: str | torch.device = "cpu",
                  reward_scale: float = 1.0, grad_clip: float | None = None, action_reg: float = 0.0,
                  critic2: nn.Module | None = None, target_noise: float = 0.0, target_noise_clip: float = 0.25,
-                 policy_delay: int = 1, policy_average: float = 0.0, decisions=None):
+                 policy_delay: int = 1, policy_average: float = 0.0, decisions=None, compile: bool = False):
         """``reward_scale`` multiplies every reward before the critic sees it (Eq. 1 rewards are
         hundredths per step); ``grad_clip`` caps each network's gradient norm; ``action_reg``
         weighs ``saturation_penalty`` in the actor's loss. TD3's stabilisers: ``critic2``, a second
@@ -112,7 +134,8 @@ class Learner:
         ``policy_average``: the rate of the weight average that ``policy`` returns (0: the actor).
         ``decisions`` (A bools, or None): entries that the replay holds as the executed 0 or 1 (the
         attack decision); the target action's are snapped the same way, so that Q' values the
-        choice the target policy would execute.
+        choice the target policy would execute. ``compile``: the update runs the networks compiled
+        (``compiled``); acting, evaluations and checkpoints use the modules themselves.
         The defaults change nothing."""
         if not 0.0 <= policy_average < 1.0:
             raise ValueError(f"policy_average must be in [0, 1), got {policy_average}")
@@ -146,6 +169,11 @@ class Learner:
             self.base_lr[self.critic2_opt] = float(critic_lr)
         self.decision_mask = (None if decisions is None or not np.any(decisions) else
                               torch.as_tensor(np.asarray(decisions, bool), device=self.device))
+        # what the update calls each network through: the module itself, or its compiled twin
+        self.compile = bool(compile)
+        self._forward = {id(net): compiled(net) if compile else net for net in
+                         (self.actor, self.critic, self.actor_target, self.critic_target, self.critic2,
+                          self.critic2_target) if net is not None}
         self.updates = 0
         self.skipped = 0  # updates that took no step: a loss or a gradient was not finite
         self._last_actor = (0.0, 0.0)  # (loss, grad norm) of the latest actor step, reported between them
@@ -186,6 +214,10 @@ class Learner:
             out[key] = torch.as_tensor(value, dtype=dtype, device=self.device)
         return out
 
+    def _run(self, net: nn.Module) -> nn.Module:
+        """What the update calls ``net`` through: ``net``, or with ``compile`` its compiled twin."""
+        return self._forward[id(net)]
+
     def _critics(self):
         """``(critic, target, optimiser)`` for the critic and, with TD3's twin, the second one."""
         yield self.critic, self.critic_target, self.critic_opt
@@ -206,15 +238,16 @@ class Learner:
     def critic_targets(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
         """``y_i = r_i + λ (1 - done) alive'_i Q'_i(s', a'(s'))`` (B, N); with a twin critic
         ``min(Q'_1, Q'_2)`` takes the place of ``Q'_i``."""
+        run = self._run
         with torch.no_grad():
-            next_action = self.actor_target(b["next_obs"], b["next_alive"])
+            next_action = run(self.actor_target)(b["next_obs"], b["next_alive"])
             if self.target_noise:
                 next_action = self._smoothed(next_action, b["next_alive"])
             if self.decision_mask is not None:  # as exploration executed and stored them
                 next_action = torch.where(self.decision_mask, (next_action > 0.5).float(), next_action)
-            next_q = self.critic_target(b["next_obs"], next_action, b["next_alive"])
+            next_q = run(self.critic_target)(b["next_obs"], next_action, b["next_alive"])
             if self.critic2_target is not None:
-                next_q = torch.minimum(next_q, self.critic2_target(b["next_obs"], next_action, b["next_alive"]))
+                next_q = torch.minimum(next_q, run(self.critic2_target)(b["next_obs"], next_action, b["next_alive"]))
             keep = (~b["done"]).float()[:, None] * b["next_alive"].float()
             return self.reward_scale * b["reward"] + self.gamma * keep * next_q
 
@@ -230,7 +263,7 @@ class Learner:
         y, skipped = self.critic_targets(b), False
         for index, (critic, _, opt) in enumerate(self._critics()):
             with self._critic_noise(False):  # GMEZO: the regression fits the clean Q
-                q_i = critic(b["obs"], b["action"], b["alive"])
+                q_i = self._run(critic)(b["obs"], b["action"], b["alive"])
             squared = (q_i - y) ** 2
             if weights is not None:
                 squared = squared * torch.as_tensor(weights, dtype=torch.float32, device=self.device)[:, None]
@@ -263,11 +296,11 @@ class Learner:
         Averaged over the batch, every Q_i reaches every a_j. The critic's weights are frozen for
         this pass: the gradient goes through it to the actions only, and the critic's own gradient
         (kept for inspection) is not overwritten or computed twice."""
-        pi = self.actor(b["obs"], b["alive"])
+        pi = self._run(self.actor)(b["obs"], b["alive"])
         self.critic.requires_grad_(False)
         try:
             with self._critic_noise(True):  # GMEZO: the actor climbs the episode's perturbed Q
-                q_pi = self.critic(b["obs"], pi, b["alive"])
+                q_pi = self._run(self.critic)(b["obs"], pi, b["alive"])
             actor_loss = -((q_pi * alive).sum(1)).mean()
             if self.action_reg:
                 actor_loss = actor_loss + self.action_reg * saturation_penalty(self.actor, pi, alive)

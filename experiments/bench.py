@@ -1,5 +1,7 @@
 """``bicnet bench sim``: the simulator's speed and memory, per scenario and batch size;
-``bicnet bench learner``: the cost of a learner update and of a batched actor inference.
+``bicnet bench learner``: the cost of a learner update and of a batched actor inference (``--compile``:
+the compiled update beside today's, in the same rounds); ``bicnet bench train``: a whole serial run,
+eager and compiled side by side (``bench_train``).
 
 A benchmark step is what training does: validate a batch of continuous actions, turn them into
 commands, run the enemy's built-in AI, advance ``frame_skip`` frames, compute rewards and the next
@@ -18,11 +20,13 @@ the best step beside it), so the stalls of a shared machine do not skew the figu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import resource
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 from rich.console import Console
@@ -67,12 +71,14 @@ def bench_one(name: str, batch: int, seconds: float = 1.0) -> dict:
 
 
 def bench_learner(model: str = "bicnet", scenario: str = "5m_vs_5m", batch: int = 32, infer_batch: int = 1024,
-                  repeats: int = 50, hidden: int | None = None) -> dict:
+                  repeats: int = 50, hidden: int | None = None, compile: bool = False) -> dict:
     """Median cost of one learner update (batch ``batch``), of one greedy actor inference for
     ``infer_batch`` combats and of the simulator's batched step at the same B.
 
     The three are timed in turn within each of ``repeats`` rounds, so a stall of a shared machine
     hits all of them alike; the ratio reported is the median of the rounds' inference/step ratios.
+    With ``compile`` a second learner, the same but compiled, updates in every round too: its median,
+    the time its first updates took (the compile), and the median of the rounds' eager/compiled ratios.
     """
     import torch
 
@@ -87,6 +93,14 @@ def bench_learner(model: str = "bicnet", scenario: str = "5m_vs_5m", batch: int 
     actions = np.clip(learner.act(obs, alive), env.action_space.low, env.action_space.high)
     jobs = {"update": lambda: learner.update(minibatch), "inference": lambda: learner.act(obs, alive),
             "sim_step": lambda: env.step(actions)}
+    compile_s = None
+    if compile:
+        fast = build_learner(dataclasses.replace(cfg, compile=True), env)
+        jobs["compiled_update"] = lambda: fast.update(minibatch)
+        t0 = time.perf_counter()
+        for _ in range(3):  # every graph an update runs (the critic with and without its weights' gradient)
+            fast.update(minibatch)
+        compile_s = time.perf_counter() - t0
     times: dict[str, list[float]] = {k: [] for k in jobs}
     for job in jobs.values():  # warm-up: first calls allocate and (for the sim) compile
         job()
@@ -97,9 +111,68 @@ def bench_learner(model: str = "bicnet", scenario: str = "5m_vs_5m", batch: int 
             times[name].append(time.perf_counter() - t0)
     ms = {k: 1000.0 * float(np.median(v)) for k, v in times.items()}
     ratio = float(np.median(np.array(times["inference"]) / np.array(times["sim_step"])))
-    return {"model": model, "scenario": scenario, "hidden": cfg.hidden, "torch_threads": torch.get_num_threads(),
-            "repeats": repeats, "update_batch": batch, "update_ms": ms["update"], "inference_batch": infer_batch,
-            "inference_ms": ms["inference"], "sim_step_ms": ms["sim_step"], "inference_over_sim_step": ratio}
+    result = {"model": model, "scenario": scenario, "hidden": cfg.hidden, "torch_threads": torch.get_num_threads(),
+              "repeats": repeats, "update_batch": batch, "update_ms": ms["update"], "inference_batch": infer_batch,
+              "inference_ms": ms["inference"], "sim_step_ms": ms["sim_step"], "inference_over_sim_step": ratio}
+    if compile:
+        result.update(compiled_update_ms=ms["compiled_update"], compile_s=compile_s, update_speedup=float(
+            np.median(np.array(times["update"]) / np.array(times["compiled_update"]))))
+    return result
+
+
+def bench_train(scenario: str = "5m_vs_5m", steps: int = 100_000, chunk: int = 2_000, model: str = "bicnet",
+                seed: int = 0, run_dir: str = "runs/bench-train", show_progress: bool = True, **changes) -> dict:
+    """Two serial runs of the default config to ``steps`` env steps, today's eager update and the
+    compiled one (``compile``), advanced in turn ``chunk`` env steps at a time in this one process, so
+    that a shared machine's slow spells fall on both alike. Everything a run does is timed: acting,
+    updates, evaluations, checkpoints, and at the end the held-out test of its best and final policy.
+    The compiled run's time includes its compile (its first update), also reported alone.
+    ``changes``: other config values than the defaults, for both runs."""
+    import torch
+
+    from bicnet import config as cfgmod
+    from bicnet.evaluation import held_out_test
+    from experiments.train import SerialTrainer, iterate
+
+    paths = {"eager": False, "compiled": True}
+    runs = {}
+    for name, compiled in paths.items():
+        cfg = cfgmod.TrainConfig(**{**changes, "scenario": scenario, "model": model, "seed": seed, "total_steps": steps,
+                                    "compile": compiled, "run_dir": str(Path(run_dir) / name)})
+        Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
+        trainer = SerialTrainer(cfg)
+        runs[name] = {"trainer": trainer, "loop": iterate(trainer, Path(cfg.run_dir), steps), "seconds": 0.0,
+                      "first_update_s": None}
+    with Progress(disable=not show_progress) as bar:
+        tasks = {name: bar.add_task(f"{name} {model} on {scenario}", total=steps) for name in runs}
+        while any(r["trainer"].env_steps < steps for r in runs.values()):
+            for name, r in runs.items():
+                trainer, until = r["trainer"], min(steps, r["trainer"].env_steps + chunk)
+                t0 = time.perf_counter()
+                for _ in r["loop"]:
+                    if r["first_update_s"] is None and trainer.learner.updates:
+                        r["first_update_s"] = time.perf_counter() - t0  # learning's start: the compile
+                    if trainer.env_steps >= until:
+                        break
+                r["seconds"] += time.perf_counter() - t0
+                bar.update(tasks[name], completed=trainer.env_steps)
+        for r in runs.values():
+            trainer = r["trainer"]
+            t0 = time.perf_counter()
+            test = held_out_test(trainer.cfg, trainer.learner.delivered, trainer.evaluations[-1], trainer.best,
+                                 Path(trainer.cfg.run_dir))
+            r["seconds"] += time.perf_counter() - t0
+            r["test"] = test
+    out = {"scenario": scenario, "model": model, "seed": seed, "steps": steps, "chunk": chunk,
+           "torch_threads": torch.get_num_threads(), "builtin_test_win_rate": runs["eager"]["test"]["builtin_win_rate"]}
+    for name, r in runs.items():
+        out[name] = {"seconds": r["seconds"], "first_update_s": r["first_update_s"],
+                     "updates": r["trainer"].learner.updates,
+                     "final_test_win_rate": r["test"]["final"]["test_win_rate"],
+                     "best_test_win_rate": r["test"]["best"]["test_win_rate"],
+                     "evaluations": [e["win_rate"] for e in r["trainer"].evaluations]}
+    out["speedup"] = out["eager"]["seconds"] / out["compiled"]["seconds"]
+    return out
 
 
 def _minibatch(env: CombatEnv, batch: int) -> dict[str, np.ndarray]:
@@ -114,6 +187,31 @@ def _minibatch(env: CombatEnv, batch: int) -> dict[str, np.ndarray]:
         "reward": rs.normal(scale=0.03, size=(batch, n)).astype(np.float32),
         "action": rs.uniform(env.action_space.low, env.action_space.high, (batch, n, a)).astype(np.float32),
     }
+
+
+def _run_train(args) -> int:
+    import torch
+
+    from bicnet.outputs import output_dir, output_file
+
+    _check_positive(steps=args.steps, chunk=args.chunk)
+    out = output_file(args.out, "--out") if args.out else None
+    output_dir(args.run_dir, "--run-dir")
+    torch.set_num_threads(1)  # one core, as the serial trainer's figures in docs/ are
+    r = bench_train(args.scenario, args.steps, args.chunk, args.model, args.seed, args.run_dir,
+                    show_progress=not args.json)
+    if out is not None:
+        out.write_text(json.dumps(r, indent=1))
+    if args.json:
+        print(json.dumps(r, indent=1))
+        return 0
+    for name in ("eager", "compiled"):
+        x = r[name]
+        print(f"{name:>8}: {x['seconds']:.0f} s for {r['steps']:,} env steps ({x['updates']:,} updates; learning's "
+              f"first chunk {x['first_update_s']:.1f} s), held-out win rate final {x['final_test_win_rate']:.3f}, "
+              f"best {x['best_test_win_rate']:.3f}")
+    print(f"compiled run {r['speedup']:.2f}x faster (built-in AI {r['builtin_test_win_rate']:.3f} on the same games)")
+    return 0
 
 
 def _check_positive(**values: int) -> None:
@@ -131,7 +229,19 @@ def add_arguments(p) -> None:
     learner.add_argument("--infer-batch", type=int, default=1024, help="combats per actor inference and sim step")
     learner.add_argument("--repeats", type=int, default=50, help="timed rounds (update, inference, sim step)")
     learner.add_argument("--threads", type=int, default=1, help="torch threads (default 1, like the simulator)")
+    learner.add_argument("--compile", action="store_true", help="also time the compiled update (torch.compile) in "
+                         "the same rounds: both medians and their ratio")
     learner.add_argument("--json", action="store_true")
+    train = sub.add_parser("train", help="a whole serial training run, eager and compiled update side by side "
+                           "(alternating chunks in one process): wall time of each and the ratio")
+    train.add_argument("--scenario", default="5m_vs_5m")
+    train.add_argument("--model", default="bicnet")
+    train.add_argument("--steps", type=int, default=100_000, help="env steps of each run (default: 100,000)")
+    train.add_argument("--chunk", type=int, default=2_000, help="env steps a run advances before the other's turn")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--run-dir", default="runs/bench-train", help="the two runs' directories go under this")
+    train.add_argument("--out", help="also write the result here (JSON)")
+    train.add_argument("--json", action="store_true", help="print JSON instead of a summary")
     system = sub.add_parser("system", help="the distributed service end to end (real processes): env steps/s with "
                             "1, 2, 4 actors, learner updates/s and waiting, weight-broadcast latency, replay ingest")
     system.add_argument("--actors", type=int, action="append", help="actor counts (repeatable; default 1, 2, 4)")
@@ -174,6 +284,8 @@ def run(args) -> int:
             out.write_text(json.dumps(result, indent=1))
         soak.print_summary(result)
         return 0
+    if args.what == "train":
+        return _run_train(args)
     if args.what == "learner":
         import torch
 
@@ -181,11 +293,13 @@ def run(args) -> int:
         _check_positive(hidden=hidden, infer_batch=args.infer_batch, repeats=args.repeats, threads=args.threads)
         torch.set_num_threads(args.threads)
         r = bench_learner(args.model, args.scenario, infer_batch=args.infer_batch, repeats=args.repeats,
-                          hidden=args.hidden)
+                          hidden=args.hidden, compile=args.compile)
+        compiled = ("" if not args.compile else f"; compiled update {r['compiled_update_ms']:.2f} ms, "
+                    f"{r['update_speedup']:.2f}x faster (compiled in {r['compile_s']:.1f} s)")
         print(json.dumps(r) if args.json else
               f"{r['model']} (hidden {r['hidden']}) on {r['scenario']} ({r['torch_threads']} torch thread"
               f"{'s' if r['torch_threads'] != 1 else ''}, median of {r['repeats']}): update (batch "
-              f"{r['update_batch']}) {r['update_ms']:.2f} ms; actor inference (B={r['inference_batch']}) "
+              f"{r['update_batch']}) {r['update_ms']:.2f} ms{compiled}; actor inference (B={r['inference_batch']}) "
               f"{r['inference_ms']:.2f} ms vs simulator step {r['sim_step_ms']:.2f} ms "
               f"(ratio {r['inference_over_sim_step']:.2f})")
         return 0

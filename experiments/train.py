@@ -162,8 +162,6 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     run_dir.mkdir(parents=True, exist_ok=True)
     cfgmod.save(cfg, run_dir / "config.toml")
     total = steps if steps is not None else cfg.total_steps
-    next_eval = (trainer.env_steps // cfg.eval_every + 1) * cfg.eval_every
-    next_ckpt = (trainer.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     start, start_steps, start_updates = time.perf_counter(), trainer.env_steps, trainer.learner.updates
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
@@ -171,14 +169,10 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
         task = bar.add_task(f"train {cfg.model} on {cfg.scenario}", total=total, completed=trainer.env_steps,
                             info="")
         metrics = None
-        while trainer.env_steps < total and not stop.is_set():
-            metrics = trainer.step() or metrics
-            if trainer.env_steps >= next_eval or trainer.env_steps >= total:
-                bar.console.print(evaluation_line(_evaluate(trainer, run_dir)))
-                next_eval += cfg.eval_every
-            if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
-                save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
-                next_ckpt += cfg.checkpoint_every
+        for step_metrics, evaluation in iterate(trainer, run_dir, total, stop):
+            metrics = step_metrics or metrics
+            if evaluation is not None:
+                bar.console.print(evaluation_line(evaluation))
             elapsed = max(time.perf_counter() - start, 1e-9)
             recent = trainer.recent_win_rate()
             last_eval = trainer.evaluations[-1]["win_rate"] if trainer.evaluations else None
@@ -200,6 +194,24 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     except KeyboardInterrupt:
         print("stopped at once: no held-out test; the last checkpoint is the one saved before", flush=True)
     return trainer
+
+
+def iterate(trainer: SerialTrainer, run_dir: Path, total: int, stop: threading.Event | None = None):
+    """The run's loop to ``total`` env steps (or until ``stop`` is set): one ``trainer.step()``, then
+    the evaluation and the checkpoint when they are due; yields each step's update metrics (None
+    before learning starts) and its evaluation's entry (None when there was none)."""
+    cfg = trainer.cfg
+    next_eval = (trainer.env_steps // cfg.eval_every + 1) * cfg.eval_every
+    next_ckpt = (trainer.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    while trainer.env_steps < total and not (stop is not None and stop.is_set()):
+        metrics, evaluation = trainer.step(), None
+        if trainer.env_steps >= next_eval or trainer.env_steps >= total:
+            evaluation = _evaluate(trainer, run_dir)
+            next_eval += cfg.eval_every
+        if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
+            save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
+            next_ckpt += cfg.checkpoint_every
+        yield metrics, evaluation
 
 
 @contextlib.contextmanager

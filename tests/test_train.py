@@ -14,7 +14,7 @@ import torch
 from summaries import assert_summary
 from tolerances import assert_float32_close
 
-from bicnet import cli
+from bicnet import algorithm, cli
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, held_out_test
@@ -96,9 +96,13 @@ STABILISERS = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2, "pol
 @pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", STABILISERS),
                                           ("bicnet", {"circular_angle": True}), ("bicnet", {"n_step": 3}),
                                           ("bicnet", {"param_noise": 0.1, "param_noise_every": 5}),
-                                          ("bicnet", {"decision_noise": 0.1, "decision_noise_every": 5})],
-                         ids=["bicnet", "gmezo", "stabilisers", "circular", "nstep", "paramnoise", "decisionnoise"])
-def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, model, extra):
+                                          ("bicnet", {"decision_noise": 0.1, "decision_noise_every": 5}),
+                                          ("bicnet", {"compile": True})],
+                         ids=["bicnet", "gmezo", "stabilisers", "circular", "nstep", "paramnoise", "decisionnoise",
+                              "compiled"])
+def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monkeypatch, model, extra):
+    if extra.get("compile"):  # traced as inductor would compile it, run by torch's kernels (tests/test_compile.py)
+        monkeypatch.setattr(algorithm, "COMPILE_BACKEND", "aot_eager")
     whole = train(tiny_cfg(tmp_path / "whole", model=model, **extra), steps=64, progress=False)
 
     cfg = tiny_cfg(tmp_path / "split", model=model, **extra)
