@@ -179,6 +179,10 @@ def _field_docs() -> dict[str, str]:
     return docs
 
 
+# How a run is computed, not what it learns (but for float rounding): a run may go on with other values
+# of these, and two runs that differ only in them are runs of the same experiment.
+EXECUTION_FIELDS = ("run_dir", "device", "compile")
+
 FIELD_DOCS: dict[str, str] = _field_docs()
 FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TrainConfig)
 FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(TrainConfig))

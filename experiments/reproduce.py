@@ -115,10 +115,11 @@ class Grid:
     paper: dict[str, dict[str, float]]  # combat -> model -> the paper's win rate
     paper_source: str
 
-    def runs(self, runs_root: Path) -> list[Run]:
+    def runs(self, runs_root: Path, execution: dict | None = None) -> list[Run]:
         """Every run under ``runs_root``, in the order they start: seed by seed (a grid cut short has
         every cell at its first seeds rather than a few cells at all of them), and within a seed the
-        models, variants and combats in the grid's order."""
+        models, variants and combats in the grid's order. ``execution``: settings of how the runs are
+        computed (``config.EXECUTION_FIELDS``), for every run."""
         runs = []
         for seed in self.seeds:
             for model in self.models:
@@ -126,7 +127,7 @@ class Grid:
                     label = model if variant == DEFAULT_VARIANT else f"{model}-{variant}"
                     for combat in self.combats:
                         run_dir = runs_root.resolve() / self.name / label / f"{combat_name(combat)}-s{seed}"
-                        cfg = _run_config(self, combat, model, seed, overrides, run_dir)
+                        cfg = _run_config(self, combat, model, seed, {**overrides, **(execution or {})}, run_dir)
                         runs.append(Run(label, model, variant, combat_name(combat), seed, cfg))
         return runs
 
@@ -346,15 +347,15 @@ def progress(run: Run) -> int:
 
 
 def config_differences(saved: dict, cfg: cfgmod.TrainConfig) -> list[str]:
-    """Where a run's saved config (config.toml, or a result's) differs from ``cfg``, but for where
-    the run lies (``run_dir``) and where its scenario file lies (compared by name). A setting the
-    saved config lacks is its default: a field added to TrainConfig since, at the default, changes
-    nothing the run did."""
+    """Where a run's saved config (config.toml, or a result's) differs from ``cfg``, but for how it
+    is computed (``config.EXECUTION_FIELDS``: where the run lies, its device, compiled or not) and
+    where its scenario file lies (compared by name). A setting the saved config lacks is its
+    default: a field added to TrainConfig since, at the default, changes nothing the run did."""
     want = cfgmod.to_dict(cfg)
     got = {**cfgmod.to_dict(cfgmod.DEFAULTS), **saved, "scenario": combat_name(str(saved.get("scenario", "")))}
     want["scenario"] = combat_name(want["scenario"])
     return [f"{key} {got[key]!r} (the grid: {value!r})" for key, value in want.items()
-            if key != "run_dir" and got[key] != value]
+            if key not in cfgmod.EXECUTION_FIELDS and got[key] != value]
 
 
 def _mismatch(what: Path, differences: list[str]) -> str:
@@ -839,6 +840,8 @@ def add_arguments(p) -> None:
                    "(default: 1; 2 on a 2-core machine)")
     p.add_argument("--runs-dir", default="runs", metavar="DIR",
                    help="where the runs go: DIR/GRID/LABEL/COMBAT-sSEED/ (default: runs)")
+    p.add_argument("--compile", action="store_true", help="the runs' updates compiled (config compile: about 2x "
+                   "faster; runs and results of either kind resume and count alike)")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--report", action="store_true", help="render the grid's Markdown report and PNG figures from "
                       "its result files (no runs needed) and exit")
@@ -851,7 +854,7 @@ def run(args) -> int:
         raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
     grid = load_grid(args.grid)
     runs_root = output_dir(args.runs_dir, "--runs-dir")
-    runs = grid.runs(runs_root)
+    runs = grid.runs(runs_root, {"compile": True} if args.compile else None)
     if args.report:
         output_dir(grid.report.parent, f"{grid.path}: report").mkdir(parents=True, exist_ok=True)
         output_file(grid.report, f"{grid.path}: report", ".md")
@@ -863,7 +866,8 @@ def run(args) -> int:
             print(line)
         return 0
     output_dir(grid.results, f"{grid.path}: results")
-    again = f"bicnet reproduce {args.grid} --runs-dir {args.runs_dir} --jobs {args.jobs}"
+    again = f"bicnet reproduce {args.grid} --runs-dir {args.runs_dir} --jobs {args.jobs}" + (
+        " --compile" if args.compile else "")
     todo = plan(grid, runs)  # only reads: a finished grid is left as it is, lock file and all
     if not todo.left and not todo.unrecorded:
         print(f"{grid.name}: all {todo.total} runs done, nothing to run; the report: {again} --report")

@@ -271,6 +271,15 @@ def test_a_run_or_a_result_of_another_config_is_an_error_naming_it(tmp_path, cap
         capsys.readouterr().err
 
 
+def test_how_a_run_is_computed_is_no_difference_of_config(tmp_path):
+    grid = reproduce.load_grid(write_grid(tmp_path))
+    eager, compiled = grid.runs(tmp_path / "runs")[1], grid.runs(tmp_path / "runs", {"compile": True})[1]
+    assert (eager.cfg.compile, compiled.cfg.compile) == (False, True)
+    saved = {**cfgmod.to_dict(eager.cfg), "device": "cuda", "run_dir": "elsewhere"}
+    assert reproduce.config_differences(saved, compiled.cfg) == []  # a grid goes on compiled, or on another device
+    assert reproduce.config_differences({**saved, "hidden": 32}, compiled.cfg) == ["hidden 32 (the grid: 16)"]
+
+
 # ---------------------------------------------------------------------- the report, from result files alone
 def fake_result(run, curve: list[float], *, final: float, best: float, extra: dict | None = None) -> dict:
     """A finished run's result file as reproduce writes it, with ``curve`` evaluated every EVERY steps."""
