@@ -149,14 +149,14 @@ class Learner:
         self.critic = critic.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        # foreach: the multi-tensor Adam (PyTorch's default on CUDA only) is 2x cheaper for small nets on CPU too
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=actor_lr, foreach=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=critic_lr, foreach=True)
+        self.compile = bool(compile)
+        self.actor_opt = self._adam(self.actor, actor_lr)
+        self.critic_opt = self._adam(self.critic, critic_lr)
         self.critic2 = self.critic2_target = self.critic2_opt = None
         if critic2 is not None:
             self.critic2 = critic2.to(self.device)
             self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
-            self.critic2_opt = torch.optim.Adam(self.critic2.parameters(), lr=critic_lr, foreach=True)
+            self.critic2_opt = self._adam(self.critic2, critic_lr)
         self.target_noise, self.target_noise_clip = float(target_noise), float(target_noise_clip)
         self.policy_delay = int(policy_delay)
         self.policy_average = float(policy_average)
@@ -170,13 +170,20 @@ class Learner:
         self.decision_mask = (None if decisions is None or not np.any(decisions) else
                               torch.as_tensor(np.asarray(decisions, bool), device=self.device))
         # what the update calls each network through: the module itself, or its compiled twin
-        self.compile = bool(compile)
         self._forward = {id(net): compiled(net) if compile else net for net in
                          (self.actor, self.critic, self.actor_target, self.critic_target, self.critic2,
                           self.critic2_target) if net is not None}
         self.updates = 0
         self.skipped = 0  # updates that took no step: a loss or a gradient was not finite
         self._last_actor = (0.0, 0.0)  # (loss, grad norm) of the latest actor step, reported between them
+
+    def _adam(self, net: nn.Module, lr: float) -> torch.optim.Adam:
+        """Adam for ``net``: the multi-tensor one (PyTorch's default on CUDA only), 2x cheaper for small
+        nets on CPU too; with ``compile`` the fused one, another 1.08x (its sums round otherwise)."""
+        return torch.optim.Adam(net.parameters(), lr=lr, **self._adam_kind())
+
+    def _adam_kind(self) -> dict:
+        return {"foreach": None, "fused": True} if self.compile else {"foreach": True, "fused": None}
 
     def scale_lr(self, fraction: float) -> None:
         """Both learning rates at ``fraction`` of their start (a decay schedule's current point)."""
@@ -349,6 +356,9 @@ class Learner:
                                  f"is built {'without' if saved else 'with'} one (config {field})")
         for name in self._parts():
             getattr(self, name).load_state_dict(state[name])
+        for opt in self.base_lr:  # a saved optimiser's groups carry its kind: this learner's own kind goes on
+            for group in opt.param_groups:
+                group.update(self._adam_kind())
         self.updates, self.averaged = int(state["updates"]), int(state.get("averaged", 0))
         self.skipped = int(state.get("skipped", 0))
         self._last_actor = tuple(float(x) for x in state.get("last_actor", (0.0, 0.0)))
