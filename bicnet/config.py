@@ -116,8 +116,8 @@ class TrainConfig:
     policy_average: float = 0.0
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     compile: bool = False
-    """the learner's update runs its networks through torch.compile: about 2x faster on CPU, after a first
-    compile of 1-2 min per architecture (cached on disk)"""
+    """the learner's update runs its networks through torch.compile: BiCNet's 1.3x faster on CPU, after a
+    first compile of 1-2 min per architecture (cached on disk)"""
     zo_scale: float = 0.1
     """GMEZO: norm of the episodic noise on its critic's last layer (serial trainer; no OU noise then)"""
     zo_lr: float = 0.01

@@ -58,7 +58,7 @@ if TYPE_CHECKING:  # imported where a run starts: redis and ZeroMQ come with it
     from control.supervisor import Supervisor
 
 GRID_KEYS = ("name", "title", "description", "budget", "eval_every", "test_episodes", "combats", "models", "seeds",
-             "results", "report", "config", "variants", "paper")
+             "results", "report", "config", "variants", "paper", "transfer")
 REQUIRED = ("name", "budget", "eval_every", "test_episodes", "combats", "models", "seeds", "results", "report")
 # TrainConfig fields that the grid sets per run, so a [config] or variant table may not
 GRID_FIELDS = {"scenario": "combats", "model": "models", "seed": "seeds", "run_dir": "--runs-dir",
@@ -114,6 +114,7 @@ class Grid:
     report: Path
     paper: dict[str, dict[str, float]]  # combat -> model -> the paper's win rate
     paper_source: str
+    transfer: dict[str, tuple[str, ...]] = field(default_factory=dict)  # combat -> combats its final policies play
 
     def runs(self, runs_root: Path, execution: dict | None = None) -> list[Run]:
         """Every run under ``runs_root``, in the order they start: seed by seed (a grid cut short has
@@ -163,7 +164,8 @@ def load_grid(path: str | Path) -> Grid:
                 description=_string(data, "description", path, ""), budgets=_budgets(data, path, eval_every),
                 combats=combats, models=models, seeds=_seeds(data, path), variants=_variants(data, path),
                 config=config, results=_path(data, "results", path), report=_path(data, "report", path),
-                **_paper(data, path, [combat_name(c) for c in combats], models))
+                **_paper(data, path, [combat_name(c) for c in combats], models),
+                transfer=_transfer(data, path, [combat_name(c) for c in combats]))
     grid.runs(Path("runs"))  # every run's config is valid: checked here, before anything starts
     return grid
 
@@ -237,21 +239,35 @@ def _path(data: dict, key: str, path: Path) -> Path:
     return (path.parent / _string(data, key, path)).resolve()
 
 
-def _combats(data: dict, path: Path) -> tuple[str, ...]:
+def _combats(data: dict, path: Path, key: str = "combats") -> tuple[str, ...]:
     """Built-in names as they are, scenario files resolved against the grid's folder; each one loads."""
     combats = []
-    for combat in _strings(data, "combats", path):
+    for combat in _strings(data, key, path):
         if cfgmod._is_scenario_file(combat):
             combat = str((path.parent / combat).resolve())
         try:
             cfgmod.apply_overrides(cfgmod.TrainConfig(), {"scenario": combat})
         except cfgmod.ConfigError as err:
-            raise GridError(f"{path}: combats: {str(err).removeprefix('invalid config: ')}") from None
+            raise GridError(f"{path}: {key}: {str(err).removeprefix('invalid config: ')}") from None
         combats.append(combat)
     names = [combat_name(c) for c in combats]
     if len(set(names)) != len(names):
         raise GridError(f"{path}: combats {names} repeat a name (a scenario file's name is its stem)")
     return tuple(combats)
+
+
+def _transfer(data: dict, path: Path, combats: list[str]) -> dict[str, tuple[str, ...]]:
+    """``[transfer]``: a combat of the grid -> the combats (names or files) its runs' final policies
+    are also tested on, each loading."""
+    table = data.get("transfer", {})
+    if not isinstance(table, dict):
+        raise GridError(f"{path}: transfer must be a table of combat = [combats to test on]")
+    transfer = {}
+    for combat in table:
+        if combat not in combats:
+            raise GridError(f"{path}: [transfer] {combat!r} is not one of the grid's combats ({', '.join(combats)})")
+        transfer[combat] = _combats(table, path, combat)
+    return transfer
 
 
 def _models(data: dict, path: Path) -> tuple[str, ...]:
@@ -602,6 +618,8 @@ def execute(grid: Grid, todo: Plan, *, jobs: int, again: str) -> int:
 
     for run, budget in todo.unrecorded:
         echo(f"recorded {run} at {budget:,} env steps (finished before) -> {todo.record(grid, run, budget)}")
+    for run, targets in missing_transfers(grid, todo):
+        run_transfer_tests(grid, todo, run, targets, echo)
     queue = sorted(todo.left, key=lambda run: todo.steps[run] == 0)  # the started ones first
     running: list[Child] = []
     failed: list[str] = []
@@ -620,6 +638,8 @@ def execute(grid: Grid, todo: Plan, *, jobs: int, again: str) -> int:
             for child in [c for c in running if c.process.poll() is not None]:
                 running.remove(child)
                 reached = _take_in(grid, todo, child, measured, echo, stopping=bool(stop.count))
+                for run, targets in missing_transfers(grid, todo) if reached and not stop.count else ():
+                    run_transfer_tests(grid, todo, run, targets, echo)
                 if reached and child.run in todo.left:
                     queue.insert(0, child.run)  # its next budget, on from its checkpoint
                 elif not reached and not stop.count:
@@ -690,6 +710,52 @@ def status_line(grid: Grid, todo: Plan, running: list[Child], queue: list[Run], 
             + (f" ({now})" if now else "") + f"; time left {eta}")
 
 
+# ---------------------------------------------------------------------- train small, test large
+def missing_transfers(grid: Grid, todo: Plan) -> list[tuple[Run, list[str]]]:
+    """The finished runs (at the grid's largest budget) whose result lacks a test on a combat that
+    ``[transfer]`` names for theirs, with those combats."""
+    budget, missing = grid.budgets[-1], []
+    for run in todo.runs:
+        result, targets = todo.done[run].get(budget), grid.transfer.get(run.combat, ())
+        if result is not None:
+            want = [t for t in targets if combat_name(t) not in result.get("transfer", {})]
+            if want:
+                missing.append((run, want))
+    return missing
+
+
+def run_transfer_tests(grid: Grid, todo: Plan, run: Run, targets: list[str], echo) -> None:
+    """The run's final policy (its checkpoint, at the largest budget) on each of ``targets``, on the
+    held-out games of those combats (the seed and number of the grid's tests, the built-in AI's
+    rate on them beside it), added to its result file. Without the checkpoint (the run trained on
+    another machine) it says so and leaves the result as it is."""
+    from bicnet.evaluation import TEST_SEED, builtin_win_rate, evaluate_policy, load_policy
+
+    checkpoint, budget = run.dir / "checkpoint.pt", grid.budgets[-1]
+    if not checkpoint.exists():
+        echo(f"transfer: {run} has no checkpoint here ({checkpoint}): its tests on "
+             f"{', '.join(combat_name(t) for t in targets)} wait for a machine that has it")
+        return
+    result, episodes = todo.done[run][budget], grid.config["test_episodes"]
+    transfer = dict(result.get("transfer", {}))
+    for target in targets:
+        echo(f"transfer: {run}'s final policy on {combat_name(target)} ({episodes} held-out games) ...")
+        try:
+            policy, cfg = load_policy(str(checkpoint), scenario=target)
+        except ValueError as err:  # FC: its networks' size is tied to the team it trained with
+            transfer[combat_name(target)] = {"cannot": str(err)}
+            echo(f"transfer: {run} cannot play {combat_name(target)}: {err}")
+            continue
+        tested = {"final_test_win_rate": evaluate_policy(policy, cfg, episodes, seed=TEST_SEED),
+                  "builtin_win_rate": builtin_win_rate(cfg, episodes, TEST_SEED), "episodes": episodes,
+                  "seed": TEST_SEED}
+        transfer[combat_name(target)] = tested
+        echo(f"transfer: {run} on {combat_name(target)}: {tested['final_test_win_rate']:.2f} "
+             f"(built-in AI {tested['builtin_win_rate']:.2f})")
+    result["transfer"] = transfer
+    runs_table.write_result(result, grid.results)
+
+
 # ---------------------------------------------------------------------- the report
 def report(grid: Grid, runs_root: Path) -> list[Path]:
     """The grid's Markdown report and a PNG per combat, from its result files alone; the files written."""
@@ -697,7 +763,7 @@ def report(grid: Grid, runs_root: Path) -> list[Path]:
 
     runs = grid.runs(runs_root)
     results = {(run, budget): result for run in runs for budget, result in saved_results(grid, run).items()}
-    lines = _report_head(grid, runs, results) + _summary(grid, runs, results)
+    lines = _report_head(grid, runs, results) + _summary(grid, runs, results) + _transfers(grid, runs, results)
     written = [grid.report]
     for combat in dict.fromkeys(run.combat for run in runs):
         cells = _cells(grid, [r for r in runs if r.combat == combat], results)
@@ -750,6 +816,36 @@ def _summary(grid: Grid, runs: list[Run], results: dict) -> list[str]:
             paper = grid.paper.get(combat, {}).get(cell[0].model)
             row.append(text + ("" if paper is None else f" (paper {_rate(paper)})"))
         lines.append(f"| {combat} | " + " | ".join(row) + " |")
+    return lines + [""]
+
+
+def _transfers(grid: Grid, runs: list[Run], results: dict) -> list[str]:
+    """Train small, test large: per ``[transfer]`` pair and label, the final policies on the other
+    combat, beside the runs trained there (the same held-out games) and the built-in AI on them."""
+    if not grid.transfer:
+        return []
+    budget = grid.budgets[-1]
+    lines = [f"## Train small, test large: the final policies at {budget:,} env steps on another combat", "",
+             "| trained on | tested on | model | seeds | on the other combat, mean [95 % interval] | trained there, "
+             "final | built-in AI there |", "|---|---|---|---|---|---|---|"]
+    for source, targets in grid.transfer.items():
+        for target in map(combat_name, targets):
+            for label in dict.fromkeys(run.label for run in runs):
+                entries = [results[run, budget]["transfer"][target] for run in runs
+                           if run.combat == source and run.label == label and (run, budget) in results
+                           and target in results[run, budget].get("transfer", {})]
+                tested = [t for t in entries if "cannot" not in t]
+                direct = [_final(results[run, budget]) for run in runs if run.combat == target
+                          and run.label == label and (run, budget) in results]
+                if entries and not tested:
+                    lines.append(f"| {source} | {target} | {label} | - | cannot: {entries[0]['cannot']} | - | - |")
+                if not tested:
+                    continue
+                builtin = sum(t["builtin_win_rate"] for t in tested) / len(tested)
+                there = f"{sum(direct) / len(direct):.2f} ({len(direct)} seeds)" if direct else "-"
+                rates = [t["final_test_win_rate"] for t in tested]
+                lines.append(f"| {source} | {target} | {label} | {len(tested)} | {_with_interval(rates)} | {there} | "
+                             f"{builtin:.2f} |")
     return lines + [""]
 
 
@@ -840,8 +936,8 @@ def add_arguments(p) -> None:
                    "(default: 1; 2 on a 2-core machine)")
     p.add_argument("--runs-dir", default="runs", metavar="DIR",
                    help="where the runs go: DIR/GRID/LABEL/COMBAT-sSEED/ (default: runs)")
-    p.add_argument("--compile", action="store_true", help="the runs' updates compiled (config compile: about 2x "
-                   "faster; runs and results of either kind resume and count alike)")
+    p.add_argument("--compile", action="store_true", help="the runs' updates compiled (config compile: BiCNet's "
+                   "1.3x faster, docs/bench-learner.md; runs and results of either kind resume and count alike)")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--report", action="store_true", help="render the grid's Markdown report and PNG figures from "
                       "its result files (no runs needed) and exit")
@@ -869,7 +965,7 @@ def run(args) -> int:
     again = f"bicnet reproduce {args.grid} --runs-dir {args.runs_dir} --jobs {args.jobs}" + (
         " --compile" if args.compile else "")
     todo = plan(grid, runs)  # only reads: a finished grid is left as it is, lock file and all
-    if not todo.left and not todo.unrecorded:
+    if not todo.left and not todo.unrecorded and not missing_transfers(grid, todo):
         print(f"{grid.name}: all {todo.total} runs done, nothing to run; the report: {again} --report")
         return 0
     with _grid_lock(runs_root / grid.name):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,7 +17,9 @@ import pytest
 
 from bicnet import cli
 from bicnet import config as cfgmod
+from bicnet.evaluation import TEST_SEED, builtin_win_rate, evaluate_policy, load_policy
 from experiments import reproduce, runs_table
+from experiments.train import train
 
 BUDGET, EVERY = 768, 384
 # two runs; a checkpoint every 8 batched steps, so that a kill lands after one, far from the end
@@ -217,6 +220,49 @@ def test_a_finished_grid_is_skipped_without_recomputing_anything(uninterrupted):
     assert "tiny: 2 of 2 runs done, 0 to run" in listed.stdout
 
 
+# ---------------------------------------------------------------------- train small, test large
+@pytest.mark.slow(15)
+def test_transfer_plays_the_final_policies_on_another_combat_into_the_results_and_the_report(tmp_path, uninterrupted):
+    shutil.copytree(uninterrupted.grid().parent, tmp_path / "g")
+    grid = write_grid(tmp_path / "g", GRID.replace("[config]", '[transfer]\n3m_vs_1sz = ["5m_vs_5m"]\n[config]'))
+    first, second = run_dirs(grid)
+    (second / "checkpoint.pt").unlink()  # as if it had trained on another machine
+    code, out = finish(launch(grid))
+    assert code == 0, out
+    assert "transfer: bicnet/3m_vs_1sz-s0 on 5m_vs_5m: " in out, out
+    assert f"transfer: bicnet/3m_vs_1sz-s1 has no checkpoint here ({second / 'checkpoint.pt'})" in out, out
+    got = results(grid)
+    assert "transfer" not in got["3m_vs_1sz-s1"]
+    tested = got["3m_vs_1sz-s0"]["transfer"]["5m_vs_5m"]
+    # the same games, the same policy: exactly what `bicnet eval --checkpoint ... --scenario` plays
+    policy, cfg = load_policy(str(first / "checkpoint.pt"), scenario="5m_vs_5m")
+    assert tested == {"final_test_win_rate": evaluate_policy(policy, cfg, 4, seed=TEST_SEED),
+                      "builtin_win_rate": builtin_win_rate(cfg, 4, TEST_SEED), "episodes": 4, "seed": TEST_SEED}
+    assert cli.main(["reproduce", str(grid), "--runs-dir", str(grid.parent / "runs"), "--report"]) == 0
+    report = (grid.parent / "report" / "tiny.md").read_text()
+    assert "## Train small, test large: the final policies at 768 env steps on another combat" in report
+    assert f"| 3m_vs_1sz | 5m_vs_5m | bicnet | 1 | {tested['final_test_win_rate']:.2f} (one seed) | - | " in report
+
+
+def test_a_final_policy_that_cannot_command_the_other_team_is_recorded_as_such(tmp_path):
+    text = GRID.replace('models = ["bicnet"]', 'models = ["fc"]').replace(
+        "[config]", '[transfer]\n3m_vs_1sz = ["5m_vs_5m"]\n[config]')
+    grid = reproduce.load_grid(write_grid(tmp_path, text))
+    run = grid.runs(tmp_path / "runs")[0]
+    train(run.cfg, steps=32, progress=False)  # a real FC checkpoint: its input layer is sized for 3 Marines
+    result = fake_result(run, [0.5, 0.5], final=0.5, best=0.5)
+    todo = reproduce.Plan([run], {run: {BUDGET: result}}, {}, {run: BUDGET}, [])
+    assert reproduce.missing_transfers(grid, todo) == [(run, ["5m_vs_5m"])]
+    said = []
+    reproduce.run_transfer_tests(grid, todo, run, ["5m_vs_5m"], said.append)
+    saved = json.loads((tmp_path / "results" / "fc" / "3m_vs_1sz-s0.json").read_text())
+    cannot = saved["transfer"]["5m_vs_5m"]["cannot"]
+    assert "(fc, trained on 3m_vs_1sz) cannot command 5m_vs_5m" in cannot and cannot in said[-1], said
+    assert reproduce.missing_transfers(grid, todo) == []  # not tried again
+    assert f"| 3m_vs_1sz | 5m_vs_5m | fc | - | cannot: {cannot} | - | - |" in "\n".join(
+        reproduce._transfers(grid, [run], {(run, BUDGET): saved}))
+
+
 # ---------------------------------------------------------------------- bad grids
 @pytest.mark.parametrize("change, message", [
     (('models = ["bicnet"]', 'models = ["bicnett"]'), "models: unknown model 'bicnett'; models: bicnet, commnet"),
@@ -237,6 +283,9 @@ def test_a_finished_grid_is_skipped_without_recomputing_anything(uninterrupted):
      "[variants.avg]: unknown key 'policy_averag' (did you mean 'policy_average'?)"),
     (("[config]", '[paper]\n3m_vs_1sz = {comnet = 0.5}\n[config]'), "'comnet' is not a model of the grid"),
     (("[config]", '[paper]\n5m_vs_5m = {bicnet = 0.5}\n[config]'), "'5m_vs_5m' is not a combat of the grid"),
+    (("[config]", '[transfer]\n5m_vs_5m = ["15m_vs_16m"]\n[config]'),
+     "[transfer] '5m_vs_5m' is not one of the grid's combats (3m_vs_1sz)"),
+    (("[config]", '[transfer]\n3m_vs_1sz = ["5m_vs_55m"]\n[config]'), "3m_vs_1sz: unknown scenario '5m_vs_55m'"),
 ])
 def test_a_bad_grid_is_refused_naming_the_problem_before_anything_runs(tmp_path, capsys, change, message):
     grid = write_grid(tmp_path, GRID.replace(*change))
