@@ -50,10 +50,11 @@ def plot_runs(run_dirs: list[str], path: str | Path, title: str, baseline: float
 
 
 def plot_bands(curves: Mapping[str, tuple[Sequence[int], Sequence[Sequence[float]]]], path: str | Path, title: str,
-               baseline: float | None = None, baseline_label: str = "built-in AI") -> None:
+               baseline: float | None = None, baseline_label: str = "built-in AI", ylabel: str | None = None) -> None:
     """Curves over seeds in one PNG: for each label, ``(env_steps, win_rates)`` with one row of
     win rates per seed (one per step); the mean as a line and the seeds' range (lowest to highest)
-    as a band, with an optional horizontal line."""
+    as a band, with an optional horizontal line. With ``ylabel`` the values are another quantity
+    than a win rate, on an axis of their own range."""
     fig, ax = _figure()
     for label, (steps, rates) in curves.items():
         rates = np.asarray(rates, float).reshape(-1, len(steps))
@@ -61,7 +62,10 @@ def plot_bands(curves: Mapping[str, tuple[Sequence[int], Sequence[Sequence[float
         ax.fill_between(steps, rates.min(axis=0), rates.max(axis=0), color=line.get_color(), alpha=0.2, lw=0)
     if baseline is not None:
         ax.axhline(baseline, color="grey", ls="--", lw=1, label=baseline_label)
-    _save(fig, ax, path, title)
+    if ylabel is None:
+        _save(fig, ax, path, title)
+    else:
+        _save(fig, ax, path, title, ylabel=ylabel, ylim=None)
 
 
 def _figure():
@@ -74,11 +78,12 @@ def _figure():
 
 
 def _save(fig, ax, path: str | Path, title: str, ylabel: str = "greedy win rate vs built-in AI",
-          legend: str = "best") -> None:
-    """The axes of every win-rate figure, then the PNG."""
+          legend: str = "best", ylim: tuple[float, float] | None = (-0.02, 1.02)) -> None:
+    """The axes of every win-rate figure (or with ``ylim`` None another quantity's), then the PNG."""
     import matplotlib.pyplot as plt
 
-    ax.set_ylim(-0.02, 1.02)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)
     ax.set_title(title)

@@ -58,7 +58,7 @@ if TYPE_CHECKING:  # imported where a run starts: redis and ZeroMQ come with it
     from control.supervisor import Supervisor
 
 GRID_KEYS = ("name", "title", "description", "budget", "eval_every", "test_episodes", "combats", "models", "seeds",
-             "results", "report", "config", "variants", "paper", "transfer")
+             "results", "report", "config", "variants", "paper", "transfer", "curves")
 REQUIRED = ("name", "budget", "eval_every", "test_episodes", "combats", "models", "seeds", "results", "report")
 # TrainConfig fields that the grid sets per run, so a [config] or variant table may not
 GRID_FIELDS = {"scenario": "combats", "model": "models", "seed": "seeds", "run_dir": "--runs-dir",
@@ -115,6 +115,7 @@ class Grid:
     paper: dict[str, dict[str, float]]  # combat -> model -> the paper's win rate
     paper_source: str
     transfer: dict[str, tuple[str, ...]] = field(default_factory=dict)  # combat -> combats its final policies play
+    curves: dict[str, tuple[str, ...]] = field(default_factory=dict)  # combat -> quantities drawn besides the win rate
 
     def runs(self, runs_root: Path, execution: dict | None = None) -> list[Run]:
         """Every run under ``runs_root``, in the order they start: seed by seed (a grid cut short has
@@ -160,12 +161,13 @@ def load_grid(path: str | Path) -> Grid:
     config = {**_overrides(data.get("config", {}), f"{path} [config]"), "eval_every": eval_every,
               "test_episodes": _integer(data["test_episodes"], "test_episodes", path)}
     combats, models = _combats(data, path), _models(data, path)
+    names = [combat_name(c) for c in combats]
     grid = Grid(path=path, name=name, title=_string(data, "title", path, name),
                 description=_string(data, "description", path, ""), budgets=_budgets(data, path, eval_every),
                 combats=combats, models=models, seeds=_seeds(data, path), variants=_variants(data, path),
                 config=config, results=_path(data, "results", path), report=_path(data, "report", path),
-                **_paper(data, path, [combat_name(c) for c in combats], models),
-                transfer=_transfer(data, path, [combat_name(c) for c in combats]))
+                **_paper(data, path, names, models), transfer=_transfer(data, path, names),
+                curves=_curve_names(data, path, names))
     grid.runs(Path("runs"))  # every run's config is valid: checked here, before anything starts
     return grid
 
@@ -268,6 +270,30 @@ def _transfer(data: dict, path: Path, combats: list[str]) -> dict[str, tuple[str
             raise GridError(f"{path}: [transfer] {combat!r} is not one of the grid's combats ({', '.join(combats)})")
         transfer[combat] = _combats(table, path, combat)
     return transfer
+
+
+def _curve_names(data: dict, path: Path, combats: list[str]) -> dict[str, tuple[str, ...]]:
+    """``curves``: quantities of the evaluations, ``diagnostics.NAME`` (bicnet/diagnostics.py: the
+    critic's mean Q, ...) or ``tactics.NAME`` (combat/tactics.py), each drawn as a figure per combat:
+    a list (for every combat) or a table of combat = [quantities]. By combat name."""
+    from combat.tactics import METRICS
+
+    table = data.get("curves", [])
+    if not isinstance(table, dict):
+        table = {combat: table for combat in combats} if table else {}
+    curves = {}
+    for combat in table:
+        if combat not in combats:
+            raise GridError(f"{path}: curves: {combat!r} is not one of the grid's combats ({', '.join(combats)})")
+        names = _strings(table, combat, path)
+        for name in names:
+            part, _, key = name.partition(".")
+            if part not in ("diagnostics", "tactics") or not key:
+                raise GridError(f"{path}: curves: {name!r} must be diagnostics.NAME or tactics.NAME")
+            if part == "tactics" and key not in METRICS:
+                raise GridError(f"{path}: curves: unknown tactic {key!r}; tactics: {', '.join(METRICS)}")
+        curves[combat] = tuple(names)
+    return curves
 
 
 def _models(data: dict, path: Path) -> tuple[str, ...]:
@@ -776,6 +802,13 @@ def report(grid: Grid, runs_root: Path) -> list[Path]:
                        baseline_label="built-in AI (held-out games)")
             lines += [f"![{combat}]({png.name})", ""]
             written.append(png)
+        for quantity in grid.curves.get(combat, ()):
+            curves = _curves(cells, quantity)
+            if curves:
+                png = grid.report.with_name(f"{grid.report.stem}-{combat}-{quantity.replace('.', '-')}.png")
+                plot_bands(curves, png, f"{combat}: {quantity}, mean and range over seeds", ylabel=quantity)
+                lines += [f"![{combat}: {quantity}]({png.name})", ""]
+                written.append(png)
     lines += _unfinished(grid, runs, results)
     grid.report.write_text("\n".join(lines).rstrip() + "\n")
     return written
@@ -903,14 +936,23 @@ def _builtin(cells: dict) -> float | None:
     return sum(rates) / len(rates) if rates else None
 
 
-def _curves(cells: dict) -> dict[str, tuple[list[int], list[list[float]]]]:
-    """Per label, the evaluations of its largest budget with finished runs, on the steps every seed has."""
+def _value(evaluation: dict, quantity: str) -> float | None:
+    """An evaluation's ``win_rate``, or its ``diagnostics.NAME`` / ``tactics.NAME`` (None where it has none)."""
+    if quantity == "win_rate":
+        return evaluation["win_rate"]
+    part, _, key = quantity.partition(".")
+    return (evaluation.get(part) or {}).get(key)
+
+
+def _curves(cells: dict, quantity: str = "win_rate") -> dict[str, tuple[list[int], list[list[float]]]]:
+    """Per label, the evaluations' ``quantity`` (``_value``) at its largest budget with finished runs,
+    on the steps where every seed has a value."""
     curves = {}
     for (label, _, _), results in sorted(cells.items(), key=lambda item: -item[0][2]):
         if label in curves or not results:
             continue
-        series = [{e["env_steps"]: e["win_rate"] for e in runs_table.scheduled(r["evaluations"], r["config"])}
-                  for r in results]
+        series = [{e["env_steps"]: _value(e, quantity) for e in runs_table.scheduled(r["evaluations"], r["config"])
+                   if _value(e, quantity) is not None} for r in results]
         steps = sorted(set.intersection(*(set(s) for s in series)))
         if steps:
             curves[label] = (steps, [[s[step] for step in steps] for s in series])

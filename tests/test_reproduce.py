@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import psutil
 import pytest
@@ -368,6 +369,46 @@ def test_the_report_renders_markdown_and_a_png_from_result_files_alone(tmp_path)
     assert f"- `commnet/3m_vs_1sz-s1` to {BUDGET} env steps: not started here" in report
     assert "![3m_vs_1sz](tiny-3m_vs_1sz.png)" in report
     assert (tmp_path / "report" / "tiny-3m_vs_1sz.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_report_draws_the_curves_the_grid_names(tmp_path):
+    text = GRID.replace("[config]", 'curves = ["diagnostics.mean_q", "tactics.collisions"]\n[config]')
+    grid = write_grid(tmp_path, text)
+    runs = reproduce.load_grid(grid).runs(tmp_path / "runs")
+    for run, q, collisions in zip(runs, ([1.0, 2.0], [3.0, 5.0]), ([0.5, None], [1.5, 2.5]), strict=True):
+        result = fake_result(run, [0.2, 0.4], final=0.4, best=0.4)
+        for evaluation, q_value, count in zip(result["evaluations"], q, collisions, strict=True):
+            evaluation["diagnostics"]["mean_q"] = q_value
+            evaluation["tactics"] = {"collisions": count}
+        runs_table.write_result(result, tmp_path / "results")
+    assert cli.main(["reproduce", str(grid), "--report", "--runs-dir", str(tmp_path / "runs")]) == 0
+    report = (tmp_path / "report" / "tiny.md").read_text()
+    for name in ("diagnostics-mean_q", "tactics-collisions"):
+        png = tmp_path / "report" / f"tiny-3m_vs_1sz-{name}.png"
+        assert f"]({png.name})" in report and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    loaded = reproduce.load_grid(grid)
+    results = {(run, BUDGET): reproduce.saved_results(loaded, run)[BUDGET] for run in runs}
+    cells = reproduce._cells(loaded, runs, results)
+    assert reproduce._curves(cells, "diagnostics.mean_q") == {"bicnet": ([EVERY, BUDGET], [[1.0, 2.0], [3.0, 5.0]])}
+    # a step where a seed has no value (a tactic of units the combat lacks) is left out
+    assert reproduce._curves(cells, "tactics.collisions") == {"bicnet": ([EVERY], [[0.5], [1.5]])}
+
+
+@pytest.mark.parametrize("curve, message", [("mean_q", "'mean_q' must be diagnostics.NAME or tactics.NAME"),
+                                            ("tactics.colisions", "unknown tactic 'colisions'; tactics: ")])
+def test_a_curve_the_evaluations_have_not_is_refused(tmp_path, capsys, curve, message):
+    grid = write_grid(tmp_path, GRID.replace("[config]", f'curves = ["{curve}"]\n[config]'))
+    assert cli.main(["reproduce", str(grid), "--list", "--runs-dir", str(tmp_path / "runs")]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "experiments" / "grids").glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_every_shipped_grid_loads_and_its_runs_are_valid(path, tmp_path):
+    grid = reproduce.load_grid(path)
+    runs = grid.runs(tmp_path)
+    assert len(runs) == len(grid.combats) * len(grid.models) * len(grid.variants) * len(grid.seeds)
+    assert grid.results.is_relative_to(Path(__file__).parents[1] / "docs")  # results are committed, in docs/
 
 
 def test_the_t_interval_and_the_schedule():
