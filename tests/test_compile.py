@@ -13,6 +13,7 @@ import json
 
 import pytest
 import torch
+from tolerances import assert_float32_close
 from torch._dynamo.utils import counters
 
 from bicnet import algorithm, cli
@@ -20,7 +21,6 @@ from bicnet.agent import build_learner
 from bicnet.config import TrainConfig
 from combat.env import CombatEnv
 from experiments.bench import _minibatch, bench_train
-from tests.tolerances import assert_float32_close
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -18,7 +18,7 @@ from bicnet import algorithm, cli
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, held_out_test
-from experiments.train import SerialTrainer, checkpoint_payload, train
+from experiments.train import SerialTrainer, checkpoint_payload, iterate, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -492,25 +492,32 @@ LEARN_STEPS = 20_000
 @pytest.mark.learning
 @pytest.mark.slow(184)
 def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
-    """The default config on 3m_vs_1sz: 20,000 env steps (4,752 updates) take the greedy policy from
-    losing every game to winning most of them, where random actions and the plain scripts win none
-    (random: 0.00 over 306 games; `bicnet eval --table easy`: 0.00). Winning needs kiting.
+    """The default config on 3m_vs_1sz: within 20,000 env steps (4,752 updates) the greedy policy goes
+    from losing every game to winning most of them, where random actions and the plain scripts win
+    none (random: 0.00 over 306 games; `bicnet eval --table easy`: 0.00). Winning needs kiting.
 
     Measured (seed 0, evaluations of 100 games every 4,000 steps): 0.00, 0.16, 0.00, 0.63, 0.88;
-    about 75 s on one free core. The assertion is on the best evaluation, >= 0.5: the step at which
-    DDPG takes off is sensitive to float rounding (a change that only reordered the actor's backward
-    pass moved it by 4,000 steps), so a platform may reach it one evaluation later.
+    about 75 s on one free core. The assertion is on the first evaluation >= 0.5, where the run stops
+    (at 16,000 steps here): the step at which DDPG takes off is sensitive to float rounding (a change
+    that only reordered the actor's backward pass moved it by 4,000 steps), so a platform may reach it
+    one evaluation later, and the budget leaves it that.
     """
     cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "total_steps": LEARN_STEPS, "eval_every": 4_000,
                             "checkpoint_every": LEARN_STEPS, "eval_episodes": 100, "test_episodes": 100, "seed": 0,
                             "run_dir": str(tmp_path)})
-    untrained = evaluate_policy(SerialTrainer(cfg).learner.delivered, cfg, 100)
-    trainer = train(cfg, progress=False)
-    assert trainer.learner.updates == 4_752  # from 1,000 stored transitions on: 2,376 batched steps x 2
-    assert [e["env_steps"] for e in trainer.evaluations] == [4_000, 8_000, 12_000, 16_000, 20_000]
+    trainer = SerialTrainer(cfg)
+    untrained = evaluate_policy(trainer.learner.delivered, cfg, 100)
+    for _, evaluation in iterate(trainer, tmp_path, LEARN_STEPS):  # the serial trainer's own loop
+        if evaluation is not None and evaluation["win_rate"] >= 0.5:
+            break
+    rates = [e["win_rate"] for e in trainer.evaluations]
     assert untrained == 0.0
-    assert max(e["win_rate"] for e in trainer.evaluations) >= 0.5, trainer.evaluations
-    assert trainer.test["best"]["test_win_rate"] >= 0.4, trainer.test  # and on games it was not chosen on
+    assert rates[-1] >= 0.5 and max(rates[:-1], default=0.0) < 0.5, trainer.evaluations
+    assert [e["env_steps"] for e in trainer.evaluations] == list(range(4_000, trainer.env_steps + 1, 4_000))
+    # from 1,000 stored transitions on, 2 updates per batched step of 8 combats
+    assert trainer.learner.updates == 2 * ((trainer.env_steps - 1_000) // 8 + 1)
+    test = held_out_test(cfg, trainer.learner.delivered, trainer.evaluations[-1], trainer.best, tmp_path)
+    assert test["best"]["test_win_rate"] >= 0.4, test  # and on games it was not chosen on
 
 
 @pytest.mark.slow(4)
