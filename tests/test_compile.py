@@ -22,7 +22,9 @@ from bicnet.config import TrainConfig
 from combat.env import CombatEnv
 from experiments.bench import _minibatch, bench_train
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
+# one worker traces the graphs once for all of them (the resume test's compiled case too): the
+# shapes are those of tests/test_train.py's tiny runs (3m_vs_1sz, hidden 16, batch 8)
+pytestmark = [pytest.mark.usefixtures("one_torch_thread"), pytest.mark.xdist_group("compile")]
 
 
 @pytest.fixture(autouse=True)
@@ -34,7 +36,7 @@ def _learner(compile: bool, model: str, seed: int = 0, **extra):
     cfg = TrainConfig(scenario="3m_vs_1sz", model=model, hidden=16, compile=compile, **extra)
     env = CombatEnv(cfg.scenario, 16, seed=0)
     torch.manual_seed(seed)
-    return build_learner(cfg, env), _minibatch(env, 32)
+    return build_learner(cfg, env), _minibatch(env, 8)
 
 
 def _flat(state, prefix=""):

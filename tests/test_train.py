@@ -97,7 +97,8 @@ STABILISERS = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2, "pol
                                           ("bicnet", {"circular_angle": True}), ("bicnet", {"n_step": 3}),
                                           ("bicnet", {"param_noise": 0.1, "param_noise_every": 5}),
                                           ("bicnet", {"decision_noise": 0.1, "decision_noise_every": 5}),
-                                          ("bicnet", {"compile": True})],
+                                          pytest.param("bicnet", {"compile": True},
+                                                       marks=pytest.mark.xdist_group("compile"))],
                          ids=["bicnet", "gmezo", "stabilisers", "circular", "nstep", "paramnoise", "decisionnoise",
                               "compiled"])
 def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monkeypatch, model, extra):
