@@ -36,6 +36,18 @@ def build_learner(cfg, env: CombatEnv) -> Learner:
                    decisions=space.decisions if cfg.executed_decisions and not cfg.stochastic_attack else None)
 
 
+def load_learner(checkpoint: str) -> tuple[Learner, object, dict]:
+    """``(learner, cfg, state)`` of a training checkpoint (``bicnet train --serial``'s checkpoint.pt):
+    its actor, critic and their targets as trained, the run's config, and the rest of its state."""
+    from bicnet.checkpoint import load_checkpoint
+
+    payload = load_checkpoint(checkpoint)
+    cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), payload["config"])
+    learner = build_learner(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
+    learner.load_state_dict(payload["state"]["learner"])
+    return learner, cfg, payload["state"]
+
+
 def build_policy(cfg, env: CombatEnv) -> Policy:
     """The actor network of ``cfg`` for ``env``'s team, alone (no critic, no optimiser): what actors
     and evaluators load published weights into."""

@@ -22,9 +22,7 @@ import sys
 import numpy as np
 import torch
 
-from bicnet import config as cfgmod
-from bicnet.agent import build_env, build_learner
-from bicnet.checkpoint import load_checkpoint
+from bicnet.agent import build_env, load_learner
 from bicnet.decision_noise import decision_noise
 from bicnet.exploration import action_noise_sigma, explore
 from bicnet.noise import OUNoise
@@ -150,22 +148,14 @@ def _pushed_by(noise, act):
     return pushed
 
 
-def load(checkpoint: str):
-    """``(learner, cfg, env_steps, weight noise state or None)`` of a training checkpoint."""
-    payload = load_checkpoint(checkpoint)
-    cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), payload["config"])
-    learner = build_learner(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
-    learner.load_state_dict(payload["state"]["learner"])
-    return learner, cfg, int(payload["state"]["env_steps"]), payload["state"].get("param_noise")
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.retreat_probe", description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", help="a checkpoint.pt of bicnet train --serial")
     parser.add_argument("--games", type=int, default=100, help="greedy games per measurement")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    learner, cfg, env_steps, weight_noise = load(args.checkpoint)
+    learner, cfg, state = load_learner(args.checkpoint)
+    env_steps, weight_noise = int(state["env_steps"]), state.get("param_noise")
     print(f"{args.checkpoint}: {cfg.model} on {cfg.scenario}, {env_steps:,} env steps")
     print(f"  the actor alone: win rate {win_rate(learner, cfg, args.games, None):.2f}")
     for share in SHARES:
