@@ -875,7 +875,8 @@ def _transfers(grid: Grid, runs: list[Run], results: dict) -> list[str]:
                 if not tested:
                     continue
                 builtin = sum(t["builtin_win_rate"] for t in tested) / len(tested)
-                there = f"{sum(direct) / len(direct):.2f} ({len(direct)} seeds)" if direct else "-"
+                there = (f"{sum(direct) / len(direct):.2f} ({len(direct)} seed{'s' if len(direct) > 1 else ''})"
+                         if direct else "-")
                 rates = [t["final_test_win_rate"] for t in tested]
                 lines.append(f"| {source} | {target} | {label} | {len(tested)} | {_with_interval(rates)} | {there} | "
                              f"{builtin:.2f} |")
