@@ -58,7 +58,8 @@ def plot_bands(curves: Mapping[str, tuple[Sequence[int], Sequence[Sequence[float
     fig, ax = _figure()
     for label, (steps, rates) in curves.items():
         rates = np.asarray(rates, float).reshape(-1, len(steps))
-        (line,) = ax.plot(steps, rates.mean(axis=0), "o-", ms=3, label=f"{label} ({len(rates)} seed{'s' if len(rates) > 1 else ''})")
+        seeds = f"{len(rates)} seed{'s' if len(rates) > 1 else ''}"
+        (line,) = ax.plot(steps, rates.mean(axis=0), "o-", ms=3, label=f"{label} ({seeds})")
         ax.fill_between(steps, rates.min(axis=0), rates.max(axis=0), color=line.get_color(), alpha=0.2, lw=0)
     if baseline is not None:
         ax.axhline(baseline, color="grey", ls="--", lw=1, label=baseline_label)
