@@ -137,8 +137,9 @@ def bench_train(scenario: str = "5m_vs_5m", steps: int = 100_000, chunk: int = 2
     paths = {"eager": False, "compiled": True}
     runs = {}
     for name, compiled in paths.items():
-        cfg = cfgmod.TrainConfig(**{**changes, "scenario": scenario, "model": model, "seed": seed, "total_steps": steps,
-                                    "compile": compiled, "run_dir": str(Path(run_dir) / name)})
+        cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), {  # checked: a bad scenario or model is named
+            **changes, "scenario": scenario, "model": model, "seed": seed, "total_steps": steps, "compile": compiled,
+            "run_dir": str(Path(run_dir) / name)}, source="bicnet bench train")
         Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
         trainer = SerialTrainer(cfg)
         runs[name] = {"trainer": trainer, "loop": iterate(trainer, Path(cfg.run_dir), steps), "seconds": 0.0,

@@ -103,3 +103,13 @@ def test_bench_train_runs_the_eager_and_the_compiled_run_to_the_same_step(tmp_pa
         assert (tmp_path / name / "test.json").exists()
     assert r["speedup"] == pytest.approx(r["eager"]["seconds"] / r["compiled"]["seconds"])
     assert 0 <= r["builtin_test_win_rate"] <= 1
+
+
+@pytest.mark.parametrize("flags, message", [(["--model", "fooo"], "key 'model' must be one of 'bicnet'"),
+                                            (["--scenario", "5m_vs_55m"], "unknown scenario '5m_vs_55m'"),
+                                            (["--steps", "0"], "--steps must be a positive integer, got 0")])
+def test_bench_train_refuses_a_bad_setting_naming_it(tmp_path, capsys, flags, message):
+    assert cli.main(["bench", "train", "--run-dir", str(tmp_path), *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bicnet bench: error: ") and message in err, err
+    assert not list(tmp_path.iterdir())  # no run was started
