@@ -49,7 +49,8 @@ def test_the_hidden_vector_is_the_input_of_the_critics_output_layer():
     q = learner.critic(obs, torch.as_tensor(learner.act(env.observe(), env.alive)), alive)
     hidden, out = seen[-1]
     assert hidden.shape == (2, 3, 8)
-    np.testing.assert_array_equal(out.squeeze(-1).detach().numpy(), q.detach().numpy())  # the Q itself
+    # exact: one forward pass, the hooked layer's output is the very tensor the critic returns as Q
+    np.testing.assert_array_equal(out.squeeze(-1).detach().numpy(), q.detach().numpy())
 
 
 def test_a_team_of_several_unit_types_and_a_bad_step_count_are_refused(tmp_path, capsys):
