@@ -787,31 +787,42 @@ def report(grid: Grid, runs_root: Path) -> list[Path]:
     """The grid's Markdown report and a PNG per combat, from its result files alone; the files written."""
     from bicnet.plots import plot_bands  # matplotlib: only for the report
 
-    runs = grid.runs(runs_root)
-    results = {(run, budget): result for run in runs for budget, result in saved_results(grid, run).items()}
-    lines = _report_head(grid, runs, results) + _summary(grid, runs, results) + _transfers(grid, runs, results)
+    runs, results = grid_results(grid, runs_root)
+    lines = _report_head(grid, runs, results) + _summary(grid, runs, results) + transfer_lines(grid, runs, results)
     written = [grid.report]
     for combat in dict.fromkeys(run.combat for run in runs):
-        cells = _cells(grid, [r for r in runs if r.combat == combat], results)
+        cells = cell_results(grid, [r for r in runs if r.combat == combat], results)
         lines += _combat_section(grid, combat, cells)
-        curves = _curves(cells)
+        curves = curves_of(cells)
         if curves:
-            png = grid.report.with_name(f"{grid.report.stem}-{combat}.png")
-            baseline = _builtin(cells)
+            png = figure_path(grid, combat)
+            baseline = builtin_rate(cells)
             plot_bands(curves, png, f"{combat}: mean and range over seeds", baseline=baseline,
                        baseline_label="built-in AI (held-out games)")
             lines += [f"![{combat}]({png.name})", ""]
             written.append(png)
         for quantity in grid.curves.get(combat, ()):
-            curves = _curves(cells, quantity)
+            curves = curves_of(cells, quantity)
             if curves:
-                png = grid.report.with_name(f"{grid.report.stem}-{combat}-{quantity.replace('.', '-')}.png")
+                png = figure_path(grid, combat, quantity)
                 plot_bands(curves, png, f"{combat}: {quantity}, mean and range over seeds", ylabel=quantity)
                 lines += [f"![{combat}: {quantity}]({png.name})", ""]
                 written.append(png)
     lines += _unfinished(grid, runs, results)
     grid.report.write_text("\n".join(lines).rstrip() + "\n")
     return written
+
+
+def figure_path(grid: Grid, combat: str, quantity: str = "win_rate") -> Path:
+    """The report's PNG of a combat's curves of ``quantity`` (``evaluation_value``)."""
+    suffix = "" if quantity == "win_rate" else "-" + quantity.replace(".", "-")
+    return grid.report.with_name(f"{grid.report.stem}-{combat}{suffix}.png")
+
+
+def grid_results(grid: Grid, runs_root: Path) -> tuple[list[Run], dict[tuple[Run, int], dict]]:
+    """The grid's runs and its finished results, keyed by (run, budget)."""
+    runs = grid.runs(runs_root)
+    return runs, {(run, budget): result for run in runs for budget, result in saved_results(grid, run).items()}
 
 
 def _report_head(grid: Grid, runs: list[Run], results: dict) -> list[str]:
@@ -842,17 +853,17 @@ def _summary(grid: Grid, runs: list[Run], results: dict) -> list[str]:
         row = []
         for label in labels:
             cell = [run for run in runs if run.combat == combat and run.label == label]
-            finals = [_final(results[run, budget]) for run in cell if (run, budget) in results]
+            finals = [final_rate(results[run, budget]) for run in cell if (run, budget) in results]
             text = f"{sum(finals) / len(finals):.2f}" if finals else "-"
             if finals and len(finals) < len(cell):
                 text += f" [{len(finals)} of {len(cell)} seeds]"
             paper = grid.paper.get(combat, {}).get(cell[0].model)
-            row.append(text + ("" if paper is None else f" (paper {_rate(paper)})"))
+            row.append(text + ("" if paper is None else f" (paper {rate_text(paper)})"))
         lines.append(f"| {combat} | " + " | ".join(row) + " |")
     return lines + [""]
 
 
-def _transfers(grid: Grid, runs: list[Run], results: dict) -> list[str]:
+def transfer_lines(grid: Grid, runs: list[Run], results: dict) -> list[str]:
     """Train small, test large: per ``[transfer]`` pair and label, the final policies on the other
     combat, beside the runs trained there (the same held-out games) and the built-in AI on them."""
     if not grid.transfer:
@@ -868,7 +879,7 @@ def _transfers(grid: Grid, runs: list[Run], results: dict) -> list[str]:
                            if run.combat == source and run.label == label and (run, budget) in results
                            and target in results[run, budget].get("transfer", {})]
                 tested = [t for t in entries if "cannot" not in t]
-                direct = [_final(results[run, budget]) for run in runs if run.combat == target
+                direct = [final_rate(results[run, budget]) for run in runs if run.combat == target
                           and run.label == label and (run, budget) in results]
                 if entries and not tested:
                     lines.append(f"| {source} | {target} | {label} | - | cannot: {entries[0]['cannot']} | - | - |")
@@ -878,21 +889,21 @@ def _transfers(grid: Grid, runs: list[Run], results: dict) -> list[str]:
                 there = (f"{sum(direct) / len(direct):.2f} ({len(direct)} seed{'s' if len(direct) > 1 else ''})"
                          if direct else "-")
                 rates = [t["final_test_win_rate"] for t in tested]
-                lines.append(f"| {source} | {target} | {label} | {len(tested)} | {_with_interval(rates)} | {there} | "
+                lines.append(f"| {source} | {target} | {label} | {len(tested)} | {with_interval(rates)} | {there} | "
                              f"{builtin:.2f} |")
     return lines + [""]
 
 
-def _final(result: dict) -> float:
+def final_rate(result: dict) -> float:
     return result["test"]["final"]["test_win_rate"]
 
 
-def _rate(value: float) -> str:
+def rate_text(value: float) -> str:
     """A win rate with two decimals, or three where two would round it to 0.00 (the paper's FC, .001)."""
     return f"{value:.3f}" if 0 < value < 0.005 else f"{value:.2f}"
 
 
-def _cells(grid: Grid, runs: list[Run], results: dict) -> dict[tuple[str, str, int], list[dict]]:
+def cell_results(grid: Grid, runs: list[Run], results: dict) -> dict[tuple[str, str, int], list[dict]]:
     """Per (label, model, budget), the finished results over seeds."""
     cells: dict[tuple[str, str, int], list[dict]] = {}
     for run in runs:
@@ -904,40 +915,45 @@ def _cells(grid: Grid, runs: list[Run], results: dict) -> dict[tuple[str, str, i
 
 
 def _combat_section(grid: Grid, combat: str, cells: dict) -> list[str]:
-    builtin = _builtin(cells)
+    builtin = builtin_rate(cells)
     lines = [f"## {combat}", ""]
     if builtin is not None:
         lines += [f"The built-in AI on the same held-out games: {builtin:.2f}.", ""]
-    lines += ["| model | budget | seeds | final, mean [95 % interval] | best kept, mean | paper | each seed's final |",
+    return lines + combat_table(grid, combat, cells)
+
+
+def combat_table(grid: Grid, combat: str, cells: dict) -> list[str]:
+    """A combat's table: per label and budget, the held-out finals over seeds, the best kept, the paper's."""
+    lines = ["| model | budget | seeds | final, mean [95 % interval] | best kept, mean | paper | each seed's final |",
               "|---|---|---|---|---|---|---|"]
     for (label, model, budget), results in cells.items():
         paper = grid.paper.get(combat, {}).get(model)
-        paper_text = "-" if paper is None else _rate(paper)
+        paper_text = "-" if paper is None else rate_text(paper)
         seeds = f"{len(results)} of {len(grid.seeds)}"
         if not results:
             lines.append(f"| {label} | {budget:,} | {seeds} | - | - | {paper_text} | - |")
             continue
-        finals = [_final(r) for r in results]
+        finals = [final_rate(r) for r in results]
         best = [r["test"]["best"]["test_win_rate"] for r in results]
         each = " ".join(f"{f:.2f}" for f in finals)
-        lines.append(f"| {label} | {budget:,} | {seeds} | {_with_interval(finals)} | "
+        lines.append(f"| {label} | {budget:,} | {seeds} | {with_interval(finals)} | "
                      f"{runs_table.mean_interval(best)[0]:.2f} | {paper_text} | {each} |")
     return lines + [""]
 
 
-def _with_interval(values: list[float]) -> str:
+def with_interval(values: list[float]) -> str:
     mean, half = runs_table.mean_interval(values)
     if half is None:
         return f"{mean:.2f} (one seed)"
     return f"**{mean:.2f}** [{max(0.0, mean - half):.2f}, {min(1.0, mean + half):.2f}]"
 
 
-def _builtin(cells: dict) -> float | None:
+def builtin_rate(cells: dict) -> float | None:
     rates = [r["test"]["builtin_win_rate"] for results in cells.values() for r in results]
     return sum(rates) / len(rates) if rates else None
 
 
-def _value(evaluation: dict, quantity: str) -> float | None:
+def evaluation_value(evaluation: dict, quantity: str) -> float | None:
     """An evaluation's ``win_rate``, or its ``diagnostics.NAME`` / ``tactics.NAME`` (None where it has none)."""
     if quantity == "win_rate":
         return evaluation["win_rate"]
@@ -945,15 +961,16 @@ def _value(evaluation: dict, quantity: str) -> float | None:
     return (evaluation.get(part) or {}).get(key)
 
 
-def _curves(cells: dict, quantity: str = "win_rate") -> dict[str, tuple[list[int], list[list[float]]]]:
-    """Per label, the evaluations' ``quantity`` (``_value``) at its largest budget with finished runs,
+def curves_of(cells: dict, quantity: str = "win_rate") -> dict[str, tuple[list[int], list[list[float]]]]:
+    """Per label, the evaluations' ``quantity`` (``evaluation_value``) at its largest budget with finished runs,
     on the steps where every seed has a value."""
     curves = {}
     for (label, _, _), results in sorted(cells.items(), key=lambda item: -item[0][2]):
         if label in curves or not results:
             continue
-        series = [{e["env_steps"]: _value(e, quantity) for e in runs_table.scheduled(r["evaluations"], r["config"])
-                   if _value(e, quantity) is not None} for r in results]
+        series = [{e["env_steps"]: evaluation_value(e, quantity)
+                   for e in runs_table.scheduled(r["evaluations"], r["config"])
+                   if evaluation_value(e, quantity) is not None} for r in results]
         steps = sorted(set.intersection(*(set(s) for s in series)))
         if steps:
             curves[label] = (steps, [[s[step] for step in steps] for s in series])
@@ -974,7 +991,8 @@ def _unfinished(grid: Grid, runs: list[Run], results: dict) -> list[str]:
 
 # ---------------------------------------------------------------------- the command
 def add_arguments(p) -> None:
-    p.add_argument("grid", metavar="GRID.toml", help="the grid file (experiments/grids/*.toml; docs/reproduce.md)")
+    p.add_argument("grid", metavar="GRID.toml", nargs="?", help="the grid file (experiments/grids/*.toml; "
+                   "docs/reproduce.md); left out with --report: every grid of the paper and docs/paper.md")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process and one torch thread each "
                    "(default: 1; 2 on a 2-core machine)")
     p.add_argument("--runs-dir", default="runs", metavar="DIR",
@@ -991,8 +1009,17 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     if args.jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
-    grid = load_grid(args.grid)
     runs_root = output_dir(args.runs_dir, "--runs-dir")
+    if args.grid is None:
+        if not args.report:
+            raise ValueError("name the grid to run (GRID.toml: experiments/grids/), or --report alone for every grid "
+                             "of the paper and docs/paper.md")
+        from experiments import paper
+
+        for path in paper.render(runs_root):
+            print(path)
+        return 0
+    grid = load_grid(args.grid)
     runs = grid.runs(runs_root, {"compile": True} if args.compile else None)
     if args.report:
         output_dir(grid.report.parent, f"{grid.path}: report").mkdir(parents=True, exist_ok=True)

@@ -388,10 +388,10 @@ def test_the_report_draws_the_curves_the_grid_names(tmp_path):
         assert f"]({png.name})" in report and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     loaded = reproduce.load_grid(grid)
     results = {(run, BUDGET): reproduce.saved_results(loaded, run)[BUDGET] for run in runs}
-    cells = reproduce._cells(loaded, runs, results)
-    assert reproduce._curves(cells, "diagnostics.mean_q") == {"bicnet": ([EVERY, BUDGET], [[1.0, 2.0], [3.0, 5.0]])}
+    cells = reproduce.cell_results(loaded, runs, results)
+    assert reproduce.curves_of(cells, "diagnostics.mean_q") == {"bicnet": ([EVERY, BUDGET], [[1.0, 2.0], [3.0, 5.0]])}
     # a step where a seed has no value (a tactic of units the combat lacks) is left out
-    assert reproduce._curves(cells, "tactics.collisions") == {"bicnet": ([EVERY], [[0.5], [1.5]])}
+    assert reproduce.curves_of(cells, "tactics.collisions") == {"bicnet": ([EVERY], [[0.5], [1.5]])}
 
 
 @pytest.mark.parametrize("curve, message", [("mean_q", "'mean_q' must be diagnostics.NAME or tactics.NAME"),
@@ -420,3 +420,55 @@ def test_the_t_interval_and_the_schedule():
     evaluations = [{"env_steps": s} for s in (96, 100, 192, 196, 384)]
     kept = runs_table.scheduled(evaluations, {"eval_every": 96, "num_envs": 4})
     assert [e["env_steps"] for e in kept] == [96, 192, 384]
+
+
+# ---------------------------------------------------------------------- docs/paper.md
+def test_the_paper_page_puts_each_grid_beside_the_papers_numbers(tmp_path):
+    """``bicnet reproduce --report``'s page from fake result files of a Table 1 and a tactics grid: the
+    means with their intervals beside the paper's and the rule-based columns, the goals counted on what
+    finished, Figure 3's first evaluations above the built-in AI, the tactic metrics first and last."""
+    from experiments import paper
+
+    table1 = write_grid(tmp_path / "t1", GRID.replace('combats = ["3m_vs_1sz"]', 'combats = ["10m_vs_13z", "5m_vs_5m"]')
+                        .replace('models = ["bicnet"]', 'models = ["bicnet", "commnet"]')
+                        + '\n[paper]\nsource = "Table 1"\n10m_vs_13z = {bicnet = 0.64, commnet = 0.44}\n'
+                        '5m_vs_5m = {bicnet = 0.92, commnet = 0.95}\n')
+    tactics = write_grid(tmp_path / "tac", GRID.replace("[config]", 'curves = ["tactics.collision_rate"]\n[config]'))
+    runs = {(r.combat, r.model, r.seed): r for r in reproduce.load_grid(table1).runs(tmp_path / "runs")}
+    for key, curve in {("10m_vs_13z", "bicnet", 0): [0.2, 0.7], ("10m_vs_13z", "bicnet", 1): [0.6, 0.8],
+                       ("10m_vs_13z", "commnet", 0): [0.1, 0.3], ("5m_vs_5m", "bicnet", 0): [0.5, 0.5],
+                       ("5m_vs_5m", "commnet", 0): [0.6, 0.96]}.items():
+        result = fake_result(runs[key], curve, final=curve[-1], best=max(curve))
+        runs_table.write_result(result, tmp_path / "t1" / "results")
+    tactic_runs = reproduce.load_grid(tactics).runs(tmp_path / "runs")
+    for run, collisions in zip(tactic_runs, ([0.4, 0.1], [0.2, 0.1]), strict=True):
+        result = fake_result(run, [0.5, 1.0], final=1.0, best=1.0)
+        for evaluation, rate in zip(result["evaluations"], collisions, strict=True):
+            evaluation["tactics"] = {"collision_rate": rate}
+        runs_table.write_result(result, tmp_path / "tac" / "results")
+    rules = tmp_path / "rules.json"
+    rules.write_text(json.dumps({"results": [{"scenario": "10m_vs_13z", "policy": "builtin", "win_rate": 0.49,
+                                              "paper": 0.55}]}))
+    out = tmp_path / "docs" / "paper.md"
+    out.parent.mkdir()
+
+    written = paper.render(tmp_path / "runs", out, grids={"table1": table1, "tactics": tactics}, rules=rules,
+                           fig4=tmp_path / "none.json")
+    page = out.read_text()
+    assert out in written and (tmp_path / "t1" / "report" / "tiny.md").exists()  # each grid's report too
+    # mean 0.75, s 0.0707, t(0.975, 1) = 12.71: +- 0.635
+    assert "| 10m_vs_13z | 0.49 / 0.55 | - | - | 0.30 (1) / 0.44 | **0.75** [0.11, 1.00] (2) / 0.64 |" in page, page
+    assert "| 5m_vs_5m | - | - | - | 0.96 (1) / 0.95 | 0.50 (1) / 0.92 |" in page, page
+    assert "at or above the paper's BiCNet: **1 of 2** combats measured (10m_vs_13z)" in page
+    assert "best of the 2 models: **1 of 2** combats with every model measured (10m_vs_13z)" in page
+    # Figure 3: the first evaluation at or above the built-in AI's held-out 0.25, each seed
+    assert f"| bicnet | 2 | {BUDGET:,}, {EVERY:,} |" in page and f"| commnet | 1 | {BUDGET:,} |" in page, page
+    assert (tmp_path / "docs" / "paper-fig3.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    row = "| Figure 6 | 3m_vs_1sz | 2 of 2 | **1.00** [1.00, 1.00] | tactics.collision_rate | 0.30 | 0.10 |"
+    assert row in page, page
+    assert "Not measured: `python -m experiments.critic_embedding" in page  # no Figure 4 result: said, not faked
+
+
+def test_reproduce_without_a_grid_only_reports(capsys):
+    assert cli.main(["reproduce"]) == 2
+    assert "name the grid to run" in capsys.readouterr().err
