@@ -67,7 +67,8 @@ def _head(found: dict, out: Path) -> list[str]:
             "Peng et al. (2017), *Multiagent Bidirectionally-Coordinated Nets*, against this repository's simulator "
             "and learner. Rendered by `bicnet reproduce --report` from the committed result files of the grids "
             f"(runs finished: {counts}); each grid's own report has every run. Our win rates are greedy, on held-out "
-            "games of our simulator against its built-in AI; the paper's are 100 games in StarCraft.", ""]
+            "games of our simulator against its built-in AI; the paper's are 100 games in StarCraft. Where ours fall "
+            "short of the paper's, [training.md](training.md) has what was measured about why.", ""]
 
 
 def _table1(grid, runs, results, *, out: Path, rules: Path) -> list[str]:
@@ -99,7 +100,35 @@ def _table1(grid, runs, results, *, out: Path, rules: Path) -> list[str]:
             ours = reproduce.with_interval(finals).replace(" (one seed)", "")
             row.append(f"{ours} ({len(finals)}) / {paper_text}")
         lines.append("| " + " | ".join(row) + " |")
-    return lines + [""] + _goals(grid, means, models) + reproduce.transfer_lines(grid, runs, results)
+    return (lines + [""] + _goals(grid, means, models) + _steadiness(grid, runs, results, models)
+            + reproduce.transfer_lines(grid, runs, results))
+
+
+def _steadiness(grid, runs, results, models: list[str]) -> list[str]:
+    """How much a final figure is a draw: per combat and model, the lowest and highest greedy
+    evaluation over the last half of training (each a mean over the seeds), and the best kept
+    policy's held-out rate beside the final one's."""
+    budget = grid.budgets[-1]
+    lines = [f"How steady the learned policies are: the lowest - highest greedy evaluation over the last half of "
+             f"training (from {budget // 2:,} env steps on), then the held-out rate of the final / the best kept "
+             "policy; means over the finished seeds. Where the range is wide, the final figure above is a draw "
+             "from an oscillation, and the best kept policy shows what the run reached.", "",
+             "| combat | " + " | ".join(MODEL_NAMES[m] for m in models) + " |", "|---" * (len(models) + 1) + "|"]
+    for combat in (reproduce.combat_name(c) for c in grid.combats):
+        row = []
+        for model in models:
+            finished = [results[r, budget] for r in runs if r.combat == combat and r.label == model
+                        and (r, budget) in results]
+            if not finished:
+                row.append("-")
+                continue
+            late = [[e["win_rate"] for e in _evaluations(r) if e["env_steps"] > budget // 2] for r in finished]
+            low, high = statistics.fmean(min(v) for v in late), statistics.fmean(max(v) for v in late)
+            final = statistics.fmean(reproduce.final_rate(r) for r in finished)
+            best = statistics.fmean(r["test"]["best"]["test_win_rate"] for r in finished)
+            row.append(f"{low:.2f} - {high:.2f}; {final:.2f} / {best:.2f}")
+        lines.append(f"| {combat} | " + " | ".join(row) + " |")
+    return lines + [""]
 
 
 def _goals(grid, means: dict, models: list[str]) -> list[str]:

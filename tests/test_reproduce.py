@@ -461,6 +461,8 @@ def test_the_paper_page_puts_each_grid_beside_the_papers_numbers(tmp_path):
     assert "| 5m_vs_5m | - | - | - | 0.96 (1) / 0.95 | 0.50 (1) / 0.92 |" in page, page
     assert "at or above the paper's BiCNet: **1 of 2** combats measured (10m_vs_13z)" in page
     assert "best of the 2 models: **1 of 2** combats with every model measured (10m_vs_13z)" in page
+    # the last half's evaluations (one each here: 0.7 and 0.8), the final / best kept tests
+    assert "| 10m_vs_13z | 0.30 - 0.30; 0.30 / 0.30 | 0.75 - 0.75; 0.75 / 0.75 |" in page, page
     # Figure 3: the first evaluation at or above the built-in AI's held-out 0.25, each seed
     assert f"| bicnet | 2 | {BUDGET:,}, {EVERY:,} |" in page and f"| commnet | 1 | {BUDGET:,} |" in page, page
     assert (tmp_path / "docs" / "paper-fig3.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
