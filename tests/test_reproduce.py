@@ -330,6 +330,18 @@ def test_how_a_run_is_computed_is_no_difference_of_config(tmp_path):
     assert reproduce.config_differences({**saved, "hidden": 32}, compiled.cfg) == ["hidden 32 (the grid: 16)"]
 
 
+def test_a_larger_budget_is_no_difference_unless_the_learning_rates_decay_over_it(tmp_path):
+    grown = reproduce.load_grid(write_grid(tmp_path, GRID.replace(f"budget = {BUDGET}", f"budget = [{BUDGET}, 1536]")))
+    run = grown.runs(tmp_path / "runs")[0]
+    assert run.cfg.total_steps == 1536
+    saved = {**cfgmod.to_dict(run.cfg), "total_steps": BUDGET}  # a run of the grid before it grew
+    assert reproduce.config_differences(saved, run.cfg) == []  # total_steps sets nothing else
+    decaying = reproduce.load_grid(write_grid(tmp_path, GRID.replace(f"budget = {BUDGET}", "budget = [768, 1536]")
+                                              .replace("[config]", "[config]\nlr_final = 0.5"))).runs(tmp_path / "r")[0]
+    saved = {**cfgmod.to_dict(decaying.cfg), "total_steps": BUDGET}
+    assert reproduce.config_differences(saved, decaying.cfg) == [f"total_steps {BUDGET} (the grid: 1536)"]
+
+
 # ---------------------------------------------------------------------- the report, from result files alone
 def fake_result(run, curve: list[float], *, final: float, best: float, extra: dict | None = None) -> dict:
     """A finished run's result file as reproduce writes it, with ``curve`` evaluated every EVERY steps."""
