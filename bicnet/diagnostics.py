@@ -6,7 +6,8 @@
   decisions near the greedy threshold (|p - 0.5| < 0.1: a small change of weights flips them), the
   share of saturated entries (|pre-sigmoid| > 4: no gradient reaches them), the attack share;
 - ``flip_share``: the share of (state, agent) attack decisions that changed since the last
-  evaluation, on the same states;
+  evaluation, on the same states; ``aim_shift``: how far the agents' aimed points moved since then
+  (for an attack the point picks the target, for a move it is where to), the mean in aim radii;
 - ``replay_won_share``: the share of the replay's transitions that come from won episodes;
 - the exploration noise against the action's scale: the OU noise's stationary std as a share of
   each entry's range (``OUNoise.stationary_std``), and the share of agent-steps whose attack decision the noise flipped
@@ -41,19 +42,31 @@ def policy_stats(policy, obs: np.ndarray, alive: np.ndarray, low, high, periodic
             "saturated": float((np.abs(z) > SATURATED).mean()), "mean_abs_logit": float(np.abs(z).mean())}
 
 
+def aimed_points(actions: np.ndarray) -> np.ndarray:
+    """(..., 2): the point each combat action aims at, in aim radii from the agent (combat.actions:
+    ``angle`` times pi radians, ``distance`` times the aim radius)."""
+    angle, distance = np.pi * actions[..., 1], actions[..., 2]
+    return np.stack([distance * np.cos(angle), distance * np.sin(angle)], axis=-1)
+
+
 class DecisionProbe:
-    """A fixed set of states on which the attack decisions of successive policies are compared."""
+    """A fixed set of states on which the actions of successive policies are compared."""
 
     def __init__(self, obs: np.ndarray, alive: np.ndarray):
         self.obs, self.alive = obs, alive
-        self.last: np.ndarray | None = None
+        self.last: np.ndarray | None = None  # the previous call's attack decisions
+        self.last_points: np.ndarray | None = None  # and aimed points
 
-    def flip_share(self, policy) -> float | None:
-        """The share of living agents' attack decisions that differ from the previous call's (None at first)."""
-        attack = policy.act(self.obs, self.alive)[..., 0] > 0.5
-        share = None if self.last is None else float((attack != self.last)[self.alive].mean())
-        self.last = attack
-        return share
+    def changes(self, policy) -> dict[str, float | None]:
+        """Since the previous call (None at the first): ``flip_share``, the share of living agents'
+        attack decisions that differ; ``aim_shift``, the mean distance between their aimed points."""
+        actions = policy.act(self.obs, self.alive)
+        attack, points = actions[..., 0] > 0.5, aimed_points(actions)
+        flips = None if self.last is None else float((attack != self.last)[self.alive].mean())
+        shift = (None if self.last_points is None
+                 else float(np.linalg.norm(points - self.last_points, axis=-1)[self.alive].mean()))
+        self.last, self.last_points = attack, points
+        return {"flip_share": flips, "aim_shift": shift}
 
     @classmethod
     def of_scripted_games(cls, env, policy: str = "builtin", every: int = 4) -> DecisionProbe:

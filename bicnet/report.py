@@ -56,13 +56,18 @@ def evaluation_line(entry: dict) -> str:
         value = d.get(key)
         return "-" if value is None else f"{100 * value:.0f}%"
 
+    def num_plain(key: str) -> str:
+        value = d.get(key)
+        return "-" if value is None else f"{value:.2f}"
+
     def num(key: str) -> str:
         value = d.get(key)
         return "-" if value is None or value != value else f"{value:+.2f}"
 
     return (f"evaluation at {entry['env_steps']:,} env steps: win rate {entry['win_rate']:.2f} | Q {num('mean_q')} "
             f"vs return {num('mean_return')} (bias {num('q_bias')}) | attack {pct('attack_share')}, near 0.5 "
-            f"{pct('near_threshold')}, flipped since last {pct('flip_share')}, saturated {pct('saturated')} | "
+            f"{pct('near_threshold')}, flipped since last {pct('flip_share')}, aim moved {num_plain('aim_shift')}, "
+            f"saturated {pct('saturated')} | "
             f"replay from won games {pct('replay_won_share')} | noise flips {pct('noise_flip_share')} of "
             f"decisions (std {pct('noise_std')} of the range)"
             + (f" | weight noise {pct('param_noise_distance')} of the range, changes {pct('param_noise_changed')} "

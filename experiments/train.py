@@ -102,7 +102,7 @@ class SerialTrainer:
         return {**diagnostics.q_bias(self.learner, games, cfg.gamma, DIAGNOSTIC_GAMES),
                 **diagnostics.policy_stats(self.learner.delivered, probe.obs, probe.alive, space.low, space.high,
                                            self.learner.actor.periodic),
-                "flip_share": probe.flip_share(self.learner.delivered),
+                **probe.changes(self.learner.delivered),
                 "replay_won_share": diagnostics.won_share(self.episodes, len(self.replay)),
                 "noise_flip_share": self.explorer.noise_flip_share(),
                 "noise_std": self.explorer.noise.stationary_std, **self._param_noise_stats()}
@@ -134,7 +134,8 @@ class SerialTrainer:
         return {**self.updates.state_dict(), **self.explorer.state_dict(), "replay": self.replay.state_dict(),
                 "env_steps": self.env_steps, "episodes": self.episodes, "evaluations": self.evaluations,
                 "best_policy": self.best.state_dict(),
-                "probe_decisions": None if self.probe is None else self.probe.last}
+                "probe_decisions": None if self.probe is None else self.probe.last,
+                "probe_points": None if self.probe is None else self.probe.last_points}
 
     def load_state_dict(self, state: dict) -> None:
         self.updates.load_state_dict(state)
@@ -146,6 +147,8 @@ class SerialTrainer:
             self.best.load_state_dict(state["best_policy"], self.cfg)
         if state.get("probe_decisions") is not None:  # the flips go on counting from the saved decisions
             self.decision_probe().last = np.asarray(state["probe_decisions"])
+        if state.get("probe_points") is not None:  # (a checkpoint before aim_shift has none: None next)
+            self.decision_probe().last_points = np.asarray(state["probe_points"])
 
 
 # ---------------------------------------------------------------------- the command

@@ -140,7 +140,7 @@ class Evaluator:
         space = build_env(self.cfg, 1, seed=0, stochastic_attack=False).action_space
         stats = diagnostics.policy_stats(self.policy, self.probe.obs, self.probe.alive, space.low, space.high,
                                          self.policy.periodic)
-        stats["flip_share"] = self.probe.flip_share(self.policy)
+        stats.update(self.probe.changes(self.policy))
         tracker.log_metrics({f"diagnostics/{k}": v for k, v in stats.items()}, step=env_steps)
 
     def _log_tactics(self, tactics: dict[str, float | None], env_steps: int) -> None:

@@ -67,7 +67,8 @@ Training of a multiagent policy on a combat scenario; every metric's step is env
   from won episodes.
 - `diagnostics/` (the evaluator, on fixed states from games of the built-in AI): `attack_share`,
   `near_threshold` (attack decisions within 0.1 of the 0.5 threshold), `flip_share` (decisions
-  changed since the last evaluation), `saturated` (action entries whose pre-sigmoid value is beyond
+  changed since the last evaluation), `aim_shift` (how far the aimed points moved since then, in aim
+  radii), `saturated` (action entries whose pre-sigmoid value is beyond
   +-4), `mean_abs_logit`.
 - `tactics/` (the evaluator, over its greedy games; combat/tactics.py, docs/tactics.md): the paper's
   Figures 6-10 as numbers, each of `combat.tactics.METRICS` that applies to the combat (collisions,

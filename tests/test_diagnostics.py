@@ -45,16 +45,20 @@ def test_policy_stats_count_the_living_agents_decisions():
     assert diagnostics.policy_stats(FixedPolicy(actions), None, alive, LOW, HIGH, periodic)["saturated"] == 0.0
 
 
-def test_the_probe_counts_decisions_that_changed_since_the_last_call():
+def test_the_probe_counts_decisions_that_changed_since_the_last_call_and_how_far_the_aim_moved():
     alive = np.array([[True, True], [True, False]])
     probe = diagnostics.DecisionProbe(np.zeros((2, 2, 1), np.float32), alive)
-    first = np.array([[[0.9], [0.1]], [[0.9], [0.9]]], np.float32)
-    assert probe.flip_share(FixedPolicy(first)) is None  # nothing to compare with yet
+    # act, angle (times pi), distance (aim radii): east at 1, west at 0.5, ...
+    first = np.array([[[0.9, 0.0, 1.0], [0.1, 1.0, 0.5]], [[0.9, 0.5, 1.0], [0.9, 0.0, 1.0]]], np.float32)
+    assert probe.changes(FixedPolicy(first)) == {"flip_share": None, "aim_shift": None}  # nothing to compare yet
     second = first.copy()
     second[0, 1, 0] = 0.8  # one of the three living decisions flips
-    second[1, 1, 0] = 0.1  # a dead agent's does not count
-    assert probe.flip_share(FixedPolicy(second)) == pytest.approx(1 / 3)
-    assert probe.flip_share(FixedPolicy(second)) == 0.0
+    second[0, 0, 1] = -1.0  # east to west at one aim radius: 2 radii apart
+    second[1, 1] = [0.1, 1.0, 0.0]  # a dead agent's decision and aim do not count
+    changes = probe.changes(FixedPolicy(second))
+    assert changes["flip_share"] == pytest.approx(1 / 3)
+    assert changes["aim_shift"] == pytest.approx(2 / 3, abs=1e-6)  # float32 cos(pi) of the angles: 1e-7
+    assert probe.changes(FixedPolicy(second)) == {"flip_share": 0.0, "aim_shift": 0.0}
 
 
 def test_the_probe_of_scripted_games_holds_states_of_every_game():

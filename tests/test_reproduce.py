@@ -47,7 +47,7 @@ checkpoint_every = 32
 updates_per_step = 1
 """
 RUNS = ("3m_vs_1sz-s0", "3m_vs_1sz-s1")
-SINCE_LAST = ("flip_share", "noise_flip_share")  # diagnostics counted since the previous evaluation
+SINCE_LAST = ("flip_share", "aim_shift", "noise_flip_share")  # diagnostics counted since the previous evaluation
 
 
 def write_grid(folder, text: str = GRID):

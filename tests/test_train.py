@@ -125,7 +125,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
     assert a.pop("best_policy")["record"]["env_steps"] == 64
     assert b.pop("best_policy")["record"]["env_steps"] in (32, 64)
     # ... except what counts since the previous evaluation, which the split run had at 32 steps
-    since_last = ("flip_share", "noise_flip_share")
+    since_last = ("flip_share", "aim_shift", "noise_flip_share")
     last_whole, last_resumed = (dict(e, diagnostics=dict(e["diagnostics"])) for e in
                                 (whole.evaluations[-1], resumed.evaluations[-1]))
     for key in since_last:
@@ -133,6 +133,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
     assert last_whole == last_resumed
     assert whole.evaluations[-1]["diagnostics"]["flip_share"] is None  # its first evaluation
     assert resumed.evaluations[-1]["diagnostics"]["flip_share"] is not None  # counted from the saved decisions
+    assert resumed.evaluations[-1]["diagnostics"]["aim_shift"] is not None  # and the saved aimed points
     assert_same(a, b)  # actor, critic, targets, Adam, replay, noise, RNGs, env and combats, episodes
     assert_same_env(whole.env, resumed.env)
     # and the checkpoint the resumed run wrote at its end holds that state
@@ -295,8 +296,8 @@ def test_train_command_writes_the_run(cli_run):
     evaluations = json.loads((run_dir / "evaluations.json").read_text())
     assert [e["env_steps"] for e in evaluations] == [64]
     assert 0.0 <= evaluations[0]["win_rate"] <= 1.0
-    assert {"q_bias", "mean_q", "mean_return", "near_threshold", "flip_share", "saturated", "replay_won_share",
-            "noise_flip_share", "noise_std"} <= set(evaluations[0]["diagnostics"])
+    assert {"q_bias", "mean_q", "mean_return", "near_threshold", "flip_share", "aim_shift", "saturated",
+            "replay_won_share", "noise_flip_share", "noise_std"} <= set(evaluations[0]["diagnostics"])
     assert re.search(r"evaluation at 64 env steps: win rate \d\.\d\d \| Q ", out), out  # and in the output
     cfg = cfgmod.load_toml(run_dir / "config.toml")
     assert (cfg.model, cfg.scenario, cfg.hidden, cfg.num_envs, cfg.run_dir) == ("bicnet", "3m_vs_1sz", 16, 2,
