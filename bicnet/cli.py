@@ -21,7 +21,7 @@ SUBCOMMANDS = {
               "benchmarks: sim (the simulator), learner (update, inference), system (the service)"),
     "train": ("experiments.train", "train BiCNet or a baseline (--serial: in this one process)"),
     "guess": ("experiments.guess", "the paper's guessing game (Table 2): train and test a model"),
-    "reproduce": ("experiments.reproduce",
+    "reproduce": ("experiments.reproduce_cli",
                   "an experiment grid (experiments/grids/*.toml), J runs at a time, resumable; --report: its tables"),
     "replay": ("replay.cli", "the replay server: actors' transitions in, learners' minibatches out (ZeroMQ)"),
     "learner": ("learner.service", "the learner service: trains from the replay server, publishes weights, MLflow"),

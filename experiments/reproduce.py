@@ -1,4 +1,5 @@
-"""``bicnet reproduce GRID.toml``: every run of an experiment grid, J at a time, resumable.
+"""``bicnet reproduce GRID.toml`` (the command: reproduce_cli.py): every run of an experiment grid, J at a
+time, resumable.
 
 A grid file (``experiments/grids/*.toml``, format in docs/reproduce.md) names combats x models x
 seeds (x variants of the config) and one or more budgets of env steps. Each run is a child process
@@ -48,7 +49,6 @@ from rich.live import Live
 from rich.text import Text
 
 from bicnet import config as cfgmod
-from bicnet.outputs import output_dir, output_file
 from bicnet.report import duration
 from experiments import runs_table
 
@@ -551,17 +551,17 @@ def start(run: Run, budget: int, echo) -> Child:
         log.write(f"--- bicnet reproduce, {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(argv)}\n")
     process = supervisor.start(Service("train", argv, env=TRAIN_ENV), wait=False)
     steps = progress(run)
-    echo(f"start {run} to {budget:,} env steps, {_how(run, steps)}; log {run.dir / 'train.log'}")
+    echo(f"start {run} to {budget:,} env steps, {how(run, steps)}; log {run.dir / 'train.log'}")
     return Child(run, budget, supervisor, process, time.monotonic(), steps, steps)
 
 
-def _how(run: Run, steps: int) -> str:
+def how(run: Run, steps: int) -> str:
     if not (run.dir / "checkpoint.pt").exists():
         return "from the start"
     return "resuming from its checkpoint" + (f" (last evaluation at {steps:,})" if steps else "")
 
 
-def _wait_for_old_trainers(runs: list[Run], echo) -> None:
+def wait_for_old_trainers(runs: list[Run], echo) -> None:
     """Wait until no trainer of an earlier, killed reproduce still works in one of these runs'
     folders (on Linux they die with it; elsewhere they may train on to their end)."""
     import psutil
@@ -577,7 +577,7 @@ def _wait_for_old_trainers(runs: list[Run], echo) -> None:
 
 
 @contextlib.contextmanager
-def _grid_lock(folder: Path):
+def grid_lock(folder: Path):
     """One ``bicnet reproduce`` of a grid at a time: the lock is the process's, gone when it dies."""
     import fcntl
 
@@ -990,69 +990,3 @@ def _unfinished(grid: Grid, runs: list[Run], results: dict) -> list[str]:
         where = f"at {steps:,} env steps in the runs folder here" if steps else "not started here"
         lines.append(f"- `{run}` to {budget:,} env steps: {where}")
     return lines + [""]
-
-
-# ---------------------------------------------------------------------- the command
-def add_arguments(p) -> None:
-    p.add_argument("grid", metavar="GRID.toml", nargs="?", help="the grid file (experiments/grids/*.toml; "
-                   "docs/reproduce.md); left out with --report: every grid of the paper and docs/paper.md")
-    p.add_argument("--jobs", type=int, default=1, help="runs at a time, one process and one torch thread each "
-                   "(default: 1; 2 on a 2-core machine)")
-    p.add_argument("--runs-dir", default="runs", metavar="DIR",
-                   help="where the runs go: DIR/GRID/LABEL/COMBAT-sSEED/ (default: runs)")
-    p.add_argument("--compile", action="store_true", help="the runs' updates compiled (config compile: BiCNet's "
-                   "1.3x faster, docs/bench-learner.md; runs and results of either kind resume and count alike)")
-    what = p.add_mutually_exclusive_group()
-    what.add_argument("--report", action="store_true", help="render the grid's Markdown report and PNG figures from "
-                      "its result files (no runs needed) and exit")
-    what.add_argument("--list", "--dry-run", dest="list", action="store_true",
-                      help="list every run, done or what it would do, and exit")
-
-
-def run(args) -> int:
-    if args.jobs < 1:
-        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
-    runs_root = output_dir(args.runs_dir, "--runs-dir")
-    if args.grid is None:
-        if not args.report:
-            raise ValueError("name the grid to run (GRID.toml: experiments/grids/), or --report alone for every grid "
-                             "of the paper and docs/paper.md")
-        from experiments import paper
-
-        for path in paper.render(runs_root):
-            print(path)
-        return 0
-    grid = load_grid(args.grid)
-    runs = grid.runs(runs_root, {"compile": True} if args.compile else None)
-    if args.report:
-        output_dir(grid.report.parent, f"{grid.path}: report").mkdir(parents=True, exist_ok=True)
-        output_file(grid.report, f"{grid.path}: report", ".md")
-        for path in report(grid, runs_root):
-            print(path)
-        return 0
-    if args.list:
-        for line in listing(grid, plan(grid, runs)):
-            print(line)
-        return 0
-    output_dir(grid.results, f"{grid.path}: results")
-    again = f"bicnet reproduce {args.grid} --runs-dir {args.runs_dir} --jobs {args.jobs}" + (
-        " --compile" if args.compile else "")
-    todo = plan(grid, runs)  # only reads: a finished grid is left as it is, lock file and all
-    if not todo.left and not todo.unrecorded and not missing_transfers(grid, todo):
-        print(f"{grid.name}: all {todo.total} runs done, nothing to run; the report: {again} --report")
-        return 0
-    with _grid_lock(runs_root / grid.name):
-        _wait_for_old_trainers(runs, print)
-        return execute(grid, plan(grid, runs), jobs=args.jobs, again=again)
-
-
-def listing(grid: Grid, todo: Plan) -> list[str]:
-    """A line per run: the budgets it has finished, and what a run of the grid would do with it."""
-    lines = []
-    for run in todo.runs:
-        state = [f"done at {', '.join(f'{b:,}' for b in sorted(todo.done[run]))}"] if todo.done[run] else []
-        if run in todo.left:
-            state.append(f"to {', '.join(f'{b:,}' for b in todo.left[run])} env steps, {_how(run, todo.steps[run])}")
-        lines.append(f"{run}: {'; '.join(state)}")
-    return lines + [f"{grid.name}: {todo.finished} of {todo.total} runs done, {todo.total - todo.finished} to run "
-                    f"(runs in {todo.runs[0].dir.parents[1]}, results in {grid.results})"]

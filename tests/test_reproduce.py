@@ -261,7 +261,7 @@ def test_a_final_policy_that_cannot_command_the_other_team_is_recorded_as_such(t
     assert "(fc, trained on 3m_vs_1sz) cannot command 5m_vs_5m" in cannot and cannot in said[-1], said
     assert reproduce.missing_transfers(grid, todo) == []  # not tried again
     assert f"| 3m_vs_1sz | 5m_vs_5m | fc | - | cannot: {cannot} | - | - |" in "\n".join(
-        reproduce._transfers(grid, [run], {(run, BUDGET): saved}))
+        reproduce.transfer_lines(grid, [run], {(run, BUDGET): saved}))
 
 
 # ---------------------------------------------------------------------- bad grids
