@@ -22,7 +22,8 @@ SUBCOMMANDS = {
     "train": ("experiments.train", "train BiCNet or a baseline (--serial: in this one process)"),
     "guess": ("experiments.guess", "the paper's guessing game (Table 2): train and test a model"),
     "reproduce": ("experiments.reproduce_cli",
-                  "an experiment grid (experiments/grids/*.toml), J runs at a time, resumable; --report: its tables"),
+                  "an experiment grid (experiments/grids/*.toml), J runs at a time, resumable; --report: its tables "
+                  "(no grid: docs/paper.md)"),
     "replay": ("replay.cli", "the replay server: actors' transitions in, learners' minibatches out (ZeroMQ)"),
     "learner": ("learner.service", "the learner service: trains from the replay server, publishes weights, MLflow"),
     "actors": ("actors.service", "N actor processes: combats with the current policy -> the replay server"),
