@@ -44,8 +44,9 @@ def render(runs_root: Path, out: Path = REPORT, grids: dict[str, Path] | None = 
     found = {}
     for key, grid in loaded.items():
         grid.report.parent.mkdir(parents=True, exist_ok=True)
-        written += reproduce.report(grid, runs_root)
-        found[key] = (grid, *reproduce.grid_results(grid, runs_root))
+        runs, results = reproduce.grid_results(grid, runs_root)
+        written += reproduce.report(grid, runs_root, (runs, results))
+        found[key] = (grid, runs, results)
     lines = _head(found, out)
     if "table1" in found:
         lines += _table1(*found["table1"], out=out, rules=rules)
@@ -90,7 +91,7 @@ def _table1(grid, runs, results, *, out: Path, rules: Path) -> list[str]:
             paper_text = "-" if paper is None else reproduce.rate_text(paper)
             row.append("-" if ours is None else f"{ours:.2f} / {paper_text}")
         for model in models:
-            finals = _finals(runs, results, combat, model, budget)
+            finals = [reproduce.final_rate(r) for r in _finished(runs, results, budget, combat, model)]
             paper = grid.paper.get(combat, {}).get(model)
             paper_text = "-" if paper is None else reproduce.rate_text(paper)
             if not finals:
@@ -117,8 +118,7 @@ def _steadiness(grid, runs, results, models: list[str]) -> list[str]:
     for combat in (reproduce.combat_name(c) for c in grid.combats):
         row = []
         for model in models:
-            finished = [results[r, budget] for r in runs if r.combat == combat and r.label == model
-                        and (r, budget) in results]
+            finished = _finished(runs, results, budget, combat, model)
             if not finished:
                 row.append("-")
                 continue
@@ -229,7 +229,7 @@ def _tactics(grid, runs, results, *, out: Path) -> list[str]:
     for combat in dict.fromkeys(r.combat for r in runs):
         figure, _ = TACTIC_FIGURES.get(combat, ("-", ""))
         budget = grid.budgets[-1]
-        finished = [results[r, budget] for r in runs if r.combat == combat and (r, budget) in results]
+        finished = _finished(runs, results, budget, combat)
         if not finished:
             lines.append(f"| {figure} | {combat} | 0 of {len(grid.seeds)} | - | - | - | - |")
             continue
@@ -252,9 +252,10 @@ def _evaluations(result: dict) -> list[dict]:
     return runs_table.scheduled(result["evaluations"], result["config"])
 
 
-def _finals(runs, results, combat: str, model: str, budget: int) -> list[float]:
-    return [reproduce.final_rate(results[r, budget]) for r in runs
-            if r.combat == combat and r.model == model and r.label == model and (r, budget) in results]
+def _finished(runs, results, budget: int, combat: str, label: str | None = None) -> list[dict]:
+    """The finished results at ``budget`` of a combat's runs (of one label: a model without variant)."""
+    return [results[r, budget] for r in runs
+            if r.combat == combat and label in (None, r.label) and (r, budget) in results]
 
 
 def _rule_rates(path: Path) -> dict[tuple[str, str], tuple[float, float | None]]:

@@ -786,11 +786,12 @@ def run_transfer_tests(grid: Grid, todo: Plan, run: Run, targets: list[str], ech
 
 
 # ---------------------------------------------------------------------- the report
-def report(grid: Grid, runs_root: Path) -> list[Path]:
-    """The grid's Markdown report and a PNG per combat, from its result files alone; the files written."""
+def report(grid: Grid, runs_root: Path, found: tuple[list[Run], dict] | None = None) -> list[Path]:
+    """The grid's Markdown report and a PNG per combat, from its result files alone (or ``found``,
+    ``grid_results`` already read); the files written."""
     from bicnet.plots import plot_bands  # matplotlib: only for the report
 
-    runs, results = grid_results(grid, runs_root)
+    runs, results = found or grid_results(grid, runs_root)
     lines = _report_head(grid, runs, results) + _summary(grid, runs, results) + transfer_lines(grid, runs, results)
     written = [grid.report]
     for combat in dict.fromkeys(run.combat for run in runs):

@@ -58,6 +58,7 @@ def test_the_probe_counts_decisions_that_changed_since_the_last_call_and_how_far
     changes = probe.changes(FixedPolicy(second))
     assert changes["flip_share"] == pytest.approx(1 / 3)
     assert changes["aim_shift"] == pytest.approx(2 / 3, abs=1e-6)  # float32 cos(pi) of the angles: 1e-7
+    # exact: the same actions again, each point's difference with itself
     assert probe.changes(FixedPolicy(second)) == {"flip_share": 0.0, "aim_shift": 0.0}
 
 
