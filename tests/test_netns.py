@@ -158,6 +158,12 @@ def _usable() -> str | None:
     return None
 
 
+def _actors_follow(coord: co.Coordinator, version: int) -> bool:
+    # the cut outlasts the heartbeat's TTL: until the actor's next heartbeat, no actor is listed at all
+    actors = coord.actors().values()
+    return bool(actors) and min(b.weights_version for b in actors) > version
+
+
 def until(predicate, what: str, sup: Supervisor, timeout: float = WAIT):
     return waiting.until(predicate, what, timeout, check=sup.check, logs=lambda: waiting.service_logs(sup))
 
@@ -217,7 +223,7 @@ def test_actors_behind_a_slow_lossy_link_that_is_cut_reconnect_and_nothing_is_st
             reconnect_s = time.monotonic() - back
             version = coord.weights_version()
             until(lambda: stats()["gaps"] == 0 and coord.weights_version() > version + 1
-                  and min(b.weights_version for b in coord.actors().values()) > version,
+                  and _actors_follow(coord, version),
                   "the gaps closed, the learner publishing and the actor following", sup)
             final = stats()
         counts = {k: final[k] for k in ("inserted", "batches", "numbered", "gaps", "duplicates", "late", "refused")}
