@@ -11,7 +11,7 @@ from bicnet.policy import Policy
 from combat.env import CombatEnv
 
 # What a checkpoint's networks are tied to: another value of one of these cannot load into this run.
-RUN_KEYS = ("scenario", "model", "hidden", "rnn", "circular_angle")
+RUN_KEYS = ("scenario", "model", "hidden", "rnn", "circular_angle", "critic_norm")
 # ... and, for the serial trainer's checkpoint, its buffers (the combats stepped, the replay, the n-step window)
 SERIAL_KEYS = (*RUN_KEYS, "num_envs", "replay_size", "n_step")
 
@@ -24,8 +24,9 @@ def build_env(cfg, batch: int, *, seed: int, stochastic_attack: bool) -> CombatE
 def build_learner(cfg, env: CombatEnv) -> Learner:
     space, common = env.action_space, _layout(cfg, env)
     actor = networks.make_actor(cfg.model, env.obs_dim, space.low, space.high, **common)
-    critic = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common)
-    critic2 = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, **common) if cfg.twin_critic else None
+    critic = networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, layer_norm=cfg.critic_norm, **common)
+    critic2 = (networks.make_critic(cfg.model, env.obs_dim, space.low, space.high, layer_norm=cfg.critic_norm, **common)
+               if cfg.twin_critic else None)
     # n-step replay entries already hold n discounted rewards: bootstrap n steps ahead
     return Learner(actor, critic, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma ** cfg.n_step,
                    tau=cfg.tau, device=cfgmod.resolve_device(cfg.device), reward_scale=cfg.reward_scale,

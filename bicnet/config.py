@@ -105,6 +105,8 @@ class TrainConfig:
     """cap on each network's gradient norm per update (0: no clipping)"""
     action_reg: float = 0.003
     """weight of the penalty on the actor's squared pre-sigmoid outputs (keeps actions off their bounds)"""
+    critic_norm: bool = False
+    """a LayerNorm before each hidden ReLU of the critic, bounding how far Q extrapolates (off: the paper)"""
     twin_critic: bool = False
     """TD3: a second critic; the critics' target is the smaller of the two target Q values (off: the paper)"""
     target_noise: float = 0.0

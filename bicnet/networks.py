@@ -97,13 +97,14 @@ _BoolSeq = Sequence[bool] | np.ndarray | None
 
 
 # ---------------------------------------------------------------------------- building blocks
-def mlp(sizes: Sequence[int], *, last_activation: bool) -> nn.Sequential:
-    """Linear layers of ``sizes`` with ReLU between them (and after the last one if asked)."""
+def mlp(sizes: Sequence[int], *, last_activation: bool, layer_norm: bool = False) -> nn.Sequential:
+    """Linear layers of ``sizes`` with ReLU between them (and after the last one if asked); with
+    ``layer_norm`` each ReLU is preceded by a LayerNorm of the layer's output."""
     layers: list[nn.Module] = []
     for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
         layers.append(nn.Linear(n_in, n_out))
         if last_activation or i < len(sizes) - 2:
-            layers.append(nn.ReLU())
+            layers.extend([nn.LayerNorm(n_out), nn.ReLU()] if layer_norm else [nn.ReLU()])
     return nn.Sequential(*layers)
 
 
@@ -314,8 +315,14 @@ class Critic(_TeamNet):
     """Multiagent Q network: ``forward(obs (B,N,D), actions (B,N,A), alive (B,N)) -> q (B,N)``.
 
     Subclasses implement ``q_values`` on the per-agent input ``concat(obs_i, features(a_i))``
-    (meaningless entries zeroed); the base zeroes dead agents' Q.
+    (meaningless entries zeroed); the base zeroes dead agents' Q. ``layer_norm`` puts a LayerNorm
+    before every hidden ReLU of the critic's MLPs (not in the paper; Ball et al. 2023 show it bounds
+    how far Q can extrapolate past the data, the over-estimate an actor climbs into).
     """
+
+    def __init__(self, obs_dim, action_low, action_high, *, layer_norm: bool = False, **kw):
+        super().__init__(obs_dim, action_low, action_high, **kw)
+        self.layer_norm = bool(layer_norm)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, alive: torch.Tensor, *, type_ids: _IntSeq = None,
                 action_dims: _IntSeq = None) -> torch.Tensor:
@@ -331,7 +338,8 @@ class Critic(_TeamNet):
         """The per-agent (per-type) encoder of ``concat(obs_i, features(a_i))`` that BiCNet's, CommNet's,
         IND's and GMEZO's critics start with: two ReLU layers of ``hidden`` units."""
         h = self.hidden
-        return PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h], last_activation=True))
+        return PerType(self.n_types, lambda: mlp([self.obs_dim + self.action_features, h, h], last_activation=True,
+                                                 layer_norm=self.layer_norm))
 
     def q_values(self, x: torch.Tensor, alive: torch.Tensor, type_idx: torch.Tensor | None) -> torch.Tensor:
         raise NotImplementedError
@@ -376,7 +384,7 @@ class BiCNetCritic(Critic):
         h = self.hidden
         self.encoder = self.pair_encoder()
         self.comm = _recurrent(self.rnn, h, h, bidirectional=True)
-        self.head = PerType(self.n_types, lambda: mlp([2 * h, h, 1], last_activation=False))
+        self.head = PerType(self.n_types, lambda: mlp([2 * h, h, 1], last_activation=False, layer_norm=self.layer_norm))
 
     def q_values(self, x, alive, type_idx):
         z, _ = self.comm(_masked(self.encoder(x, type_idx), alive))
@@ -496,7 +504,8 @@ class FCCritic(_FixedTeam, Critic):
     def __init__(self, obs_dim, action_low, action_high, **kw):
         super().__init__(obs_dim, action_low, action_high, **kw)
         n, h = self.n_agents, self.hidden
-        self.net = mlp([n * (self.obs_dim + self.action_features), h, h, n], last_activation=False)
+        self.net = mlp([n * (self.obs_dim + self.action_features), h, h, n], last_activation=False,
+                       layer_norm=self.layer_norm)
 
     def q_values(self, x, alive, type_idx):
         b, n, _ = x.shape
@@ -568,7 +577,8 @@ class GMEZOCritic(Critic):
         self.encoder = self.pair_encoder()
         self.comm = _recurrent(self.rnn, h, h, bidirectional=False)
         # an MLP head like BiCNet's critic; only its last layer carries the zero-order noise
-        self.head = PerType(self.n_types, lambda: nn.Sequential(nn.Linear(h, h), nn.ReLU(), NoisyLinear(h, 1)))
+        norm = [nn.LayerNorm(h)] if self.layer_norm else []
+        self.head = PerType(self.n_types, lambda: nn.Sequential(nn.Linear(h, h), *norm, nn.ReLU(), NoisyLinear(h, 1)))
 
     def q_values(self, x, alive, type_idx):
         z, _ = self.comm(_masked(self.encoder(x, type_idx), alive))
@@ -660,11 +670,12 @@ def make_actor(model: str, obs_dim: int, action_low, action_high, *, n_agents: i
 
 def make_critic(model: str, obs_dim: int, action_low, action_high, *, n_agents: int, hidden: int = 64,
                 rnn: str = "gru", type_ids: _IntSeq = None, action_dims: _IntSeq = None,
-                periodic: _BoolSeq = None) -> Critic:
-    """The critic of ``model`` (same arguments as ``make_actor``); ``sl_mlp`` has none."""
+                periodic: _BoolSeq = None, layer_norm: bool = False) -> Critic:
+    """The critic of ``model`` (same arguments as ``make_actor``; ``layer_norm``: ``Critic``); ``sl_mlp``
+    has none."""
     _check_model(model)
     if model == "sl_mlp":
         raise ValueError("sl_mlp is the guessing game's supervised baseline (regression on the targets): "
                          "it has no critic")
     return _CRITICS[model](obs_dim, action_low, action_high, n_agents=n_agents, hidden=hidden, rnn=rnn,
-                           type_ids=type_ids, action_dims=action_dims, periodic=periodic)
+                           type_ids=type_ids, action_dims=action_dims, periodic=periodic, layer_norm=layer_norm)

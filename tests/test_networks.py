@@ -302,9 +302,10 @@ def test_dead_agents_do_not_change_living_actions(model):
         assert not torch.equal(actor(obs, torch.ones_like(alive))[alive], base[alive])
 
 
+@pytest.mark.parametrize("layer_norm", [False, True])
 @pytest.mark.parametrize("model", CRITIC_MODELS)
-def test_dead_agents_do_not_change_living_q(model):
-    critic = _critic(model)
+def test_dead_agents_do_not_change_living_q(model, layer_norm):
+    critic = _critic(model, layer_norm=layer_norm)
     obs, actions, alive = _inputs()
     alive[0, 1] = alive[1, 3] = alive[2, 0] = False
     base = critic(obs, actions, alive)
@@ -318,6 +319,32 @@ def test_dead_agents_do_not_change_living_q(model):
     actions = actions.clone().requires_grad_(True)
     (g,) = torch.autograd.grad(critic(obs, actions, alive).sum(), actions)
     assert (g[~alive] == 0).all() and (g[alive].abs().sum() > 0)
+
+
+def _last_linear_bound(critic) -> float:
+    """What |Q_i| cannot exceed when the critic's last linear layer reads a ReLU of a LayerNorm of h
+    units: each normalised entry is at most sqrt(h) in size, so each input at most
+    max|gain| sqrt(h) + max|bias|, and |Q| at most the sum of |weights| times that plus |bias|."""
+    norm = [m for m in critic.modules() if isinstance(m, torch.nn.LayerNorm)][-1]
+    last = [m for m in critic.modules() if isinstance(m, torch.nn.Linear)][-1]
+    entry = norm.weight.abs().max() * norm.normalized_shape[0] ** 0.5 + norm.bias.abs().max()
+    return float((last.weight.abs().sum(1).max() * entry + last.bias.abs().max()).detach())
+
+
+@pytest.mark.parametrize("model", ["bicnet", "ind", "fc", "gmezo"])
+def test_a_layer_normed_critic_bounds_q_whatever_the_input(model):
+    normed, plain = _critic(model, layer_norm=True), _critic(model)
+    assert any(isinstance(m, torch.nn.LayerNorm) for m in normed.modules())
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.modules())
+    with torch.no_grad():  # the gains and biases away from their initial 1 and 0, as after training
+        for m in normed.modules():
+            if isinstance(m, torch.nn.LayerNorm):
+                m.weight.uniform_(0.5, 2.0), m.bias.uniform_(-1.0, 1.0)
+    obs, actions, alive = _inputs(scale=1e6)  # far outside anything a replay holds
+    bound = _last_linear_bound(normed)
+    assert normed(obs, actions, alive).abs().max() <= bound
+    if model == "fc":  # no recurrence's tanh in between: without the norm Q grows with the input
+        assert plain(obs, actions, alive).abs().max() > 100 * bound
 
 
 @pytest.mark.parametrize("model", CRITIC_MODELS)
