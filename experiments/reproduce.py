@@ -50,7 +50,7 @@ from rich.text import Text
 
 from bicnet import config as cfgmod
 from bicnet.report import duration
-from experiments import runs_table
+from experiments import collapse, runs_table
 
 if TYPE_CHECKING:  # imported where a run starts: redis and ZeroMQ come with it
     import subprocess
@@ -793,6 +793,7 @@ def report(grid: Grid, runs_root: Path, found: tuple[list[Run], dict] | None = N
 
     runs, results = found or grid_results(grid, runs_root)
     lines = _report_head(grid, runs, results) + _summary(grid, runs, results) + transfer_lines(grid, runs, results)
+    lines += collapse.collapse_lines(_finished_cells(grid, runs, results), final_rate)
     written = [grid.report]
     for combat in dict.fromkeys(run.combat for run in runs):
         cells = cell_results(grid, [r for r in runs if r.combat == combat], results)
@@ -815,6 +816,15 @@ def report(grid: Grid, runs_root: Path, found: tuple[list[Run], dict] | None = N
     lines += _unfinished(grid, runs, results)
     grid.report.write_text("\n".join(lines).rstrip() + "\n")
     return written
+
+
+def _finished_cells(grid: Grid, runs: list[Run], results: dict) -> list[tuple[str, str, list[dict]]]:
+    """(combat, label, the finished results of its seeds at the largest budget), in the grid's order."""
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for run in runs:
+        finished = results.get((run, grid.budgets[-1]))
+        cells.setdefault((run.combat, run.label), []).extend([finished] if finished else [])
+    return [(combat, label, found) for (combat, label), found in cells.items()]
 
 
 def figure_path(grid: Grid, combat: str, quantity: str = "win_rate") -> Path:
