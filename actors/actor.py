@@ -78,7 +78,7 @@ class ActorWorker:
         self.explorer = Explorer(self.env, self.policy, noise, self.send,
                                  NStepTransitions(self.cfg.n_step, self.cfg.gamma), self.cfg.executed_decisions,
                                  self.cfg.decision_flip, parameter_noise(self.cfg, self.policy.network, self.seed),
-                                 decision_noise(self.cfg, self.env, self.seed))
+                                 decision_noise(self.cfg, self.env, self.seed), self.cfg.noise_free_envs)
         self.weights_version = -1  # -1: the network's random initialisation, never published
         self.env_steps = 0
         self.episodes = 0

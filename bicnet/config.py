@@ -136,6 +136,8 @@ class TrainConfig:
     """env steps collected before the first gradient update"""
 
     # --- exploration (Ornstein-Uhlenbeck noise) ---
+    noise_free_envs: int = 0
+    """of each num_envs combats, how many play the greedy policy without OU noise (the replay then shows it)"""
     ou_theta: float = 0.15
     """OU mean-reversion rate theta"""
     ou_sigma: float = 0.1
@@ -283,6 +285,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
     need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
     need(0 <= cfg.policy_average < 1, f"policy_average must be in [0, 1), got {cfg.policy_average}")
+    need(0 <= cfg.noise_free_envs < cfg.num_envs,
+         f"noise_free_envs must be in [0, num_envs) = [0, {cfg.num_envs}), got {cfg.noise_free_envs}")
     need(0 <= cfg.decision_flip < 0.5, f"decision_flip must be in [0, 0.5), got {cfg.decision_flip}")
     need(0 <= cfg.param_noise < 1, f"param_noise must be in [0, 1), got {cfg.param_noise}")
     need(0 <= cfg.decision_noise < 0.5, f"decision_noise must be in [0, 0.5), got {cfg.decision_noise}")

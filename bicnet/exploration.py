@@ -56,7 +56,7 @@ def decision_flips(noise: OUNoise, sample: np.ndarray, share: float) -> np.ndarr
 
 
 def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndarray, periodic=None,
-            executed_decisions: bool = False, decision_flip: float = 0.0):
+            executed_decisions: bool = False, decision_flip: float = 0.0, noise_free: int = 0):
     """One env step with ``act(obs, alive)`` plus OU noise scaled to the action ranges, as the serial
     trainer and every actor process explore; entries marked ``periodic`` (the actor's circular
     angle) wrap around, the others are clipped. With ``executed_decisions`` the decision entries
@@ -64,7 +64,8 @@ def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndar
     the value of each choice, not a step at 0.5 that has no slope away from it; the noise then
     explores them by taking the other choice in ``decision_flip`` of the agent-steps
     (``decision_flips``), instead of through the sum ``p + noise``, which a sure policy
-    (p near 0 or 1) never moves across 0.5.
+    (p near 0 or 1) never moves across 0.5. The first ``noise_free`` combats get no OU noise: they play
+    the greedy policy itself, so the replay (and the critic) also see what it does exactly.
 
     Returns the ``StepResult``, the transition batch of the step (the replay buffer's 7 fields) and
     the greedy actions the noise was added to. Finished combats get their noise reset.
@@ -72,6 +73,7 @@ def explore(env: CombatEnv, act, noise: OUNoise, obs: np.ndarray, alive: np.ndar
     greedy = act(obs, alive)
     space = env.action_space
     sample = noise.sample()
+    sample[:noise_free] = 0.0
     action = add_noise(greedy, sample, space.low, space.high, periodic)
     if executed_decisions:
         flips = decision_flips(noise, sample, decision_flip)
@@ -100,8 +102,10 @@ class Explorer:
 
     def __init__(self, env: CombatEnv, policy: Policy, noise: OUNoise, add: Callable[[Batch], Any],
                  n_step: NStepTransitions, executed_decisions: bool = False, decision_flip: float = 0.0,
-                 param_noise: ParameterNoise | None = None, decision_noise: StateDecisionNoise | None = None):
+                 param_noise: ParameterNoise | None = None, decision_noise: StateDecisionNoise | None = None,
+                 noise_free: int = 0):
         self.env, self.policy, self.noise, self.add, self.n_step = env, policy, noise, add, n_step
+        self.noise_free = noise_free  # combats that play without the OU noise (``explore``)
         self.executed_decisions, self.decision_flip = executed_decisions, decision_flip  # ``explore``'s
         self.param_noise = param_noise  # plays a perturbed copy of the policy's network instead, when given
         self.decision_noise = decision_noise  # moves the decisions as a function of the state, when given
@@ -119,7 +123,7 @@ class Explorer:
         if self.decision_noise is not None:
             act = self._with_decision_noise(act)
         r, batch, greedy = explore(self.env, act, self.noise, self.obs, self.alive, self.policy.periodic,
-                                    self.executed_decisions, self.decision_flip)
+                                    self.executed_decisions, self.decision_flip, self.noise_free)
         flipped = (greedy[..., 0] > 0.5) != (batch["action"][..., 0] > 0.5)
         self.noise_flips[0] += int(flipped[self.alive].sum())
         self.noise_flips[1] += int(self.alive.sum())

@@ -66,7 +66,7 @@ class SerialTrainer:
         self.explorer = Explorer(self.env, self.learner.exploring, noise, self.replay.insert,
                                  NStepTransitions(cfg.n_step, cfg.gamma), cfg.executed_decisions,
                                  cfg.decision_flip, parameter_noise(cfg, self.learner.actor, cfg.seed),
-                                 decision_noise(cfg, self.env, cfg.seed))
+                                 decision_noise(cfg, self.env, cfg.seed), cfg.noise_free_envs)
         self.updates = UpdateLoop(cfg, self.learner, self.replay)
         self.env_steps = 0
         self.episodes: list[dict] = []  # finished training episodes: won, return, length, env_steps

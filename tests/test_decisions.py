@@ -90,3 +90,22 @@ def test_the_critics_target_values_the_executed_choice_of_the_target_policy():
         expected = learner.reward_scale + learner.gamma * learner.critic_target(b["next_obs"], snapped, b["next_alive"])
     assert_float32_close(learner.critic_targets(b), expected)  # the same sum, written out here
     assert not torch.equal(snapped, a)  # the snap changed the action the target values
+
+
+@pytest.mark.parametrize("executed", [False, True])
+def test_noise_free_combats_play_and_store_the_greedy_action_itself(executed):
+    env = CombatEnv("3m_vs_1sz", 6, seed=0)
+    space = env.action_space
+    noise = OUNoise((6, env.n_agents, space.size), theta=0.15, sigma=0.2, seed=3)
+    rng = np.random.default_rng(1)
+    obs, alive = env.observe(), env.alive
+    for _ in range(10):
+        act = rng.uniform(space.low, space.high, (6, env.n_agents, space.size)).astype(np.float32)
+        r, batch, greedy = explore(env, lambda o, m, a=act: a, noise, obs, alive, executed_decisions=executed,
+                                   decision_flip=0.1 if executed else 0.0, noise_free=2)
+        expected = space.as_executed(greedy) if executed else greedy
+        np.testing.assert_array_equal(batch["action"][:2], expected[:2])  # the same numbers, passed through
+        assert (batch["action"][2:] != expected[2:]).any()  # the others explore
+        obs, alive = r.obs, r.alive
+    with pytest.raises(ValueError, match="noise_free_envs must be in"):
+        cfgmod.from_dict({"noise_free_envs": 8, "num_envs": 8})
