@@ -95,14 +95,14 @@ def _play_script(scenario: str, policy: str, episodes: int, *, seed: int, batch:
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     env = CombatEnv(scenario, min(batch, episodes), seed=seed, **env_kwargs)
     meter = TacticsMeter.for_env(env) if tactics else None
-    won, length = _episodes(env, episodes, lambda: env.step_policy(policy, interval), meter, on_episode)
+    won, length = play_episodes(env, episodes, lambda: env.step_policy(policy, interval), meter, on_episode)
     wins = int(won.sum())
     low, high = wilson_interval(wins, episodes)
     result = WinRate(env.scenario.name, policy, episodes, wins, wins / episodes, low, high, float(length.mean()))
     return result, None if meter is None else meter.result()
 
 
-def _episodes(env: CombatEnv, episodes: int, step, meter: TacticsMeter | None = None,
+def play_episodes(env: CombatEnv, episodes: int, step, meter: TacticsMeter | None = None,
               on_episode=None) -> tuple[np.ndarray, np.ndarray]:
     """The one episode loop of every evaluation: ``step()`` steps ``env`` until its episodes
     ``0 .. episodes - 1`` have ended (later ones, begun in freed slots, are left unfinished);
@@ -150,7 +150,7 @@ def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | Non
         last[:] = r.obs, r.alive
         return r
 
-    won, _ = _episodes(env, episodes, greedy_step, meter)
+    won, _ = play_episodes(env, episodes, greedy_step, meter)
     return float(won.mean()), None if meter is None else meter.result()
 
 
