@@ -9,6 +9,8 @@
   evaluation, on the same states; ``aim_shift``: how far the agents' aimed points moved since then
   (for an attack the point picks the target, for a move it is where to), the mean in aim radii;
 - ``replay_won_share``: the share of the replay's transitions that come from won episodes;
+- ``train_win_rate``: the share of the training (exploring) episodes won since the last evaluation:
+  the behaviour policy's win rate, beside the greedy one's;
 - the exploration noise against the action's scale: the OU noise's stationary std as a share of
   each entry's range (``OUNoise.stationary_std``), and the share of agent-steps whose attack decision the noise flipped
   (``Explorer.noise_flip_share``).
@@ -115,6 +117,13 @@ def q_bias(learner, env, gamma: float, episodes: int) -> dict:
         return {"mean_q": None, "mean_return": None, "q_bias": None}  # JSON has no NaN
     return {"mean_q": float(q[keep].mean()), "mean_return": float(returns[keep].mean()),
             "q_bias": float((q[keep] - returns[keep]).mean())}
+
+
+def train_win_rate(episodes: list[dict], since: int) -> float | None:
+    """The share of won episodes among the run's finished ones (``won``, ``env_steps`` at their end)
+    that ended after ``since`` env steps; None if none did."""
+    recent = [e["won"] for e in episodes if e["env_steps"] > since]
+    return sum(recent) / len(recent) if recent else None
 
 
 def won_share(episodes: list[dict], capacity: int) -> float | None:

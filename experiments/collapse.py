@@ -5,17 +5,26 @@ interval before); a *stay* is two evaluations in a row at or above ``HIGH``. Bes
 diagnostics measured at them (``bicnet/diagnostics.py``), as medians: what changed in the greedy
 policy since the previous evaluation and how far the critic's Q of the greedy actions was from their
 return. ``bicnet reproduce GRID --report`` puts the table in every grid's report.
+
+    python -m experiments.collapse RUNS_DIR
+
+reads the runs' checkpoints under RUNS_DIR instead (runs older than the ``train_win_rate`` diagnostic
+have their training episodes saved there) and prints, per run and over all, the greedy against the
+exploring win rate at the falls and the stays.
 """
 
 from __future__ import annotations
 
 import statistics
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 HIGH, LOW = 0.80, 0.30
 FINAL_GOAL = 0.9  # issue 18's target for the final policy
 # (diagnostic, how the table names it)
-MEASURED = (("flip_share", "decisions flipped"), ("aim_shift", "aim moved (radii)"), ("q_bias", "Q bias"))
+MEASURED = (("train_win_rate", "exploring wins"), ("flip_share", "decisions flipped"),
+            ("aim_shift", "aim moved (radii)"), ("q_bias", "Q bias"))
 
 
 def falls_and_stays(evaluations: list[dict]) -> tuple[list[dict], list[dict]]:
@@ -64,3 +73,52 @@ def collapse_lines(rows: list[tuple[str, str, list[dict]]], final: Callable[[dic
         measured = " | ".join(f"{median_of(falls, name)} / {median_of(stays, name)}" for name, _ in MEASURED)
         lines.append(f"| {combat} | {label} | {at_goal} of {len(results)} | {len(falls)} | {len(stays)} | {measured} |")
     return lines + [""]
+
+
+def with_exploring_rates(evaluations: list[dict], episodes: list[dict]) -> list[dict]:
+    """``evaluations`` with each one's ``train_win_rate`` filled in from the run's saved training
+    episodes where the run did not measure it."""
+    from bicnet.diagnostics import train_win_rate
+
+    filled, since = [], 0
+    for evaluation in evaluations:
+        measured = dict(evaluation.get("diagnostics") or {})
+        if measured.get("train_win_rate") is None:
+            measured["train_win_rate"] = train_win_rate([e for e in episodes if e["env_steps"] <= evaluation["env_steps"]],
+                                                        since)
+        filled.append({**evaluation, "diagnostics": measured})
+        since = evaluation["env_steps"]
+    return filled
+
+
+def main(argv: list[str]) -> int:
+    from bicnet.checkpoint import load_checkpoint
+
+    if len(argv) != 1 or not Path(argv[0]).is_dir():
+        print("usage: python -m experiments.collapse RUNS_DIR (a folder with runs' checkpoint.pt files below it)",
+              file=sys.stderr)
+        return 2
+    falls, stays = [], []
+    for path in sorted(Path(argv[0]).rglob("checkpoint.pt")):
+        state = load_checkpoint(str(path))["state"]
+        evaluations = with_exploring_rates(state["evaluations"], state["episodes"])
+        f, s = falls_and_stays(evaluations)
+        falls, stays = falls + f, stays + s
+        shown = " ".join(f"{e['win_rate']:.2f}/" + _rate(e["diagnostics"]["train_win_rate"]) for e in evaluations)
+        print(f"{path.parent.relative_to(argv[0])}: greedy/exploring {shown}")
+    for name, found in (("falls", falls), ("stays", stays)):
+        print(f"{name}: {len(found)}; median greedy win rate {_median([e['win_rate'] for e in found])}, exploring "
+              f"{median_of(found, 'train_win_rate')}")
+    return 0
+
+
+def _rate(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def _median(values: list[float]) -> str:
+    return _rate(statistics.median(values) if values else None)
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -104,6 +104,8 @@ class SerialTrainer:
                                            self.learner.actor.periodic),
                 **probe.changes(self.learner.delivered),
                 "replay_won_share": diagnostics.won_share(self.episodes, len(self.replay)),
+                "train_win_rate": diagnostics.train_win_rate(
+                    self.episodes, self.evaluations[-1]["env_steps"] if self.evaluations else 0),
                 "noise_flip_share": self.explorer.noise_flip_share(),
                 "noise_std": self.explorer.noise.stationary_std, **self._param_noise_stats()}
 

@@ -28,5 +28,6 @@ def test_the_table_counts_falls_stays_finals_at_the_goal_and_the_medians_at_each
     cells = [c.strip() for c in rows[0].strip("|").split("|")]
     assert cells[2:5] == ["1 of 2", "2", "1"]
     # flips at the falls 0.5 and 0.3, at the stay 0.1; Q bias at the falls 2.0 and 1.0, at the stay -1.0
-    assert cells[5] == "0.40 (2) / 0.10 (1)" and cells[7] == "+1.50 (2) / -1.00 (1)"
+    assert cells[5] == "- / -"  # no exploring win rate measured in these
+    assert cells[6] == "0.40 (2) / 0.10 (1)" and cells[8] == "+1.50 (2) / -1.00 (1)"
     assert collapse_lines([("3m_vs_1sz", "bicnet", [{"test": {"final": 1.0}}])], lambda r: 1.0) == []

@@ -107,3 +107,11 @@ def test_the_ou_noises_stationary_std_is_what_the_noise_does():
     for _ in range(200):  # about 30 / theta: long past the start at mu
         x = noise.sample()
     assert float(x.std()) == pytest.approx(noise.stationary_std, rel=0.03)
+
+
+def test_the_exploring_win_rate_counts_the_episodes_since_the_last_evaluation():
+    episodes = [{"won": w, "length": 10, "env_steps": s} for w, s in
+                [(True, 100), (True, 3900), (False, 4000), (True, 4100), (False, 7000), (False, 8000)]]
+    assert diagnostics.train_win_rate(episodes, 4000) == pytest.approx(1 / 3)  # ended at 4,100, 7,000, 8,000
+    assert diagnostics.train_win_rate(episodes, 0) == pytest.approx(3 / 6)
+    assert diagnostics.train_win_rate(episodes, 8000) is None
