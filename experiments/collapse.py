@@ -6,9 +6,9 @@ diagnostics measured at them (``bicnet/diagnostics.py``), as medians: what chang
 policy since the previous evaluation and how far the critic's Q of the greedy actions was from their
 return. ``bicnet reproduce GRID --report`` puts the table in every grid's report.
 
-    python -m experiments.collapse RUNS_DIR
+    python -m experiments.collapse RUNS_DIR_OR_CHECKPOINT [...]
 
-reads the runs' checkpoints under RUNS_DIR instead (runs older than the ``train_win_rate`` diagnostic
+reads the runs' checkpoints (each checkpoint.pt under the folders named, or the files named) instead (runs older than the ``train_win_rate`` diagnostic
 have their training episodes saved there) and prints, per run and over all, the greedy against the
 exploring win rate at the falls and the stays.
 """
@@ -94,18 +94,21 @@ def with_exploring_rates(evaluations: list[dict], episodes: list[dict]) -> list[
 def main(argv: list[str]) -> int:
     from bicnet.checkpoint import load_checkpoint
 
-    if len(argv) != 1 or not Path(argv[0]).is_dir():
-        print("usage: python -m experiments.collapse RUNS_DIR (a folder with runs' checkpoint.pt files below it)",
+    missing = [arg for arg in argv if not Path(arg).exists()]
+    if not argv or missing:
+        print("usage: python -m experiments.collapse RUNS_DIR_OR_CHECKPOINT [...] (folders with runs' checkpoint.pt "
+              f"files below them, or the files){'; not found: ' + ', '.join(missing) if missing else ''}",
               file=sys.stderr)
         return 2
+    paths = [p for arg in map(Path, argv) for p in (sorted(arg.rglob("checkpoint.pt")) if arg.is_dir() else [arg])]
     falls, stays = [], []
-    for path in sorted(Path(argv[0]).rglob("checkpoint.pt")):
+    for path in paths:
         state = load_checkpoint(str(path))["state"]
         evaluations = with_exploring_rates(state["evaluations"], state["episodes"])
         f, s = falls_and_stays(evaluations)
         falls, stays = falls + f, stays + s
         shown = " ".join(f"{e['win_rate']:.2f}/" + _rate(e["diagnostics"]["train_win_rate"]) for e in evaluations)
-        print(f"{path.parent.relative_to(argv[0])}: greedy/exploring {shown}")
+        print(f"{path.parent}: greedy/exploring {shown}")
     for name, found in (("falls", falls), ("stays", stays)):
         print(f"{name}: {len(found)}; median greedy win rate {_median([e['win_rate'] for e in found])}, exploring "
               f"{median_of(found, 'train_win_rate')}")
