@@ -8,9 +8,9 @@ return. ``bicnet reproduce GRID --report`` puts the table in every grid's report
 
     python -m experiments.collapse RUNS_DIR_OR_CHECKPOINT [...]
 
-reads the runs' checkpoints (each checkpoint.pt under the folders named, or the files named) instead (runs older than the ``train_win_rate`` diagnostic
-have their training episodes saved there) and prints, per run and over all, the greedy against the
-exploring win rate at the falls and the stays.
+reads the runs' checkpoints (each checkpoint.pt under the folders named, or the files named) instead
+(runs older than the ``train_win_rate`` diagnostic have their training episodes saved there) and prints,
+per run and over all, the greedy against the exploring win rate at the falls and the stays.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ MEASURED = (("train_win_rate", "exploring wins"), ("flip_share", "decisions flip
 def falls_and_stays(evaluations: list[dict]) -> tuple[list[dict], list[dict]]:
     """The evaluations that are falls and those that are stays (see the module's docstring)."""
     falls, stays = [], []
-    for before, now in zip(evaluations, evaluations[1:]):
+    for before, now in zip(evaluations, evaluations[1:], strict=False):  # each with the one after it
         if before["win_rate"] >= HIGH:
             if now["win_rate"] <= LOW:
                 falls.append(now)
@@ -84,8 +84,8 @@ def with_exploring_rates(evaluations: list[dict], episodes: list[dict]) -> list[
     for evaluation in evaluations:
         measured = dict(evaluation.get("diagnostics") or {})
         if measured.get("train_win_rate") is None:
-            measured["train_win_rate"] = train_win_rate([e for e in episodes if e["env_steps"] <= evaluation["env_steps"]],
-                                                        since)
+            ended = [e for e in episodes if e["env_steps"] <= evaluation["env_steps"]]
+            measured["train_win_rate"] = train_win_rate(ended, since)
         filled.append({**evaluation, "diagnostics": measured})
         since = evaluation["env_steps"]
     return filled

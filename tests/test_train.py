@@ -298,7 +298,8 @@ def test_train_command_writes_the_run(cli_run):
     assert 0.0 <= evaluations[0]["win_rate"] <= 1.0
     assert {"q_bias", "mean_q", "mean_return", "near_threshold", "flip_share", "aim_shift", "saturated",
             "replay_won_share", "train_win_rate", "noise_flip_share", "noise_std"} <= set(evaluations[0]["diagnostics"])
-    assert re.search(r"evaluation at 64 env steps: win rate \d\.\d\d \(exploring (-|\d\.\d\d)\) \| Q ", out), out  # and in the output
+    # and in the output
+    assert re.search(r"evaluation at 64 env steps: win rate \d\.\d\d \(exploring (-|\d\.\d\d)\) \| Q ", out), out
     cfg = cfgmod.load_toml(run_dir / "config.toml")
     assert (cfg.model, cfg.scenario, cfg.hidden, cfg.num_envs, cfg.run_dir) == ("bicnet", "3m_vs_1sz", 16, 2,
                                                                                   str(run_dir))
