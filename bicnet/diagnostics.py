@@ -23,6 +23,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+# what counts since the previous evaluation (an extra evaluation, as at a Ctrl-C, changes the next one's)
+SINCE_LAST_EVALUATION = ("flip_share", "aim_shift", "noise_flip_share", "train_win_rate")
 SATURATED = 4.0  # |pre-sigmoid| beyond which the sigmoid's slope is under 2 % of its peak
 NEAR = 0.1  # |p - 0.5| under which an attack decision is "near the threshold"
 

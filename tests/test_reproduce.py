@@ -16,7 +16,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from bicnet import cli
+from bicnet import cli, diagnostics
 from bicnet import config as cfgmod
 from bicnet.evaluation import TEST_SEED, builtin_win_rate, evaluate_policy, load_policy
 from experiments import reproduce, runs_table
@@ -47,7 +47,7 @@ checkpoint_every = 32
 updates_per_step = 1
 """
 RUNS = ("3m_vs_1sz-s0", "3m_vs_1sz-s1")
-SINCE_LAST = ("flip_share", "aim_shift", "noise_flip_share")  # diagnostics counted since the previous evaluation
+SINCE_LAST = diagnostics.SINCE_LAST_EVALUATION
 
 
 def write_grid(folder, text: str = GRID):

@@ -14,7 +14,7 @@ import torch
 from summaries import assert_summary
 from tolerances import assert_float32_close
 
-from bicnet import algorithm, cli
+from bicnet import algorithm, cli, diagnostics
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, held_out_test
@@ -125,7 +125,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
     assert a.pop("best_policy")["record"]["env_steps"] == 64
     assert b.pop("best_policy")["record"]["env_steps"] in (32, 64)
     # ... except what counts since the previous evaluation, which the split run had at 32 steps
-    since_last = ("flip_share", "aim_shift", "noise_flip_share")
+    since_last = diagnostics.SINCE_LAST_EVALUATION
     last_whole, last_resumed = (dict(e, diagnostics=dict(e["diagnostics"])) for e in
                                 (whole.evaluations[-1], resumed.evaluations[-1]))
     for key in since_last:
