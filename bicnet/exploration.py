@@ -150,9 +150,10 @@ class Explorer:
 
     # ------------------------------------------------------------------ save / restore
     def state_dict(self) -> dict:
-        """The noise, the n-step window, the combats and what the policy acts on next."""
+        """The noise, the n-step window, the combats, what the policy acts on next and the noise's flips
+        counted so far (a resumed run's next evaluation counts them since the same evaluation)."""
         state = {"noise": self.noise.state_dict(), "n_step": self.n_step.state_dict(), "env": _env_state(self.env),
-                 "obs": self.obs, "alive": self.alive}
+                 "obs": self.obs, "alive": self.alive, "noise_flips": list(self.noise_flips)}
         if self.param_noise is not None:
             state["param_noise"] = self.param_noise.state_dict()
         if self.decision_noise is not None:
@@ -164,6 +165,7 @@ class Explorer:
         self.n_step.load_state_dict(state.get("n_step", {"n": 1, "window": []}))  # older checkpoints: one-step
         _load_env_state(self.env, state["env"])
         self.obs, self.alive = np.asarray(state["obs"]), np.asarray(state["alive"])
+        self.noise_flips = [int(n) for n in state.get("noise_flips", (0, 0))]  # older checkpoints: from the resume
         if self.param_noise is not None and "param_noise" in state:  # else: a fresh draw at the next step
             self.param_noise.load_state_dict(state["param_noise"])
         if self.decision_noise is not None and "decision_noise" in state:

@@ -109,3 +109,30 @@ def test_noise_free_combats_play_and_store_the_greedy_action_itself(executed):
         obs, alive = r.obs, r.alive
     with pytest.raises(ValueError, match="noise_free_envs must be in"):
         cfgmod.from_dict({"noise_free_envs": 8, "num_envs": 8})
+
+
+def test_the_noises_flip_count_is_saved_with_the_explorer():
+    """A run resumed from a checkpoint between two evaluations counts the noise's flips since the same
+    evaluation as the run that went on (found by the grid's kill-and-resume test, on a stop that fell on
+    an evaluation's step)."""
+    from bicnet.exploration import Explorer
+    from bicnet.nstep import NStepTransitions
+    from bicnet.policy import Policy
+
+    cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "hidden": 8})
+    policy = Policy(build_learner(cfg, CombatEnv("3m_vs_1sz", 1, seed=0)).actor, "cpu")  # one for both
+
+    def explorer(seed=0):
+        env = CombatEnv("3m_vs_1sz", 4, seed=seed)
+        noise = OUNoise((4, env.n_agents, env.action_space.size), theta=0.15, sigma=0.3, seed=seed)
+        return Explorer(env, policy, noise, lambda batch: None, NStepTransitions(1, 0.99))
+
+    going_on, resumed = explorer(), explorer(seed=1)
+    for _ in range(12):
+        going_on.step(0.3)
+    resumed.load_state_dict(going_on.state_dict())
+    for _ in range(5):
+        going_on.step(0.3), resumed.step(0.3)
+    share = going_on.noise_flip_share()
+    assert share is not None and share > 0
+    assert resumed.noise_flip_share() == share  # the same counts: the same computation
