@@ -30,23 +30,32 @@ def test_as_executed_snaps_the_decision_entries_only():
     np.testing.assert_array_equal(kept[..., 3].astype(int), [[0, 1]])
 
 
+def _explore_random_actions(env: CombatEnv, steps: int, sigma: float, seed: int, **options):
+    """``explore`` ``env`` for ``steps`` steps with uniformly random "greedy" actions and OU noise of
+    ``sigma``; yields each step's ``(result, transition batch, greedy actions)``."""
+    space = env.action_space
+    shape = (env.batch_size, env.n_agents, space.size)
+    noise = OUNoise(shape, theta=0.15, sigma=sigma, seed=seed)
+    rng = np.random.default_rng(seed)
+    obs, alive = env.observe(), env.alive
+    for _ in range(steps):
+        act = rng.uniform(space.low, space.high, shape).astype(np.float32)
+        r, batch, greedy = explore(env, lambda o, m, a=act: a, noise, obs, alive, **options)
+        yield r, batch, greedy
+        obs, alive = r.obs, r.alive
+
+
 def test_explore_stores_what_the_engine_executed():
     """The stored actions are 0/1 on the decisions, and stepping them again is the same step."""
     env, twin = CombatEnv("2ds_2t_vs_1u", 3, seed=4), CombatEnv("2ds_2t_vs_1u", 3, seed=4)
     space = env.action_space
-    noise = OUNoise((3, env.n_agents, space.size), theta=0.15, sigma=0.3, seed=1)
-    rng = np.random.default_rng(0)
-    obs, alive = env.observe(), env.alive
-    for _ in range(20):
-        act = rng.uniform(space.low, space.high, (3, env.n_agents, space.size)).astype(np.float32)
-        r, batch, _ = explore(env, lambda o, m, a=act: a, noise, obs, alive, executed_decisions=True)
+    for r, batch, _ in _explore_random_actions(env, 20, 0.3, seed=1, executed_decisions=True):
         stored = batch["action"]
         assert set(np.unique(stored[..., space.decisions])) <= {0.0, 1.0}
         assert (stored >= space.low).all() and (stored <= space.high).all()
         again = twin.step(stored)  # the same combats stepped with the same actions: the same computation
         np.testing.assert_array_equal(again.reward, r.reward)
         np.testing.assert_array_equal(again.obs, r.obs)
-        obs, alive = r.obs, r.alive
 
 
 def test_decision_flips_come_at_their_share_in_stretches_whatever_the_policys_confidence():
@@ -96,17 +105,12 @@ def test_the_critics_target_values_the_executed_choice_of_the_target_policy():
 def test_noise_free_combats_play_and_store_the_greedy_action_itself(executed):
     env = CombatEnv("3m_vs_1sz", 6, seed=0)
     space = env.action_space
-    noise = OUNoise((6, env.n_agents, space.size), theta=0.15, sigma=0.2, seed=3)
-    rng = np.random.default_rng(1)
-    obs, alive = env.observe(), env.alive
-    for _ in range(10):
-        act = rng.uniform(space.low, space.high, (6, env.n_agents, space.size)).astype(np.float32)
-        r, batch, greedy = explore(env, lambda o, m, a=act: a, noise, obs, alive, executed_decisions=executed,
-                                   decision_flip=0.1 if executed else 0.0, noise_free=2)
+    for _, batch, greedy in _explore_random_actions(env, 10, 0.2, seed=3, executed_decisions=executed,
+                                                    decision_flip=0.1 if executed else 0.0, noise_free=2):
         expected = space.as_executed(greedy) if executed else greedy
-        np.testing.assert_array_equal(batch["action"][:2], expected[:2])  # the same numbers, passed through
+        # exact: the greedy numbers passed through (plus a noise of exactly 0), no second computation of them
+        np.testing.assert_array_equal(batch["action"][:2], expected[:2])
         assert (batch["action"][2:] != expected[2:]).any()  # the others explore
-        obs, alive = r.obs, r.alive
     with pytest.raises(ValueError, match="noise_free_envs must be in"):
         cfgmod.from_dict({"noise_free_envs": 8, "num_envs": 8})
 
