@@ -105,7 +105,7 @@ class LearnerService:
         self.evaluations: list[dict] = []  # env_steps, win_rate, version
         self.cursors = {"episodes": "0-0", "evals": "0-0"}  # Redis stream positions read so far
         self._latest: proto.Weights | None = None  # the last weights this process published
-        self._latest_updates = -1  # the updates they had seen
+        self._latest_at = (-1, -1)  # the updates and env steps they had seen
         self._announced = False  # metadata and weights are in Redis
         self._counters: dict[str, float] = {}
         self._counters_at = -1.0
@@ -167,7 +167,7 @@ class LearnerService:
             return False
         self.coord.publish_weights(weights, env_steps=self.env_steps, updates=self.learner.updates)
         self.version = weights.version
-        self._latest, self._latest_updates = weights, self.learner.updates
+        self._latest, self._latest_at = weights, (self.learner.updates, self.env_steps)
         return True
 
     def _publish_final(self) -> None:
@@ -411,8 +411,10 @@ class LearnerService:
     def stop(self) -> None:
         """Final checkpoint, status and numbers; the final model and curve to MLflow when finished."""
         self.stopping = True
-        if self._latest is not None and self._latest_updates != self.learner.updates:
-            self._publish_final()  # the evaluator tests exactly the weights of the final checkpoint
+        if self._latest is not None and self._latest_at != (self.learner.updates, self.env_steps):
+            # the evaluator tests exactly the weights of the final checkpoint, under its env steps: even when
+            # the last env steps came without an update (a resumed run's few steps can arrive all at once)
+            self._publish_final()
         self._talk_to_redis()
         self.log_metrics()
         path = self.checkpoint()

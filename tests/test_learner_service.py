@@ -127,6 +127,26 @@ def test_restarted_learner_resumes_its_run_counters_and_versions(tmp_path, redis
     assert again.env_steps > before["env_steps"]  # episodes read after the checkpoint's stream position
 
 
+def test_env_steps_played_after_the_last_update_label_the_last_weights_at_the_stop(tmp_path, redis_server,
+                                                                                  mlflow_uri):
+    """A resumed run's last env steps can all arrive before its first update: the final test must
+    still be of the weights at the run's end, labelled with its env steps (CI, stop 26)."""
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
+    _train(service, actor, 5)
+    service.publish()
+    service._talk_to_redis()
+    published = service.coord.weights_info()
+    updates = service.learner.updates
+    for _ in range(3 * cfg.max_steps):  # episodes end, and the learner does not update
+        actor.step()
+    service._talk_to_redis()
+    assert service.env_steps > published["env_steps"] and service.learner.updates == updates
+    service.stop()
+    info = service.coord.weights_info()
+    assert info["version"] == published["version"] + 1 and info["env_steps"] == service.env_steps
+    assert info["updates"] == updates  # the same weights: no update was made for the label
+
+
 def test_a_checkpoint_of_another_run_is_refused(tmp_path, redis_server, mlflow_uri):
     cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri)
     service.checkpoint()
