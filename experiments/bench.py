@@ -1,7 +1,8 @@
 """``bicnet bench sim``: the simulator's speed and memory, per scenario and batch size;
 ``bicnet bench learner``: the cost of a learner update and of a batched actor inference (``--compile``:
 the compiled update beside today's, in the same rounds); ``bicnet bench train``: a whole serial run,
-eager and compiled side by side (``bench_train``).
+eager and compiled side by side (``bench_train``); ``bicnet bench up``: ``bicnet up`` against the serial
+trainer on the same run (``experiments/bench_up.py``).
 
 A benchmark step is what training does: validate a batch of continuous actions, turn them into
 commands, run the enemy's built-in AI, advance ``frame_skip`` frames, compute rewards and the next
@@ -215,6 +216,21 @@ def _run_train(args) -> int:
     return 0
 
 
+def _run_up(args) -> int:
+    from bicnet.outputs import output_file
+    from experiments import bench_up
+
+    _check_positive(steps=args.steps, num_actors=args.num_actors, test_episodes=args.test_episodes,
+                    **({} if args.eval_every is None else {"eval_every": args.eval_every}))
+    out = output_file(args.out, "--out") if args.out else None
+    r = bench_up.bench_up(args.scenario, args.steps, args.num_actors, args.eval_every, args.test_episodes, args.seed,
+                          args.work_dir)
+    if out is not None:
+        out.write_text(json.dumps(r, indent=1))
+    print(json.dumps(r, indent=1)) if args.json else bench_up.print_result(r)
+    return 0
+
+
 def _check_positive(**values: int) -> None:
     bad = [f"--{k.replace('_', '-')} must be a positive integer, got {v}" for k, v in values.items() if v < 1]
     if bad:
@@ -249,6 +265,17 @@ def add_arguments(p) -> None:
     system.add_argument("--scenario", default="5m_vs_5m")
     system.add_argument("--seconds", type=float, default=20.0, help="measurement window per actor count")
     system.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    up = sub.add_parser("up", help="bicnet up against the serial trainer on the same run (same config, env steps "
+                        "and replay ratio): wall time, training rate, CPU seconds by process")
+    up.add_argument("--scenario", default="5m_vs_5m")
+    up.add_argument("--steps", type=int, default=20_000, help="env steps of each run (default: 20,000)")
+    up.add_argument("--num-actors", type=int, default=1, help="bicnet up's actor processes (default 1)")
+    up.add_argument("--eval-every", type=int, help="env steps between evaluations (default: a fifth of --steps)")
+    up.add_argument("--test-episodes", type=int, default=100, help="held-out games at the end of each run")
+    up.add_argument("--seed", type=int, default=0)
+    up.add_argument("--work-dir", help="the runs go here (default: a new temporary folder)")
+    up.add_argument("--out", help="also write the result here (JSON)")
+    up.add_argument("--json", action="store_true", help="print JSON instead of a table")
     soak = sub.add_parser("soak", help="the service as bicnet up runs it, for a long while: memory of every process "
                           "each minute (its slope), restarts, replay gaps and duplicates, broadcast latency")
     soak.add_argument("--num-actors", type=int, default=16)
@@ -287,6 +314,8 @@ def run(args) -> int:
         return 0
     if args.what == "train":
         return _run_train(args)
+    if args.what == "up":
+        return _run_up(args)
     if args.what == "learner":
         import torch
 
