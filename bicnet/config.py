@@ -115,7 +115,7 @@ class TrainConfig:
     """TD3: the target policy's noise is clipped to +- this fraction of each action entry's range"""
     policy_delay: int = 1
     """TD3: critic updates per actor update and per soft update of the targets (1: the paper)"""
-    policy_average: float = 0.0
+    policy_average: float = 0.0005
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     compile: bool = False
     """the learner's update runs its networks through torch.compile: BiCNet's 1.3x faster on CPU, after a

@@ -79,7 +79,8 @@ def test_compiled_updates_follow_the_eager_ones(model, extra):
     assert a.keys() == b.keys()  # the compiled twins add nothing to a checkpoint (no "_orig_mod." entries)
     for key in a:
         assert_float32_close(b[key], a[key], msg=key)
-    assert (fast.updates, fast.averaged) == (eager.updates, eager.averaged) == (6, 3 if extra else 0)
+    # every actor step folds into the policy average (on by default); policy_delay 2 halves the actor steps
+    assert (fast.updates, fast.averaged) == (eager.updates, eager.averaged) == (6, 3 if extra else 6)
     eager.load_state_dict(fast.state_dict())  # a compiled run's checkpoint resumes without compile
 
 

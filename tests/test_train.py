@@ -488,39 +488,52 @@ def test_eval_refuses_an_fc_checkpoint_on_another_team_size(capsys, fc_checkpoin
     assert "fc" in err and "3m_vs_1sz" in err and "5m_vs_5m" in err, err
 
 
-# ---------------------------------------------------------------------------- it learns
-LEARN_STEPS = 20_000
+# ---------------------------------------------------------------------------- it learns, and keeps it
+TAKE_OFF_BY = 28_000  # the first evaluation at or above KEEP must come by here
+KEEP, KEEP_EVALUATIONS = 0.8, 2  # ... and the evaluations after it must stay at or above KEEP
 
 
 @pytest.mark.learning
-@pytest.mark.slow(184)
-def test_bicnet_learns_to_kite_the_super_zergling(tmp_path):
-    """The default config on 3m_vs_1sz: within 20,000 env steps (4,752 updates) the greedy policy goes
-    from losing every game to winning most of them, where random actions and the plain scripts win
-    none (random: 0.00 over 306 games; `bicnet eval --table easy`: 0.00). Winning needs kiting.
+@pytest.mark.slow(200)
+def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(tmp_path):
+    """The default config on 3m_vs_1sz: the greedy policy goes from losing every game to winning
+    nearly all of them, where random actions and the plain scripts win none (random: 0.00 over 306
+    games; `bicnet eval --table easy`: 0.00); winning needs kiting. Then the *final* policy keeps it
+    (issue 18): every evaluation after the first at or above 0.8, two of them, stays at or above 0.8,
+    and the final policy wins at least 0.8 of the held-out games.
 
-    Measured (seed 0, evaluations of 100 games every 4,000 steps): 0.00, 0.16, 0.00, 0.63, 0.88;
-    about 75 s on one free core. The assertion is on the first evaluation >= 0.5, where the run stops
-    (at 16,000 steps here): the step at which DDPG takes off is sensitive to float rounding (a change
-    that only reordered the actor's backward pass moved it by 4,000 steps), so a platform may reach it
-    one evaluation later, and the budget leaves it that.
+    Measured (seed 0, evaluations of 100 games every 4,000 steps; docs/results/issue18-grid/): the
+    default, which delivers the policy average, 0.00, 0.00, 0.08, 0.01, **0.84** (20k), 1.00, 1.00 (28k);
+    the default before it (the actor itself, `policy_average = 0`) 0.00, 0.16, 0.00, 0.63, **0.88**, then
+    **0.01** at 24k: the collapse this test fails on. The step at which DDPG takes off is sensitive to
+    float rounding (a change that only reordered the actor's backward pass moved it by 4,000 steps), so
+    the budget leaves a platform one evaluation more to reach 0.8 (``TAKE_OFF_BY``).
     """
-    cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "total_steps": LEARN_STEPS, "eval_every": 4_000,
-                            "checkpoint_every": LEARN_STEPS, "eval_episodes": 100, "test_episodes": 100, "seed": 0,
-                            "run_dir": str(tmp_path)})
+    cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "total_steps": TAKE_OFF_BY + 4_000 * KEEP_EVALUATIONS,
+                            "eval_every": 4_000, "checkpoint_every": 100_000, "eval_episodes": 100,
+                            "test_episodes": 100, "seed": 0, "run_dir": str(tmp_path)})
+    assert cfg.policy_average > 0  # the default's delivered policy is the average
     trainer = SerialTrainer(cfg)
     untrained = evaluate_policy(trainer.learner.delivered, cfg, 100)
-    for _, evaluation in iterate(trainer, tmp_path, LEARN_STEPS):  # the serial trainer's own loop
-        if evaluation is not None and evaluation["win_rate"] >= 0.5:
+    rates, took_off = [], None
+    for _, evaluation in iterate(trainer, tmp_path, cfg.total_steps):  # the serial trainer's own loop
+        if evaluation is None:
+            continue
+        rates.append(evaluation["win_rate"])
+        if took_off is None and evaluation["win_rate"] >= KEEP:
+            took_off = len(rates) - 1
+        if took_off is None and trainer.env_steps >= TAKE_OFF_BY:
             break
-    rates = [e["win_rate"] for e in trainer.evaluations]
+        if took_off is not None and len(rates) - 1 - took_off == KEEP_EVALUATIONS:
+            break
     assert untrained == 0.0
-    assert rates[-1] >= 0.5 and max(rates[:-1], default=0.0) < 0.5, trainer.evaluations
+    assert took_off is not None, f"no evaluation reached {KEEP} by {TAKE_OFF_BY:,} env steps: {rates}"
+    assert all(r >= KEEP for r in rates[took_off:]) and len(rates) - 1 - took_off == KEEP_EVALUATIONS, rates
     assert [e["env_steps"] for e in trainer.evaluations] == list(range(4_000, trainer.env_steps + 1, 4_000))
     # from 1,000 stored transitions on, 2 updates per batched step of 8 combats
     assert trainer.learner.updates == 2 * ((trainer.env_steps - 1_000) // 8 + 1)
     test = held_out_test(cfg, trainer.learner.delivered, trainer.evaluations[-1], trainer.best, tmp_path)
-    assert test["best"]["test_win_rate"] >= 0.4, test  # and on games it was not chosen on
+    assert test["final"]["test_win_rate"] >= KEEP, test  # the final policy, on games it was not chosen on
 
 
 @pytest.mark.slow(4)
