@@ -490,7 +490,7 @@ def test_eval_refuses_an_fc_checkpoint_on_another_team_size(capsys, fc_checkpoin
 
 # ---------------------------------------------------------------------------- it learns, and keeps it
 TAKE_OFF_BY = 28_000  # the first evaluation at or above KEEP must come by here
-KEEP, KEEP_EVALUATIONS = 0.8, 2  # ... and the evaluations after it must stay at or above KEEP
+KEEP, KEEP_EVALUATIONS = 0.8, 1  # ... and the evaluation after it (a fall comes within 4,000 steps) stays there
 
 
 @pytest.mark.learning
@@ -499,11 +499,12 @@ def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(
     """The default config on 3m_vs_1sz: the greedy policy goes from losing every game to winning
     nearly all of them, where random actions and the plain scripts win none (random: 0.00 over 306
     games; `bicnet eval --table easy`: 0.00); winning needs kiting. Then the *final* policy keeps it
-    (issue 18): every evaluation after the first at or above 0.8, two of them, stays at or above 0.8,
-    and the final policy wins at least 0.8 of the held-out games.
+    (issue 18): the evaluation after the first at or above 0.8 (4,000 env steps, about 1,000 updates
+    later: the falls measured in docs/training.md came within that) stays at or above 0.8, and the final
+    policy wins at least 0.8 of the held-out games.
 
     Measured (seed 0, evaluations of 100 games every 4,000 steps; docs/results/issue18-grid/): the
-    default, which delivers the policy average, 0.00, 0.00, 0.08, 0.01, **0.84** (20k), 1.00, 1.00 (28k);
+    default, which delivers the policy average, 0.00, 0.00, 0.08, 0.01, **0.84** (20k), 1.00 (24k), 1.00;
     the default before it (the actor itself, `policy_average = 0`) 0.00, 0.16, 0.00, 0.63, **0.88**, then
     **0.01** at 24k: the collapse this test fails on. The step at which DDPG takes off is sensitive to
     float rounding (a change that only reordered the actor's backward pass moved it by 4,000 steps), so
