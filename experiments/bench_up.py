@@ -121,14 +121,15 @@ def serial_run(flags: list[str], steps: int, work: Path) -> dict:
     with open(log, "w") as out:
         proc = subprocess.Popen([sys.executable, "-m", "bicnet.cli", "train", "--serial", *flags], stdout=out,
                                 stderr=subprocess.STDOUT, env=env)
-    meter, points, read = CpuMeter(proc.pid), [], 0
-    while proc.poll() is None:
-        meter.sample()
-        text = log.read_text(errors="replace")
-        for m in EVAL_LINE.finditer(text[read:]):
-            points.append((time.monotonic(), int(m.group(1).replace(",", "")), None))
-        read = len(text)
-        time.sleep(SAMPLE)
+    meter, points, pending = CpuMeter(proc.pid), [], ""
+    with open(log, errors="replace") as output:  # read on from where the last look stopped
+        while proc.poll() is None:
+            meter.sample()
+            pending += output.read()
+            *lines, pending = pending.split("\n")  # a line still being written waits for the next look
+            for m in EVAL_LINE.finditer("\n".join(lines)):
+                points.append((time.monotonic(), int(m.group(1).replace(",", "")), None))
+            time.sleep(SAMPLE)
     return _finish(proc, meter, started, points, steps, log)
 
 
