@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 # subcommand -> (module, one-line help)
@@ -55,6 +56,10 @@ def _command(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(_command(argv)).parse_args(argv)
+    # Ctrl-C (SIGINT) is a clean stop in every command, also where the shell that started it ignores
+    # SIGINT (a `&` job in a script): Python keeps an inherited SIG_IGN and would never raise
+    # KeyboardInterrupt, so `bicnet up` would run on, deaf to the stop it was sent.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:  # a second Ctrl-C, or one a command does not handle itself

@@ -29,8 +29,12 @@ def _up_argv(run_dir: Path, steps: int) -> list[str]:
             str(steps), "--run-dir", str(run_dir), "--no-live", *SMALL]
 
 
-def _up(run_dir: Path, steps: int) -> subprocess.Popen:
-    return subprocess.Popen(_up_argv(run_dir, steps), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+def _up(run_dir: Path, steps: int, *, sigint_ignored: bool = False) -> subprocess.Popen:
+    """``bicnet up`` in the background; ``sigint_ignored``: started as a script's `&` job is, with SIGINT
+    ignored, which Python keeps unless the program sets its own handler."""
+    ignore = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint_ignored else None
+    return subprocess.Popen(_up_argv(run_dir, steps), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=ignore)  # noqa: PLW1509 (a signal disposition, nothing that locks)
 
 
 def _wait_for(path: Path, pattern: str, process: subprocess.Popen, timeout: float) -> re.Match:
@@ -124,7 +128,7 @@ def test_up_stops_cleanly_on_ctrl_c_and_resumes_in_the_same_mlflow_run(tmp_path)
     run_dir = tmp_path / "run"
     logs = run_dir / "logs"
 
-    first = _up(run_dir, steps=1_000_000)
+    first = _up(run_dir, steps=1_000_000, sigint_ignored=True)  # Ctrl-C stops it even so
     _wait_for(logs / "learner.log", r"learner ready", first, timeout=300)
     _wait_for(logs / "evaluator.log", r"weights version [1-9]\d* \(", first, timeout=300)  # weights rise
     passwords = [_redis_password(run_dir)]
