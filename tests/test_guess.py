@@ -189,23 +189,6 @@ def test_guess_rejects_bad_arguments(argv, capsys):
     assert "bicnet guess: error" in err and ("--jobs" in err) == ("--jobs" in argv)
 
 
-@pytest.mark.slow(20)
-def test_the_table_on_two_processes_is_the_table_on_one():
-    """Child processes (spawned) give every cell, in the table's order, with the serial run's results."""
-    serial = guess.table_results(updates=2, jobs=1, progress=False)
-    parallel = guess.table_results(updates=2, jobs=2, progress=False)
-    cells = [(m, n) for n in guess.TABLE_AGENTS for m in guess.TABLE_MODELS]
-    assert [(r.model, r.agents) for r in parallel] == [(r.model, r.agents) for r in serial] == cells
-    for one, two in zip(serial, parallel, strict=True):  # other processes: equal within float32 rounding
-        a, b = asdict(one), asdict(two)
-        for key in a.keys() - {"seconds", "mean_abs_error", "std_abs_error", "curve"}:
-            assert b[key] == a[key], key  # model, team, steps, updates, the reference errors (numpy only)
-        assert [k for k, _ in two.curve] == [k for k, _ in one.curve]
-        assert_float32_close([e for _, e in two.curve], [e for _, e in one.curve])
-        assert_float32_close([two.mean_abs_error, two.std_abs_error], [one.mean_abs_error, one.std_abs_error])
-    assert len({r.mean_abs_error for r in serial}) == len(cells)  # 15 different runs, not one result 15 times
-
-
 def test_the_actor_rate_falls_with_the_team_beyond_five_agents():
     assert guess.actor_lr_for(3) == guess.actor_lr_for(5) == guess.DEFAULTS.actor_lr
     assert guess.actor_lr_for(10) == pytest.approx(guess.DEFAULTS.actor_lr / 2)
@@ -315,12 +298,30 @@ def test_guess_messages_need_a_bicnet_chain_of_three(argv, capsys, tmp_path, mon
     assert "--messages draws what BiCNet's agents pass" in capsys.readouterr().err
 
 
-@pytest.mark.slow(13)
-def test_the_table_through_the_cli_prints_both_tables_and_draws_three_panels(capsys, tmp_path):
+@pytest.mark.slow(25)
+def test_the_table_through_the_cli_on_two_processes_is_the_table_on_one_printed_and_drawn(capsys, tmp_path,
+                                                                                          monkeypatch):
+    """``bicnet guess --table --jobs 2``: child processes (spawned) give every cell, in the table's order,
+    with the serial run's results; both tables are printed and the curves drawn, a panel per team size.
+    (One table on two processes serves both: spawning them costs more than the cells' two updates.)"""
+    parallel, table_results = [], guess.table_results
+    monkeypatch.setattr(guess, "table_results", lambda **kw: parallel.extend(table_results(**kw)) or parallel)
     path = tmp_path / "table.png"
-    assert main(["guess", "--table", "--updates", "1", "--jobs", "2", "--plot", str(path)]) == 0
+    assert main(["guess", "--table", "--updates", "2", "--jobs", "2", "--plot", str(path)]) == 0
     out = capsys.readouterr().out
     assert "ours / paper" in out and "Validation first at or under the paper's figure" in out
     assert f"validation curves: {path}" in out and "on 2 processes" in out
     width, height = _png_size(path)
     assert width > 2.5 * height  # one panel per team size, side by side
+
+    serial = table_results(updates=2, jobs=1, progress=False)
+    cells = [(m, n) for n in guess.TABLE_AGENTS for m in guess.TABLE_MODELS]
+    assert [(r.model, r.agents) for r in parallel] == [(r.model, r.agents) for r in serial] == cells
+    for one, two in zip(serial, parallel, strict=True):  # other processes: equal within float32 rounding
+        a, b = asdict(one), asdict(two)
+        for key in a.keys() - {"seconds", "mean_abs_error", "std_abs_error", "curve"}:
+            assert b[key] == a[key], key  # model, team, steps, updates, the reference errors (numpy only)
+        assert [k for k, _ in two.curve] == [k for k, _ in one.curve]
+        assert_float32_close([e for _, e in two.curve], [e for _, e in one.curve])
+        assert_float32_close([two.mean_abs_error, two.std_abs_error], [one.mean_abs_error, one.std_abs_error])
+    assert len({r.mean_abs_error for r in serial}) == len(cells)  # 15 different runs, not one result 15 times
