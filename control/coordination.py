@@ -97,6 +97,12 @@ class Coordinator:
         transparent reconnect may never report as an error)."""
         return bool(self.redis.exists(self.key("run")))
 
+    def clear_run(self) -> None:
+        """Forget the run metadata of a stopped part (Redis kept it): the actors and the evaluator of
+        the next part wait until its learner, resumed and ready, announces the run again, rather than
+        play on the old weights while the learner starts and count those steps against the budget."""
+        self.redis.delete(self.key("run"))
+
     def run_metadata(self) -> proto.RunMetadata | None:
         return from_bytes(proto.RunMetadata, self.redis.get(self.key("run")))
 

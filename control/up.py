@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
         if not redis_url:  # the private Redis has a new password at every start: only this run's processes know it
             password = secrets.token_urlsafe(24) if settings.keys else None
             redis_url = _start(supervisor, *redis_service(run_dir / "redis", password=password))
-        _clear_final_test(redis_url)  # a stopped part's request, kept by Redis: this part goes on
+        _clear_previous_part(redis_url)  # what Redis kept of a stopped part: its run metadata, its test request
         if settings.mlflow_uri:
             mlflow_uri = settings.mlflow_uri
         else:
@@ -314,9 +314,10 @@ def _print_run_page(dashboard_uri: str) -> None:
         print(f"bicnet up: the run's page is not known ({err})", flush=True)
 
 
-def _clear_final_test(redis_url: str) -> None:
+def _clear_previous_part(redis_url: str) -> None:
     coord = co.Coordinator(redis_url, timeout=5.0)
     try:
+        coord.clear_run()
         coord.clear_final_test()
     finally:
         coord.close()

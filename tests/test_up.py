@@ -246,6 +246,33 @@ def _assert_the_dashboard_serves_the_runs_gifs(run_dir: Path, port: int, run_id:
     assert ui.returncode == 0
 
 
+def test_a_resumed_part_waits_for_its_learner_rather_than_playing_on_what_redis_kept(redis_server):
+    """What Redis kept of a stopped part (its run metadata, the evaluator's test request) is cleared
+    when the next part starts: its actors and evaluator wait until the resumed learner announces the
+    run. Before, the actors played on the old weights while the learner started, and those env steps
+    could use up a short resume's whole budget before its first update."""
+    import threading
+
+    import proto
+    from control import coordination as co
+    from control.up import _clear_previous_part
+
+    coord = co.Coordinator(redis_server.url)
+    meta = proto.RunMetadata(run_id="r1", scenario=SCENARIO, model="bicnet", config={}, mlflow_run_id="m1")
+    coord.publish_run(meta)  # the stopped part's
+    coord.request_final_test()
+    _clear_previous_part(redis_server.url)
+    assert coord.run_metadata() is None and not coord.final_test_requested()
+    announced = threading.Event()
+
+    def learner_ready():
+        announced.set()
+        coord.publish_run(meta)
+
+    threading.Timer(0.3, learner_ready).start()
+    assert coord.wait_run_metadata(threading.Event(), poll=0.05) == meta and announced.is_set()  # an actor waits
+
+
 def test_a_learner_stopped_before_the_end_is_restarted_and_the_watch_ends_when_it_has_finished(tmp_path,
                                                                                             redis_server):
     # A learner stand-in (a real child process, talking to a real Redis through the learner's API):
