@@ -414,6 +414,20 @@ def test_a_curve_the_evaluations_have_not_is_refused(tmp_path, capsys, curve, me
     assert message in capsys.readouterr().err
 
 
+def test_only_runs_the_runs_its_patterns_match_and_refuses_one_that_matches_none(tmp_path, capsys):
+    grid = write_grid(tmp_path)
+    runs = ["--runs-dir", str(tmp_path / "runs")]
+    assert cli.main(["reproduce", str(grid), "--list", *runs, "--only", "bicnet/*-s1"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in listed[:-1]] == ["bicnet/3m_vs_1sz-s1"]
+    assert listed[-1].startswith("tiny: 0 of 1 runs done")
+    assert cli.main(["reproduce", str(grid), "--list", *runs, "--only", "*-s1", "--only", "*-s0"]) == 0
+    assert [line.split(":")[0] for line in capsys.readouterr().out.splitlines()[:-1]] == [f"bicnet/{r}" for r in RUNS]
+    assert cli.main(["reproduce", str(grid), "--list", *runs, "--only", "commnet/*"]) == 2
+    err = capsys.readouterr().err
+    assert "--only 'commnet/*' matches no run" in err and "labels: bicnet" in err
+
+
 @pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "experiments" / "grids").glob("*.toml")),
                          ids=lambda p: p.stem)
 def test_every_shipped_grid_loads_and_its_runs_are_valid(path, tmp_path):
