@@ -115,7 +115,7 @@ class TrainConfig:
     """TD3: the target policy's noise is clipped to +- this fraction of each action entry's range"""
     policy_delay: int = 1
     """TD3: critic updates per actor update and per soft update of the targets (1: the paper)"""
-    policy_average: float = 0.0005
+    policy_average: float = 0.00025
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     compile: bool = False
     """the learner's update runs its networks through torch.compile: BiCNet's 1.3x faster on CPU, after a
@@ -140,9 +140,9 @@ class TrainConfig:
     """of each num_envs combats, how many play the greedy policy without OU noise (the replay then shows it)"""
     ou_theta: float = 0.15
     """OU mean-reversion rate theta"""
-    ou_sigma: float = 0.1
-    """OU noise scale sigma at the start of training"""
-    ou_sigma_final: float = 0.05
+    ou_sigma: float = 0.05
+    """OU noise scale sigma at the start of training, a fraction of each action entry's range"""
+    ou_sigma_final: float = 0.025
     """OU noise scale sigma after ou_decay_steps (linear decay)"""
     ou_decay_steps: int = 50_000
     """env steps over which sigma decays linearly from ou_sigma to ou_sigma_final"""

@@ -164,7 +164,7 @@ def test_apply_overrides_returns_new_config_and_accepts_kebab_keys():
     cfg = TrainConfig()
     new = C.apply_overrides(cfg, {"ou-sigma": 0.3, "seed": 3})
     assert (new.ou_sigma, new.seed) == (0.3, 3)
-    assert (cfg.ou_sigma, cfg.seed) == (0.1, 0)
+    assert (cfg.ou_sigma, cfg.seed) == (0.05, 0)
     assert C.from_dict({"hidden": 16}).hidden == 16
 
 

@@ -504,7 +504,8 @@ def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(
     policy wins at least 0.8 of the held-out games.
 
     Measured (seed 0, evaluations of 100 games every 4,000 steps; docs/results/issue18-grid/): the
-    default, which delivers the policy average, 0.00, 0.00, 0.08, 0.01, **0.84** (20k), 1.00 (24k), 1.00;
+    default (the policy average, half the OU noise of session 17) 0.00, 0.00, 0.03, 0.38, **0.99** (20k), 1.00
+    (24k); the default of session 17 (`bicnet-defaultavg`) 0.00, 0.00, 0.08, 0.01, **0.84** (20k), 1.00 (24k);
     the default before it (the actor itself, `policy_average = 0`) 0.00, 0.16, 0.00, 0.63, **0.88**, then
     **0.01** at 24k: the collapse this test fails on. The step at which DDPG takes off is sensitive to
     float rounding (a change that only reordered the actor's backward pass moved it by 4,000 steps), so
