@@ -61,7 +61,7 @@ class ActorWorker:
     ``stop`` (a threading.Event) ends a wait for the replay server."""
 
     def __init__(self, cfg, actor_id: int, adder, coord: Coordinator | None = None, *, num_actors: int = 1,
-                 noise_spread: float = 0.2, heartbeat_every: float = 1.0, heartbeat_ttl: float = 5.0,
+                 noise_spread: float = 1.0, heartbeat_every: float = 1.0, heartbeat_ttl: float = 5.0,
                  stop=None, clock: Callable[[], float] = time.monotonic):
         import torch
 

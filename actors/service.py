@@ -150,7 +150,7 @@ class ActorSettings:
     replay_ingest: str = setting(DEFAULT_INGEST, "the replay server's ingest endpoint", env="BICNET_REPLAY_INGEST")
     curve_dir: str | None = setting(None, "CURVE key directory (`bicnet keys init`): the replay server's public "
                                     "key and this client's key pair", env="BICNET_CURVE_DIR")
-    noise_spread: float = setting(0.2, "actor i of N scales the OU sigma by spread^(i/(N-1))",
+    noise_spread: float = setting(1.0, "actor i of N scales the OU sigma by spread^(i/(N-1)) (1: all alike)",
                                   env="BICNET_NOISE_SPREAD", low=0, open_low=True, high=1)
     chunk_kb: float = setting(DEFAULT_CHUNK_KB, "transitions are sent in messages of about this many KB, several "
                               "env steps each; 0 sends every step alone", env="BICNET_ACTOR_CHUNK_KB")

@@ -71,7 +71,7 @@ def test_explore_returns_a_transition_batch_that_fits_the_replay():
 @pytest.mark.slow(6)
 def test_actor_waits_for_weights_then_picks_up_each_new_version_and_reports(redis_server):
     coord = co.Coordinator(redis_server.url)
-    actor = _actor(coord, actor_id=1, num_actors=3, heartbeat_every=0.0)
+    actor = _actor(coord, actor_id=1, num_actors=3, heartbeat_every=0.0, noise_spread=0.2)
     import threading
 
     stop = threading.Event()
