@@ -50,6 +50,16 @@ def test_noise_spread_runs_from_full_sigma_down_to_the_spread():
         noise_scale(0, 2, 0.0)
 
 
+def test_by_default_every_actor_explores_at_the_runs_full_sigma():
+    """As the serial trainer does (docs/training.md, hypothesis 16: with a spread of 0.2, `make up` ended on
+    a winning policy on 0 of 5 runs, without it on 5 of 5)."""
+    from actors.service import ActorSettings
+
+    spread = ActorSettings().noise_spread
+    assert [noise_scale(i, 4, spread) for i in range(4)] == [1.0] * 4
+    assert _actor(actor_id=2, num_actors=3).noise_factor == 1.0
+
+
 def test_explore_returns_a_transition_batch_that_fits_the_replay():
     env = build_env(CFG, 4, seed=0, stochastic_attack=True)
     space = env.action_space
