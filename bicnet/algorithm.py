@@ -325,6 +325,10 @@ class Learner:
         self.averaged += 1
         soft_update(self.actor_average, self.actor, max(self.policy_average, 1.0 / self.averaged))
 
+    def restart_average(self) -> None:
+        """The average becomes the actor as it is now, and goes on averaging from there."""
+        self.actor_average.load_state_dict(self.actor.state_dict())
+
     def _critic_noise(self, on: bool):
         """GMEZO's critic carries episodic noise (``networks.GMEZOCritic.perturbation``); others do not."""
         perturbation = getattr(self.critic, "perturbation", None)

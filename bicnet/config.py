@@ -117,6 +117,8 @@ class TrainConfig:
     """TD3: critic updates per actor update and per soft update of the targets (1: the paper)"""
     policy_average: float = 0.00025
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
+    average_restart: float = 0.0
+    """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
     compile: bool = False
     """the learner's update runs its networks through torch.compile: BiCNet's 1.3x faster on CPU, after a
     first compile of 1-2 min per architecture (cached on disk)"""
@@ -285,6 +287,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 < cfg.gamma < 1, f"gamma must be in (0, 1), got {cfg.gamma}")
     need(0 < cfg.tau <= 1, f"tau must be in (0, 1], got {cfg.tau}")
     need(0 <= cfg.policy_average < 1, f"policy_average must be in [0, 1), got {cfg.policy_average}")
+    need(0 <= cfg.average_restart <= 1, f"average_restart must be in [0, 1], got {cfg.average_restart}")
+    need(not cfg.average_restart or cfg.policy_average,
+         f"average_restart {cfg.average_restart} needs a policy average (policy_average > 0)")
     need(0 <= cfg.noise_free_envs < cfg.num_envs,
          f"noise_free_envs must be in [0, num_envs) = [0, {cfg.num_envs}), got {cfg.noise_free_envs}")
     need(0 <= cfg.decision_flip < 0.5, f"decision_flip must be in [0, 0.5), got {cfg.decision_flip}")

@@ -154,6 +154,16 @@ def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | Non
     return float(won.mean()), None if meter is None else meter.result()
 
 
+def actor_beside_average(actor: Policy, cfg, average_win: float, episodes: int) -> tuple[dict, dict]:
+    """``average_restart`` (the serial trainer's evaluations and the evaluator's alike): the actor plays the
+    evaluation's games too, and the average restarts from it where it wins by at least the margin (the
+    average lags a take-off, or its mix of weights from before and after one plays as neither).
+    ``(average_win_rate, actor_win_rate and average_restarted, the actor's tactic metrics)``."""
+    actor_win, tactics = evaluate_with_tactics(actor, cfg, episodes)
+    return {"average_win_rate": average_win, "actor_win_rate": actor_win,
+            "average_restarted": actor_win - average_win >= cfg.average_restart}, tactics
+
+
 @functools.lru_cache(maxsize=16)
 def _builtin_win_rate(scenario: str, frame_skip: int, max_steps: int, episodes: int, seed: int) -> float:
     return play(scenario, "builtin", episodes, seed=seed, frame_skip=frame_skip, max_steps=max_steps).win_rate

@@ -64,8 +64,10 @@ def evaluation_line(entry: dict) -> str:
         value = d.get(key)
         return "-" if value is None or value != value else f"{value:+.2f}"
 
+    actor = ("" if "actor_win_rate" not in entry else f", actor {entry['actor_win_rate']:.2f}"
+             + (": the average restarts from it" if entry.get("average_restarted") else ""))
     return (f"evaluation at {entry['env_steps']:,} env steps: win rate {entry['win_rate']:.2f} (exploring "
-            f"{num_plain('train_win_rate')}) | Q {num('mean_q')} "
+            f"{num_plain('train_win_rate')}{actor}) | Q {num('mean_q')} "
             f"vs return {num('mean_return')} (bias {num('q_bias')}) | attack {pct('attack_share')}, near 0.5 "
             f"{pct('near_threshold')}, flipped since last {pct('flip_share')}, aim moved {num_plain('aim_shift')}, "
             f"saturated {pct('saturated')} | "

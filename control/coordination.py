@@ -20,6 +20,9 @@ joined into one buffer with ``proto.wire.join``); nothing is pickled. Keys, unde
                                    (capped at about ``STREAM_MAXLEN`` entries)
     {ns}evals             stream   one entry per evaluation, plain fields: version, env_steps,
                                    win_rate, episodes, gif (path of the recorded episode or "")
+    {ns}average_restart   string   Weights the evaluator asks the learner to restart its policy average
+                                   from (config average_restart: their actor out-won the average); the
+                                   learner takes it (read and deleted in one MULTI/EXEC) and loads the actor
     {ns}learner:status    hash     the learner's live numbers: state, env_steps, updates, updates_s,
                                    env_steps_s, replay_size, train_win_rate, eval_win_rate,
                                    weights_version, actors_alive, nonfinite_refused, skipped_updates,
@@ -101,7 +104,7 @@ class Coordinator:
         """Forget the run metadata of a stopped part (Redis kept it): the actors and the evaluator of
         the next part wait until its learner, resumed and ready, announces the run again, rather than
         play on the old weights while the learner starts and count those steps against the budget."""
-        self.redis.delete(self.key("run"))
+        self.redis.delete(self.key("run"), self.key("average_restart"))
 
     def run_metadata(self) -> proto.RunMetadata | None:
         return from_bytes(proto.RunMetadata, self.redis.get(self.key("run")))
@@ -220,6 +223,18 @@ class Coordinator:
         return None if raw is None else raw.decode()
 
     # ------------------------------------------------------------------ the end of a stopped run
+    def request_average_restart(self, weights: proto.Weights) -> None:
+        """The evaluator: the learner's policy average is to restart from the actor of ``weights``."""
+        self.redis.set(self.key("average_restart"), to_bytes(weights))
+
+    def take_average_restart(self) -> proto.Weights | None:
+        """The learner: the weights a restart of the average was asked from, once (None if none)."""
+        pipe = self.redis.pipeline()
+        pipe.get(self.key("average_restart"))
+        pipe.delete(self.key("average_restart"))
+        raw, _ = pipe.execute()
+        return from_bytes(proto.Weights, raw)
+
     def request_final_test(self) -> None:
         """Ask the evaluator to test the policies now, as at a run's end (``bicnet up`` at Ctrl-C,
         once the learner has stopped and published its last weights)."""

@@ -34,7 +34,14 @@ from bicnet import diagnostics
 from bicnet.agent import SERIAL_KEYS, build_env, build_learner
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.decision_noise import decision_noise
-from bicnet.evaluation import BEST_POLICY, EVAL_SEED, BestPolicy, evaluate_with_tactics, held_out_test
+from bicnet.evaluation import (
+    BEST_POLICY,
+    EVAL_SEED,
+    BestPolicy,
+    actor_beside_average,
+    evaluate_with_tactics,
+    held_out_test,
+)
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
 from bicnet.learning import UpdateLoop
 from bicnet.noise import OUNoise
@@ -246,13 +253,29 @@ def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
     its games (``combat.tactics``): recorded, offered as the best, drawn and written; the evaluation's entry."""
     cfg = trainer.cfg
     win, tactics = evaluate_with_tactics(trainer.learner.delivered, cfg, cfg.eval_episodes)
-    entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose(), "tactics": tactics}
+    restart, actor_tactics = _restart_average_if_behind(trainer, win)
+    if restart.get("average_restarted"):  # the delivered policy is the actor's now
+        win, tactics = restart["actor_win_rate"], actor_tactics
+    entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose(), "tactics": tactics,
+             **restart}
     trainer.evaluations.append(entry)
     if cfg.keep_best:
         trainer.best.offer(win, trainer.env_steps, cfg, trainer.learner.policy)
     plot_curve(trainer, run_dir / "win_rate.png")
     (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
     return entry
+
+
+def _restart_average_if_behind(trainer: SerialTrainer, average_win: float) -> tuple[dict, dict | None]:
+    """``bicnet.evaluation.actor_beside_average`` where ``average_restart`` is on, and the restart where it
+    is due; ``({}, None)`` when off."""
+    cfg, learner = trainer.cfg, trainer.learner
+    if not cfg.average_restart or learner.actor_average is None:
+        return {}, None
+    record, actor_tactics = actor_beside_average(learner.exploring, cfg, average_win, cfg.eval_episodes)
+    if record["average_restarted"]:
+        learner.restart_average()
+    return record, actor_tactics
 
 
 def _learning_info(metrics: dict | None) -> str:

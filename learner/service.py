@@ -101,6 +101,7 @@ class LearnerService:
         self.env_steps = 0
         self.version = -1  # latest published weights version
         self.nonfinite_refused = 0
+        self.average_restarts = 0  # of the policy average, asked by the evaluator (average_restart)
         self.episodes: list[dict] = []  # won, return, length, env_steps, actor_id, weights_version
         self.evaluations: list[dict] = []  # env_steps, win_rate, version
         self.cursors = {"episodes": "0-0", "evals": "0-0"}  # Redis stream positions read so far
@@ -275,6 +276,7 @@ class LearnerService:
             if self.redis_backoff.down or not self._announced or not self.coord.has_run():
                 self._announce()
             self._read_streams()
+            self._restart_average_if_asked()
             self.coord.set_status(self.status())
             self.redis_backoff.succeeded()
         except co.REDIS_ERRORS as err:
@@ -293,6 +295,25 @@ class LearnerService:
             self.tracker.log_metrics({"eval_win_rate": e["win_rate"]}, step=e["env_steps"])
             log.info("evaluation of weights version %d (%d env steps): win rate %.2f over %d games", e["version"],
                      e["env_steps"], e["win_rate"], e["episodes"])
+
+    def _restart_average_if_asked(self) -> None:
+        """The evaluator's ``average_restart`` request: the policy average becomes the actor of the weights
+        it evaluated (checked first: this run's model, finite, this network's shapes), and averages on."""
+        weights = self.coord.take_average_restart()
+        if weights is None or self.learner.actor_average is None:
+            return
+        problem = ", ".join(co.nonfinite_tensors(weights)[:5])
+        if not problem:
+            try:
+                co.load_weights(self.learner.actor_average, weights, model=self.cfg.model)
+            except ValueError as err:
+                problem = str(err)
+        if problem:
+            log.error("not restarting the policy average from weights version %d: %s", weights.version, problem)
+            return
+        self.average_restarts += 1
+        log.info("the policy average restarts from the actor of weights version %d (it out-won the average)",
+                 weights.version)
 
     # ------------------------------------------------------------------ numbers
     def train_win_rate(self) -> float | None:
@@ -316,6 +337,7 @@ class LearnerService:
             "eval_win_rate": self.evaluations[-1]["win_rate"] if self.evaluations else None,
             "weights_version": self.version, **self.actor_numbers(),
             "nonfinite_refused": self.nonfinite_refused, "skipped_updates": self.learner.skipped,
+            "average_restarts": self.average_restarts,
             "replay_refused_values": self.replay_refused_values(), "time": time.time(),
         }
 
@@ -358,14 +380,15 @@ class LearnerService:
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         return {**self.updates.state_dict(), "env_steps": self.env_steps, "version": self.version,
-                "nonfinite_refused": self.nonfinite_refused, "episodes": self.episodes,
-                "evaluations": self.evaluations, "cursors": dict(self.cursors), "run_id": self.run_id,
-                "mlflow_run_id": self.mlflow_run_id}
+                "nonfinite_refused": self.nonfinite_refused, "average_restarts": self.average_restarts,
+                "episodes": self.episodes, "evaluations": self.evaluations, "cursors": dict(self.cursors),
+                "run_id": self.run_id, "mlflow_run_id": self.mlflow_run_id}
 
     def load_state_dict(self, state: dict) -> None:
         self.updates.load_state_dict(state)
         self.env_steps, self.version = int(state["env_steps"]), int(state["version"])
         self.nonfinite_refused = int(state["nonfinite_refused"])
+        self.average_restarts = int(state.get("average_restarts", 0))  # (none in older checkpoints)
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
         self.cursors = dict(state["cursors"])
         self.run_id, self.mlflow_run_id = state["run_id"], state["mlflow_run_id"]

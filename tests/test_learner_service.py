@@ -351,6 +351,50 @@ def test_with_a_policy_average_actors_explore_with_the_actor_and_the_evaluator_p
     assert not same(service.learner.actor, service.learner.actor_average)
 
 
+def test_the_evaluator_restarts_the_learners_policy_average_from_the_actor_it_found_better(
+        tmp_path, redis_server, mlflow_uri, caplog):
+    """average_restart through Redis: short of the margin nothing is asked; past it the evaluator plays the
+    actor from then on and the learner's average becomes the actor of that version (not of its own newer one);
+    a request that does not fit this run is refused, logged, and changes nothing."""
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri, policy_average=0.05,
+                                         average_restart=0.5)
+    _train(service, actor, 12)
+    assert service.publish()
+    coord = co.Coordinator(redis_server.url)
+    evaluator = Evaluator(cfg, coord, tmp_path / "eval", gif=False)
+    weights = coord.fetch_weights()
+    result = evaluator.poll(coord.watch_weights())
+    assert result["version"] == weights.version and result["average_win_rate"] <= 1.0
+    assert result["average_restarted"] == (result["actor_win_rate"] - result["average_win_rate"] >= 0.5)
+
+    def same(a, b) -> bool:
+        return all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
+    evaluated_actor = [p.clone() for p in service.learner.actor.parameters()]
+    _train(service, actor, 14)  # the learner moves on before the evaluator asks
+    assert not all(torch.equal(p, q) for p, q in zip(service.learner.actor.parameters(), evaluated_actor,
+                                                      strict=True))
+    short, _ = evaluator._restart_average_if_behind(weights, result["actor_win_rate"] - 0.49)
+    assert not short["average_restarted"] and coord.take_average_restart() is None
+    assert not same(evaluator.policy.network, service.learner.actor)  # still the average
+
+    record, tactics = evaluator._restart_average_if_behind(weights, result["actor_win_rate"] - 0.51)
+    assert record["average_restarted"] and tactics is not None
+    assert all(torch.equal(p, q) for p, q in zip(evaluator.policy.network.parameters(), evaluated_actor,
+                                                  strict=True))  # it delivers that actor now
+    service._talk_to_redis()
+    assert service.average_restarts == 1 and service.status()["average_restarts"] == 1
+    assert all(torch.equal(p, q) for p, q in zip(service.learner.actor_average.parameters(), evaluated_actor,
+                                                  strict=True))
+    assert coord.take_average_restart() is None  # taken once
+
+    bad = co.weights_message(service.learner.actor, version=99, model="commnet")
+    coord.request_average_restart(bad)
+    service._talk_to_redis()
+    assert service.average_restarts == 1 and "not restarting the policy average from weights version 99" in caplog.text
+    assert all(torch.equal(p, q) for p, q in zip(service.learner.actor_average.parameters(), evaluated_actor,
+                                                  strict=True))
+
+
 @pytest.mark.slow(6)
 def test_poisoned_batches_are_refused_by_a_real_replay_server_and_training_goes_on(tmp_path, redis_server,
                                                                                    mlflow_uri):

@@ -17,7 +17,7 @@ from tolerances import assert_float32_close
 from bicnet import algorithm, cli, diagnostics
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
-from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, held_out_test
+from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, evaluate_with_tactics, held_out_test
 from experiments.train import SerialTrainer, checkpoint_payload, iterate, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -360,6 +360,40 @@ def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
     env = trainer.env  # the same weights (exact, above) in another module instance: equal within float32 rounding
     assert_float32_close(policy.act(env.observe(), env.alive), trainer.learner.act(env.observe(), env.alive,
                                                                                     policy=True))
+
+
+def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_margin(tmp_path):
+    """average_restart: the actor plays the evaluation's games beside the average; short of the margin the
+    average is left as it was, at the margin it becomes the actor, and the entry says what was measured."""
+    from experiments.train import _restart_average_if_behind
+
+    trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05, average_restart=0.5))
+    for _ in range(25):
+        trainer.step()
+    average = [p.clone() for p in params_of(trainer.learner.actor_average)]
+    assert not all(torch.equal(p, q) for p, q in zip(average, params_of(trainer.learner.actor), strict=True))
+    actor_win, _ = evaluate_with_tactics(trainer.learner.exploring, trainer.cfg, trainer.cfg.eval_episodes)
+    # the average's win rate as if measured: just short of the margin below the actor's, then past it
+    short, _ = _restart_average_if_behind(trainer, actor_win - 0.49)
+    assert short == {"average_win_rate": actor_win - 0.49, "actor_win_rate": actor_win, "average_restarted": False}
+    assert all(torch.equal(p, q) for p, q in zip(params_of(trainer.learner.actor_average), average, strict=True))
+    restart, tactics = _restart_average_if_behind(trainer, actor_win - 0.51)
+    assert restart["average_restarted"] and tactics is not None
+    from bicnet.report import evaluation_line
+    assert f"actor {actor_win:.2f}: the average restarts from it" in evaluation_line(
+        {"env_steps": 50, "win_rate": actor_win, **restart})
+    assert all(torch.equal(p, q) for p, q in zip(params_of(trainer.learner.actor_average),
+                                                  params_of(trainer.learner.actor), strict=True))
+    trainer.step()  # and it goes on averaging from there
+    assert not all(torch.equal(p, q) for p, q in zip(params_of(trainer.learner.actor_average),
+                                                      params_of(trainer.learner.actor), strict=True))
+    off = SerialTrainer(tiny_cfg(tmp_path / "off", policy_average=0.05))
+    assert _restart_average_if_behind(off, -1.0) == ({}, None)  # off by default: the actor plays no extra games
+
+
+def test_average_restart_needs_a_policy_average():
+    with pytest.raises(ValueError, match="average_restart 0.2 needs a policy average"):
+        cfgmod.from_dict({"policy_average": 0.0, "average_restart": 0.2})
 
 
 def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
