@@ -162,6 +162,7 @@ class Learner:
         self.policy_average = float(policy_average)
         self.actor_average = copy.deepcopy(self.actor).requires_grad_(False) if policy_average else None
         self.averaged = 0  # actor steps in the average
+        self.deliver_actor = False  # the actor rather than its average (policy_choice "better", at an evaluation)
         self.gamma, self.tau = gamma, tau
         self.reward_scale, self.grad_clip, self.action_reg = float(reward_scale), grad_clip, float(action_reg)
         self.base_lr = {self.actor_opt: float(actor_lr), self.critic_opt: float(critic_lr)}
@@ -195,8 +196,9 @@ class Learner:
     @property
     def policy(self) -> nn.Module:
         """The greedy policy the run delivers (evaluated, recorded): the actor's weight average when
-        ``policy_average`` is on, else the actor."""
-        return self.actor if self.actor_average is None else self.actor_average
+        ``policy_average`` is on, else the actor; the actor too where ``deliver_actor`` says so (config
+        ``policy_choice``: it won more of the last evaluation's games)."""
+        return self.actor if self.actor_average is None or self.deliver_actor else self.actor_average
 
     def act(self, obs: np.ndarray, alive: np.ndarray, *, policy: bool = False) -> np.ndarray:
         """Greedy actions (B, N, A) for observations (B, N, D), as numpy: the actor's, which
@@ -350,6 +352,7 @@ class Learner:
         state = {name: getattr(self, name).state_dict() for name in self._parts()}
         state["updates"], state["averaged"], state["skipped"] = self.updates, self.averaged, self.skipped
         state["last_actor"] = list(self._last_actor)
+        state["deliver_actor"] = self.deliver_actor
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -365,6 +368,7 @@ class Learner:
                 group.update(self._adam_kind())
         self.updates, self.averaged = int(state["updates"]), int(state.get("averaged", 0))
         self.skipped = int(state.get("skipped", 0))
+        self.deliver_actor = bool(state.get("deliver_actor", False))
         self._last_actor = tuple(float(x) for x in state.get("last_actor", (0.0, 0.0)))
 
 

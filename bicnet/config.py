@@ -119,6 +119,9 @@ class TrainConfig:
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     average_restart: float = 0.0
     """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
+    policy_choice: Literal["average", "better"] = "average"
+    """with a policy average, what is delivered: the average, or whichever of it and the actor won more of each
+    evaluation's games (serial trainer only so far)"""
     compile: bool = False
     """the learner's update runs its networks through torch.compile: BiCNet's 1.3x faster on CPU, after a
     first compile of 1-2 min per architecture (cached on disk)"""
@@ -193,6 +196,9 @@ FIELD_DOCS: dict[str, str] = _field_docs()
 FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TrainConfig)
 FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(TrainConfig))
 DEFAULTS = TrainConfig()
+# What a saved config (a run's config.toml, a grid's result) that lacks a field ran with, where that is not
+# today's default: the field's value before it existed (runs saved before session 19 never restarted the average)
+ABSENT_MEANS: dict[str, Any] = {"average_restart": 0.0}
 
 
 # ----------------------------------------------------------------------------- type checking

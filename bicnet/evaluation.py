@@ -161,7 +161,7 @@ def actor_beside_average(actor: Policy, cfg, average_win: float, episodes: int) 
     ``(average_win_rate, actor_win_rate and average_restarted, the actor's tactic metrics)``."""
     actor_win, tactics = evaluate_with_tactics(actor, cfg, episodes)
     return {"average_win_rate": average_win, "actor_win_rate": actor_win,
-            "average_restarted": actor_win - average_win >= cfg.average_restart}, tactics
+            "average_restarted": bool(cfg.average_restart) and actor_win - average_win >= cfg.average_restart}, tactics
 
 
 @functools.lru_cache(maxsize=16)
@@ -253,7 +253,7 @@ def load_policy(checkpoint: str, scenario: str | None = None) -> tuple[Policy, o
     trained_on = cfg.scenario
     # the delivered policy (the weight average where the run kept one)
     saved = payload["state"]["learner"]
-    delivered = saved.get("actor_average", saved["actor"])
+    delivered = saved["actor"] if saved.get("deliver_actor") else saved.get("actor_average", saved["actor"])
     cfg = replace(cfg, scenario=scenario or cfg.scenario, device="cpu", policy_average=0.0)
     policy = build_policy(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
     try:

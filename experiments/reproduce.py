@@ -391,12 +391,14 @@ def progress(run: Run) -> int:
 def config_differences(saved: dict, cfg: cfgmod.TrainConfig) -> list[str]:
     """Where a run's saved config (config.toml, or a result's) differs from ``cfg``, but for how it
     is computed (``config.EXECUTION_FIELDS``: where the run lies, its device, compiled or not) and
-    where its scenario file lies (compared by name). A setting the saved config lacks is its
-    default: a field added to TrainConfig since, at the default, changes nothing the run did. Nor is
+    where its scenario file lies (compared by name). A setting the saved config lacks is what it ran
+    with before the field existed (``config.ABSENT_MEANS``, else the default: a field added to TrainConfig
+    since, at the default, changes nothing the run did). Nor is
     ``total_steps`` where neither run decays its learning rates (``lr_final`` 1), the one thing it
     sets: so the runs of a grid whose largest budget grows go on from their checkpoints."""
     want = cfgmod.to_dict(cfg)
-    got = {**cfgmod.to_dict(cfgmod.DEFAULTS), **saved, "scenario": combat_name(str(saved.get("scenario", "")))}
+    got = {**cfgmod.to_dict(cfgmod.DEFAULTS), **cfgmod.ABSENT_MEANS, **saved,
+           "scenario": combat_name(str(saved.get("scenario", "")))}
     want["scenario"] = combat_name(want["scenario"])
     ignored = set(cfgmod.EXECUTION_FIELDS) | ({"total_steps"} if got["lr_final"] == want["lr_final"] == 1 else set())
     return [f"{key} {got[key]!r} (the grid: {value!r})" for key, value in want.items()

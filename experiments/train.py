@@ -250,31 +250,36 @@ def _stop_at_a_step_boundary():
 
 def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
     """An evaluation of the delivered policy now, with the run's diagnostics and the tactic metrics of
-    its games (``combat.tactics``): recorded, offered as the best, drawn and written; the evaluation's entry."""
-    cfg = trainer.cfg
-    win, tactics = evaluate_with_tactics(trainer.learner.delivered, cfg, cfg.eval_episodes)
-    restart, actor_tactics = _restart_average_if_behind(trainer, win)
-    if restart.get("average_restarted"):  # the delivered policy is the actor's now
-        win, tactics = restart["actor_win_rate"], actor_tactics
+    its games (``combat.tactics``): recorded, offered as the best, drawn and written; the evaluation's entry.
+    With ``average_restart`` or ``policy_choice`` "better" the actor plays beside the average."""
+    cfg, learner = trainer.cfg, trainer.learner
+    learner.deliver_actor = False  # the average plays first
+    win, tactics = evaluate_with_tactics(learner.delivered, cfg, cfg.eval_episodes)
+    beside, actor_tactics = _the_actor_beside_the_average(trainer, win)
+    if beside.get("delivered") == "actor":
+        win, tactics = beside["actor_win_rate"], actor_tactics
     entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose(), "tactics": tactics,
-             **restart}
+             **beside}
     trainer.evaluations.append(entry)
     if cfg.keep_best:
-        trainer.best.offer(win, trainer.env_steps, cfg, trainer.learner.policy)
+        trainer.best.offer(win, trainer.env_steps, cfg, learner.policy)
     plot_curve(trainer, run_dir / "win_rate.png")
     (run_dir / "evaluations.json").write_text(json.dumps(trainer.evaluations, indent=1))
     return entry
 
 
-def _restart_average_if_behind(trainer: SerialTrainer, average_win: float) -> tuple[dict, dict | None]:
-    """``bicnet.evaluation.actor_beside_average`` where ``average_restart`` is on, and the restart where it
-    is due; ``({}, None)`` when off."""
+def _the_actor_beside_the_average(trainer: SerialTrainer, average_win: float) -> tuple[dict, dict | None]:
+    """``bicnet.evaluation.actor_beside_average``, where an option asks for it: the average restarts from
+    the actor (``average_restart``) or the actor is delivered (``policy_choice`` "better") where it won
+    more; ``({}, None)`` else. The record says which of the two is delivered now."""
     cfg, learner = trainer.cfg, trainer.learner
-    if not cfg.average_restart or learner.actor_average is None:
+    if learner.actor_average is None or not (cfg.average_restart or cfg.policy_choice == "better"):
         return {}, None
     record, actor_tactics = actor_beside_average(learner.exploring, cfg, average_win, cfg.eval_episodes)
     if record["average_restarted"]:
         learner.restart_average()
+    learner.deliver_actor = cfg.policy_choice == "better" and record["actor_win_rate"] > average_win
+    record["delivered"] = "actor" if record["average_restarted"] or learner.deliver_actor else "average"
     return record, actor_tactics
 
 

@@ -87,6 +87,9 @@ class LearnerService:
         from bicnet.agent import build_env, build_learner
         from bicnet.learning import UpdateLoop
 
+        if cfg.policy_choice != "average":  # the evaluator would deliver the average all the same
+            raise ValueError(f"policy_choice {cfg.policy_choice!r} is built into the serial trainer only "
+                             "(bicnet train --serial); the service delivers the policy average")
         self.cfg, self.coord, self.replay, self.tracker = cfg, coord, replay, tracker
         self.settings = settings or LearnerSettings()
         torch.manual_seed(cfg.seed)

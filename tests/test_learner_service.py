@@ -351,6 +351,12 @@ def test_with_a_policy_average_actors_explore_with_the_actor_and_the_evaluator_p
     assert not same(service.learner.actor, service.learner.actor_average)
 
 
+def test_a_learner_refuses_a_policy_choice_that_only_the_serial_trainer_has(tmp_path, redis_server, mlflow_uri):
+    cfg = _cfg(tmp_path, policy_average=0.05, policy_choice="better")
+    with pytest.raises(ValueError, match="policy_choice 'better' is built into the serial trainer only"):
+        _service(cfg, redis_server, mlflow_uri, SharedBuffer(cfg))
+
+
 def test_the_evaluator_restarts_the_learners_policy_average_from_the_actor_it_found_better(
         tmp_path, redis_server, mlflow_uri, caplog):
     """average_restart through Redis: short of the margin nothing is asked; past it the evaluator plays the

@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import psutil
@@ -328,6 +329,14 @@ def test_how_a_run_is_computed_is_no_difference_of_config(tmp_path):
     saved = {**cfgmod.to_dict(eager.cfg), "device": "cuda", "run_dir": "elsewhere"}
     assert reproduce.config_differences(saved, compiled.cfg) == []  # a grid goes on compiled, or on another device
     assert reproduce.config_differences({**saved, "hidden": 32}, compiled.cfg) == ["hidden 32 (the grid: 16)"]
+
+
+def test_a_saved_config_that_lacks_a_newer_field_ran_with_its_value_from_before_the_field(tmp_path):
+    run = reproduce.load_grid(write_grid(tmp_path)).runs(tmp_path / "runs")[0]
+    saved = {k: v for k, v in cfgmod.to_dict(run.cfg).items() if k != "average_restart"}  # saved before session 19
+    restarting = replace(run.cfg, average_restart=0.2)
+    assert reproduce.config_differences(saved, restarting) == ["average_restart 0.0 (the grid: 0.2)"]
+    assert reproduce.config_differences(saved, replace(run.cfg, average_restart=0.0)) == []
 
 
 def test_a_larger_budget_is_no_difference_unless_the_learning_rates_decay_over_it(tmp_path):

@@ -365,7 +365,7 @@ def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
 def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_margin(tmp_path):
     """average_restart: the actor plays the evaluation's games beside the average; short of the margin the
     average is left as it was, at the margin it becomes the actor, and the entry says what was measured."""
-    from experiments.train import _restart_average_if_behind
+    from experiments.train import _the_actor_beside_the_average
 
     trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05, average_restart=0.5))
     for _ in range(25):
@@ -374,10 +374,11 @@ def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_ma
     assert not all(torch.equal(p, q) for p, q in zip(average, params_of(trainer.learner.actor), strict=True))
     actor_win, _ = evaluate_with_tactics(trainer.learner.exploring, trainer.cfg, trainer.cfg.eval_episodes)
     # the average's win rate as if measured: just short of the margin below the actor's, then past it
-    short, _ = _restart_average_if_behind(trainer, actor_win - 0.49)
-    assert short == {"average_win_rate": actor_win - 0.49, "actor_win_rate": actor_win, "average_restarted": False}
+    short, _ = _the_actor_beside_the_average(trainer, actor_win - 0.49)
+    assert short == {"average_win_rate": actor_win - 0.49, "actor_win_rate": actor_win, "average_restarted": False,
+                     "delivered": "average"}
     assert all(torch.equal(p, q) for p, q in zip(params_of(trainer.learner.actor_average), average, strict=True))
-    restart, tactics = _restart_average_if_behind(trainer, actor_win - 0.51)
+    restart, tactics = _the_actor_beside_the_average(trainer, actor_win - 0.51)
     assert restart["average_restarted"] and tactics is not None
     from bicnet.report import evaluation_line
     assert f"actor {actor_win:.2f}: the average restarts from it" in evaluation_line(
@@ -388,7 +389,27 @@ def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_ma
     assert not all(torch.equal(p, q) for p, q in zip(params_of(trainer.learner.actor_average),
                                                       params_of(trainer.learner.actor), strict=True))
     off = SerialTrainer(tiny_cfg(tmp_path / "off", policy_average=0.05))
-    assert _restart_average_if_behind(off, -1.0) == ({}, None)  # off by default: the actor plays no extra games
+    assert _the_actor_beside_the_average(off, -1.0) == ({}, None)  # off by default: the actor plays no extra games
+
+
+def test_with_policy_choice_better_the_run_delivers_whichever_won_more_and_a_checkpoint_keeps_it(tmp_path):
+    from bicnet.evaluation import load_policy
+    from experiments.train import _the_actor_beside_the_average
+
+    trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05, policy_choice="better"))
+    for _ in range(25):
+        trainer.step()
+    learner = trainer.learner
+    actor_win, _ = evaluate_with_tactics(learner.exploring, trainer.cfg, trainer.cfg.eval_episodes)
+    record, _ = _the_actor_beside_the_average(trainer, actor_win)  # a tie: the average stays
+    assert record["delivered"] == "average" and learner.policy is learner.actor_average
+    record, tactics = _the_actor_beside_the_average(trainer, actor_win - 0.01)
+    assert record["delivered"] == "actor" and not record["average_restarted"] and tactics is not None
+    assert learner.policy is learner.actor and learner.actor_average is not None  # the average goes on
+    save_checkpoint(tmp_path / "c.pt", checkpoint_payload(trainer))
+    delivered = params_of(load_policy(tmp_path / "c.pt")[0].network)
+    assert all(torch.equal(p, q) for p, q in zip(delivered, params_of(learner.actor), strict=True))
+    assert not all(torch.equal(p, q) for p, q in zip(delivered, params_of(learner.actor_average), strict=True))
 
 
 def test_average_restart_needs_a_policy_average():
