@@ -121,7 +121,7 @@ class TrainConfig:
     """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
     policy_choice: Literal["average", "better"] = "average"
     """with a policy average, what is delivered: the average, or whichever of it and the actor won more of each
-    evaluation's games (serial trainer only so far)"""
+    evaluation's games"""
     compile: bool = False
     """the learner's update runs its networks through torch.compile: BiCNet's 1.3x faster on CPU, after a
     first compile of 1-2 min per architecture (cached on disk)"""
@@ -197,8 +197,8 @@ FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TrainConfig)
 FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(TrainConfig))
 DEFAULTS = TrainConfig()
 # What a saved config (a run's config.toml, a grid's result) that lacks a field ran with, where that is not
-# today's default: the field's value before it existed (runs saved before session 19 never restarted the average)
-ABSENT_MEANS: dict[str, Any] = {"average_restart": 0.0}
+# today's default: the field's value before it existed (runs saved before session 19 delivered the average alone)
+ABSENT_MEANS: dict[str, Any] = {"average_restart": 0.0, "policy_choice": "average"}
 
 
 # ----------------------------------------------------------------------------- type checking

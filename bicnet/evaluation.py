@@ -155,13 +155,21 @@ def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | Non
 
 
 def actor_beside_average(actor: Policy, cfg, average_win: float, episodes: int) -> tuple[dict, dict]:
-    """``average_restart`` (the serial trainer's evaluations and the evaluator's alike): the actor plays the
-    evaluation's games too, and the average restarts from it where it wins by at least the margin (the
-    average lags a take-off, or its mix of weights from before and after one plays as neither).
-    ``(average_win_rate, actor_win_rate and average_restarted, the actor's tactic metrics)``."""
+    """The actor plays the evaluation's games beside the average (the serial trainer's evaluations and the
+    evaluator's alike), for two options: ``average_restart``, the average restarts from the actor where it
+    wins by at least that margin (the average lags a take-off, or mixes weights from before and after one);
+    ``policy_choice`` "better", the actor is delivered where it won more. ``(average_win_rate,
+    actor_win_rate, average_restarted, delivered: "actor" or "average"; the actor's tactic metrics)``."""
     actor_win, tactics = evaluate_with_tactics(actor, cfg, episodes)
-    return {"average_win_rate": average_win, "actor_win_rate": actor_win,
-            "average_restarted": bool(cfg.average_restart) and actor_win - average_win >= cfg.average_restart}, tactics
+    restarted = bool(cfg.average_restart) and actor_win - average_win >= cfg.average_restart
+    chosen = cfg.policy_choice == "better" and actor_win > average_win
+    return {"average_win_rate": average_win, "actor_win_rate": actor_win, "average_restarted": restarted,
+            "delivered": "actor" if restarted or chosen else "average"}, tactics
+
+
+def plays_the_actor_beside_the_average(cfg) -> bool:
+    """Whether an evaluation of ``cfg``'s runs plays the actor too (``actor_beside_average``)."""
+    return bool(cfg.policy_average) and (bool(cfg.average_restart) or cfg.policy_choice == "better")
 
 
 @functools.lru_cache(maxsize=16)

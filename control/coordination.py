@@ -23,6 +23,8 @@ joined into one buffer with ``proto.wire.join``); nothing is pickled. Keys, unde
     {ns}average_restart   string   Weights the evaluator asks the learner to restart its policy average
                                    from (config average_restart: their actor out-won the average); the
                                    learner takes it (read and deleted in one MULTI/EXEC) and loads the actor
+    {ns}delivered         hash     version, policy: "actor" or "average", whichever won more of that
+                                   version's evaluation (config policy_choice "better"); the learner delivers it
     {ns}learner:status    hash     the learner's live numbers: state, env_steps, updates, updates_s,
                                    env_steps_s, replay_size, train_win_rate, eval_win_rate,
                                    weights_version, actors_alive, nonfinite_refused, skipped_updates,
@@ -104,7 +106,7 @@ class Coordinator:
         """Forget the run metadata of a stopped part (Redis kept it): the actors and the evaluator of
         the next part wait until its learner, resumed and ready, announces the run again, rather than
         play on the old weights while the learner starts and count those steps against the budget."""
-        self.redis.delete(self.key("run"), self.key("average_restart"))
+        self.redis.delete(self.key("run"), self.key("average_restart"), self.key("delivered"))
 
     def run_metadata(self) -> proto.RunMetadata | None:
         return from_bytes(proto.RunMetadata, self.redis.get(self.key("run")))
@@ -234,6 +236,16 @@ class Coordinator:
         pipe.delete(self.key("average_restart"))
         raw, _ = pipe.execute()
         return from_bytes(proto.Weights, raw)
+
+    def set_delivered(self, version: int, policy: str) -> None:
+        """The evaluator (``policy_choice`` "better"): the learner is to deliver ``policy``, "actor" or
+        "average", which won more of weights ``version``'s evaluation."""
+        self.redis.hset(self.key("delivered"), mapping={"version": version, "policy": policy})
+
+    def delivered(self) -> str | None:
+        """The learner: "actor" or "average", as the evaluator last said (None if it has not)."""
+        raw = self.redis.hget(self.key("delivered"), "policy")
+        return None if raw is None else raw.decode()
 
     def request_final_test(self) -> None:
         """Ask the evaluator to test the policies now, as at a run's end (``bicnet up`` at Ctrl-C,

@@ -41,6 +41,7 @@ from bicnet.evaluation import (
     actor_beside_average,
     evaluate_with_tactics,
     held_out_test,
+    plays_the_actor_beside_the_average,
 )
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
 from bicnet.learning import UpdateLoop
@@ -269,17 +270,15 @@ def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
 
 
 def _the_actor_beside_the_average(trainer: SerialTrainer, average_win: float) -> tuple[dict, dict | None]:
-    """``bicnet.evaluation.actor_beside_average``, where an option asks for it: the average restarts from
-    the actor (``average_restart``) or the actor is delivered (``policy_choice`` "better") where it won
-    more; ``({}, None)`` else. The record says which of the two is delivered now."""
+    """``bicnet.evaluation.actor_beside_average`` where an option asks for it, and what it decides: the
+    average restarts from the actor, or the actor is delivered until the next evaluation; ``({}, None)`` else."""
     cfg, learner = trainer.cfg, trainer.learner
-    if learner.actor_average is None or not (cfg.average_restart or cfg.policy_choice == "better"):
+    if not plays_the_actor_beside_the_average(cfg):
         return {}, None
     record, actor_tactics = actor_beside_average(learner.exploring, cfg, average_win, cfg.eval_episodes)
     if record["average_restarted"]:
         learner.restart_average()
-    learner.deliver_actor = cfg.policy_choice == "better" and record["actor_win_rate"] > average_win
-    record["delivered"] = "actor" if record["average_restarted"] or learner.deliver_actor else "average"
+    learner.deliver_actor = record["delivered"] == "actor" and not record["average_restarted"]
     return record, actor_tactics
 
 

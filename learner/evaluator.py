@@ -39,6 +39,7 @@ from bicnet.evaluation import (
     actor_beside_average,
     evaluate_with_tactics,
     held_out_test,
+    plays_the_actor_beside_the_average,
 )
 from combat.env import CombatEnv
 from control import coordination as co
@@ -69,7 +70,7 @@ class Evaluator:
         self.coord, self.out_dir, self.every, self.tracker, self.gif = coord, Path(out_dir), every, tracker, gif
         self.episodes = episodes or cfg.eval_episodes
         self.policy = build_policy(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
-        self.restart = bool(cfg.policy_average and cfg.average_restart)  # the actor plays too (average_restart)
+        self.beside = plays_the_actor_beside_the_average(cfg)  # the actor plays too (average_restart, policy_choice)
         self.actor = None  # the actor's network, for that
         self.mlflow: tuple[str | None, str | None] = (None, None)  # (URI or None: the learner's, run id)
         self.last_version: int | None = None
@@ -116,9 +117,9 @@ class Evaluator:
         the diagnostics to MLflow); the result, with the tactic metrics under ``tactics``."""
         co.load_weights(self.policy.network, weights, model=self.cfg.model, delivered=True)
         win, tactics = evaluate_with_tactics(self.policy, self.cfg, self.episodes)
-        restart, actor_tactics = self._restart_average_if_behind(weights, win)
-        if restart.get("average_restarted"):  # what the run delivers is that actor now
-            win, tactics = restart["actor_win_rate"], actor_tactics
+        beside, actor_tactics = self._the_actor_beside_the_average(weights, win)
+        if beside.get("delivered") == "actor":  # what the run delivers is that actor now
+            win, tactics = beside["actor_win_rate"], actor_tactics
         gif = ""
         if self.gif:
             path = record_greedy_episode(self.policy, self.cfg, self.out_dir / f"eval_v{weights.version:05d}.gif")
@@ -134,19 +135,21 @@ class Evaluator:
                   "gif": gif}
         self.coord.report_eval(**result)
         result["tactics"] = tactics  # not in the Redis stream: the learner logs nothing of it
-        result.update(restart)
+        result.update(beside)
         self.results.append(result)
         self.last_version = weights.version
         log.info("weights version %d (%d env steps): win rate %.2f over %d greedy games", weights.version,
                  env_steps, win, self.episodes)
         return result
 
-    def _restart_average_if_behind(self, weights: proto.Weights, average_win: float) -> tuple[dict, dict | None]:
-        """With ``average_restart``, ``bicnet.evaluation.actor_beside_average`` on the actor of ``weights``;
-        where the restart is due, the learner is asked for it and the delivered policy here is that actor.
-        (At the run's last evaluation the learner has stopped: the restart is in the test and the best
-        policy written here, not in the learner's checkpoint.) ``({}, None)`` when off."""
-        if not self.restart or not any(name.startswith(co.AVERAGE_PREFIX) for name in weights.tensors):
+    def _the_actor_beside_the_average(self, weights: proto.Weights, average_win: float) -> tuple[dict, dict | None]:
+        """``bicnet.evaluation.actor_beside_average`` on the actor of ``weights`` where an option asks for it,
+        and what it decides, told to the learner over Redis: restart the average from that actor
+        (``average_restart``), or deliver the actor or the average (``policy_choice`` "better"); where the
+        actor is delivered, this evaluator's policy is that actor. (At the run's last evaluation the learner
+        has stopped: the decision is in the test and the best policy written here, not in the learner's
+        checkpoint.) ``({}, None)`` when off."""
+        if not self.beside or not any(name.startswith(co.AVERAGE_PREFIX) for name in weights.tensors):
             return {}, None
         if self.actor is None:
             self.actor = build_policy(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
@@ -154,9 +157,13 @@ class Evaluator:
         record, actor_tactics = actor_beside_average(self.actor, self.cfg, average_win, self.episodes)
         if record["average_restarted"]:
             self.coord.request_average_restart(weights)
+        elif self.cfg.policy_choice == "better":
+            self.coord.set_delivered(weights.version, record["delivered"])
+        if record["delivered"] == "actor":
             co.load_weights(self.policy.network, weights, model=self.cfg.model)
-            log.info("weights version %d: the actor wins %.2f, the average %.2f: the average restarts from the actor",
-                     weights.version, record["actor_win_rate"], average_win)
+            log.info("weights version %d: the actor wins %.2f, the average %.2f: %s", weights.version,
+                     record["actor_win_rate"], average_win,
+                     "the average restarts from the actor" if record["average_restarted"] else "the actor is delivered")
         return record, actor_tactics
 
     def _log_diagnostics(self, env_steps: int) -> None:

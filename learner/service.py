@@ -87,9 +87,6 @@ class LearnerService:
         from bicnet.agent import build_env, build_learner
         from bicnet.learning import UpdateLoop
 
-        if cfg.policy_choice != "average":  # the evaluator would deliver the average all the same
-            raise ValueError(f"policy_choice {cfg.policy_choice!r} is built into the serial trainer only "
-                             "(bicnet train --serial); the service delivers the policy average")
         self.cfg, self.coord, self.replay, self.tracker = cfg, coord, replay, tracker
         self.settings = settings or LearnerSettings()
         torch.manual_seed(cfg.seed)
@@ -280,6 +277,7 @@ class LearnerService:
                 self._announce()
             self._read_streams()
             self._restart_average_if_asked()
+            self._deliver_as_the_evaluator_says()
             self.coord.set_status(self.status())
             self.redis_backoff.succeeded()
         except co.REDIS_ERRORS as err:
@@ -317,6 +315,18 @@ class LearnerService:
         self.average_restarts += 1
         log.info("the policy average restarts from the actor of weights version %d (it out-won the average)",
                  weights.version)
+
+    def _deliver_as_the_evaluator_says(self) -> None:
+        """``policy_choice`` "better": the actor or its average, whichever won more of the last evaluation,
+        is what this learner's checkpoints deliver (``bicnet eval`` plays it)."""
+        if self.cfg.policy_choice != "better" or self.learner.actor_average is None:
+            return
+        policy = self.coord.delivered()
+        if policy in ("actor", "average"):
+            self.learner.deliver_actor = policy == "actor"
+        elif policy is not None:
+            log.error("ignoring the evaluator's choice of the delivered policy: %r is neither actor nor average",
+                      policy)
 
     # ------------------------------------------------------------------ numbers
     def train_win_rate(self) -> float | None:

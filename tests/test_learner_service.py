@@ -351,10 +351,43 @@ def test_with_a_policy_average_actors_explore_with_the_actor_and_the_evaluator_p
     assert not same(service.learner.actor, service.learner.actor_average)
 
 
-def test_a_learner_refuses_a_policy_choice_that_only_the_serial_trainer_has(tmp_path, redis_server, mlflow_uri):
-    cfg = _cfg(tmp_path, policy_average=0.05, policy_choice="better")
-    with pytest.raises(ValueError, match="policy_choice 'better' is built into the serial trainer only"):
-        _service(cfg, redis_server, mlflow_uri, SharedBuffer(cfg))
+def test_with_policy_choice_better_the_learner_delivers_what_won_more_of_the_evaluators_games(
+        tmp_path, redis_server, mlflow_uri, caplog):
+    """policy_choice "better" through Redis: the evaluator delivers the actor where it won more (and says so),
+    the average on a tie; the learner's checkpoint then delivers the same; a choice it cannot read is logged."""
+    from bicnet.evaluation import load_policy
+
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri, policy_average=0.05,
+                                         policy_choice="better")
+    _train(service, actor, 12)
+    assert service.publish()
+    coord = co.Coordinator(redis_server.url)
+    evaluator = Evaluator(cfg, coord, tmp_path / "eval", gif=False)
+    result = evaluator.poll(coord.watch_weights())
+    assert result["delivered"] == ("actor" if result["actor_win_rate"] > result["average_win_rate"] else "average")
+    weights = coord.fetch_weights()
+
+    def params(module):
+        return [p.detach().clone() for p in module.parameters()]
+    average, actor_then = params(service.learner.actor_average), params(service.learner.actor)
+    tie, _ = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"])
+    service._talk_to_redis()
+    assert tie["delivered"] == "average" and coord.delivered() == "average" and not service.learner.deliver_actor
+    assert all(torch.equal(p, q) for p, q in zip(params(evaluator.policy.network), average, strict=True))
+
+    won, _ = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"] - 0.01)
+    assert won["delivered"] == "actor" and not won["average_restarted"] and coord.delivered() == "actor"
+    assert all(torch.equal(p, q) for p, q in zip(params(evaluator.policy.network), actor_then, strict=True))
+    service._talk_to_redis()
+    assert service.learner.deliver_actor
+    service.checkpoint()
+    delivered = params(load_policy(service.checkpoint_path)[0].network)
+    assert all(torch.equal(p, q) for p, q in zip(delivered, params(service.learner.actor), strict=True))
+    assert coord.take_average_restart() is None  # a choice is no restart
+
+    coord.redis.hset(coord.key("delivered"), "policy", "both")
+    service._talk_to_redis()
+    assert service.learner.deliver_actor and "'both' is neither actor nor average" in caplog.text
 
 
 def test_the_evaluator_restarts_the_learners_policy_average_from_the_actor_it_found_better(
@@ -379,11 +412,11 @@ def test_the_evaluator_restarts_the_learners_policy_average_from_the_actor_it_fo
     _train(service, actor, 14)  # the learner moves on before the evaluator asks
     assert not all(torch.equal(p, q) for p, q in zip(service.learner.actor.parameters(), evaluated_actor,
                                                       strict=True))
-    short, _ = evaluator._restart_average_if_behind(weights, result["actor_win_rate"] - 0.49)
+    short, _ = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"] - 0.49)
     assert not short["average_restarted"] and coord.take_average_restart() is None
     assert not same(evaluator.policy.network, service.learner.actor)  # still the average
 
-    record, tactics = evaluator._restart_average_if_behind(weights, result["actor_win_rate"] - 0.51)
+    record, tactics = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"] - 0.51)
     assert record["average_restarted"] and tactics is not None
     assert all(torch.equal(p, q) for p, q in zip(evaluator.policy.network.parameters(), evaluated_actor,
                                                   strict=True))  # it delivers that actor now
