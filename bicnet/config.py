@@ -119,7 +119,7 @@ class TrainConfig:
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     average_restart: float = 0.0
     """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
-    policy_choice: Literal["average", "better"] = "average"
+    policy_choice: Literal["average", "better"] = "better"
     """with a policy average, what is delivered: the average, or whichever of it and the actor won more of each
     evaluation's games"""
     compile: bool = False

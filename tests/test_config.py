@@ -165,6 +165,7 @@ def test_apply_overrides_returns_new_config_and_accepts_kebab_keys():
     new = C.apply_overrides(cfg, {"ou-sigma": 0.3, "seed": 3})
     assert (new.ou_sigma, new.seed) == (0.3, 3)
     assert (cfg.ou_sigma, cfg.seed) == (0.05, 0)
+    assert (cfg.policy_choice, cfg.average_restart) == ("better", 0.0)  # hypothesis 24 of docs/training.md
     assert C.from_dict({"hidden": 16}).hidden == 16
 
 

@@ -299,7 +299,7 @@ def test_train_command_writes_the_run(cli_run):
     assert {"q_bias", "mean_q", "mean_return", "near_threshold", "flip_share", "aim_shift", "saturated",
             "replay_won_share", "train_win_rate", "noise_flip_share", "noise_std"} <= set(evaluations[0]["diagnostics"])
     # and in the output
-    assert re.search(r"evaluation at 64 env steps: win rate \d\.\d\d \(exploring (-|\d\.\d\d)\) \| Q ", out), out
+    assert re.search(r"evaluation at 64 env steps: win rate \d\.\d\d \(exploring (-|\d\.\d\d), actor \d\.\d\d\) \| Q ", out), out
     cfg = cfgmod.load_toml(run_dir / "config.toml")
     assert (cfg.model, cfg.scenario, cfg.hidden, cfg.num_envs, cfg.run_dir) == ("bicnet", "3m_vs_1sz", 16, 2,
                                                                                   str(run_dir))
@@ -367,7 +367,7 @@ def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_ma
     average is left as it was, at the margin it becomes the actor, and the entry says what was measured."""
     from experiments.train import _the_actor_beside_the_average
 
-    trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05, average_restart=0.5))
+    trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05, average_restart=0.5, policy_choice="average"))
     for _ in range(25):
         trainer.step()
     average = [p.clone() for p in params_of(trainer.learner.actor_average)]
@@ -388,8 +388,8 @@ def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_ma
     trainer.step()  # and it goes on averaging from there
     assert not all(torch.equal(p, q) for p, q in zip(params_of(trainer.learner.actor_average),
                                                       params_of(trainer.learner.actor), strict=True))
-    off = SerialTrainer(tiny_cfg(tmp_path / "off", policy_average=0.05))
-    assert _the_actor_beside_the_average(off, -1.0) == ({}, None)  # off by default: the actor plays no extra games
+    off = SerialTrainer(tiny_cfg(tmp_path / "off", policy_average=0.05, policy_choice="average"))
+    assert _the_actor_beside_the_average(off, -1.0) == ({}, None)  # neither option: the actor plays no extra games
 
 
 def test_with_policy_choice_better_the_run_delivers_whichever_won_more_and_a_checkpoint_keeps_it(tmp_path):
@@ -559,8 +559,9 @@ def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(
     policy wins at least 0.8 of the held-out games.
 
     Measured (seed 0, evaluations of 100 games every 4,000 steps; docs/results/issue18-grid/): the
-    default (the policy average, half the OU noise of session 17) 0.00, 0.00, 0.03, 0.38, **0.99** (20k), 1.00
-    (24k); the default of session 17 (`bicnet-defaultavg`) 0.00, 0.00, 0.08, 0.01, **0.84** (20k), 1.00 (24k);
+    default (the better of the actor and its average, half the OU noise of session 17) 0.00, 0.00, 0.04,
+    **1.00** (16k, the actor), 1.00 (20k); with the average alone (session 18) 0.00, 0.00, 0.03, 0.38,
+    **0.99** (20k), 1.00 (24k); the default of session 17 (`bicnet-defaultavg`) 0.00, 0.00, 0.08, 0.01, **0.84** (20k), 1.00 (24k);
     the default before it (the actor itself, `policy_average = 0`) 0.00, 0.16, 0.00, 0.63, **0.88**, then
     **0.01** at 24k: the collapse this test fails on. The step at which DDPG takes off is sensitive to
     float rounding (a change that only reordered the actor's backward pass moved it by 4,000 steps), so
