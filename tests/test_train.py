@@ -299,7 +299,8 @@ def test_train_command_writes_the_run(cli_run):
     assert {"q_bias", "mean_q", "mean_return", "near_threshold", "flip_share", "aim_shift", "saturated",
             "replay_won_share", "train_win_rate", "noise_flip_share", "noise_std"} <= set(evaluations[0]["diagnostics"])
     # and in the output
-    assert re.search(r"evaluation at 64 env steps: win rate \d\.\d\d \(exploring (-|\d\.\d\d), actor \d\.\d\d\) \| Q ", out), out
+    assert re.search(r"evaluation at 64 env steps: win rate \d\.\d\d \(exploring (-|\d\.\d\d), actor \d\.\d\d\) "
+                     r"\| Q ", out), out
     cfg = cfgmod.load_toml(run_dir / "config.toml")
     assert (cfg.model, cfg.scenario, cfg.hidden, cfg.num_envs, cfg.run_dir) == ("bicnet", "3m_vs_1sz", 16, 2,
                                                                                   str(run_dir))
@@ -561,7 +562,8 @@ def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(
     Measured (seed 0, evaluations of 100 games every 4,000 steps; docs/results/issue18-grid/): the
     default (the better of the actor and its average, half the OU noise of session 17) 0.00, 0.00, 0.04,
     **1.00** (16k, the actor), 1.00 (20k); with the average alone (session 18) 0.00, 0.00, 0.03, 0.38,
-    **0.99** (20k), 1.00 (24k); the default of session 17 (`bicnet-defaultavg`) 0.00, 0.00, 0.08, 0.01, **0.84** (20k), 1.00 (24k);
+    **0.99** (20k), 1.00 (24k); the default of session 17 (`bicnet-defaultavg`) 0.00, 0.00, 0.08, 0.01,
+    **0.84** (20k), 1.00 (24k);
     the default before it (the actor itself, `policy_average = 0`) 0.00, 0.16, 0.00, 0.63, **0.88**, then
     **0.01** at 24k: the collapse this test fails on. The step at which DDPG takes off is sensitive to
     float rounding (a change that only reordered the actor's backward pass moved it by 4,000 steps), so
