@@ -28,6 +28,8 @@ TINY = dict(scenario="3m_vs_1sz", num_envs=2, batch_size=8, learning_starts=16, 
 TINY_FLAGS = ["--scenario", "3m_vs_1sz", "--num-envs", "2", "--batch-size", "8", "--learning-starts", "16",
               "--hidden", "16", "--max-steps", "30", "--eval-every", "1000000", "--checkpoint-every", "1000000",
               "--eval-episodes", "4", "--test-episodes", "4", "--replay-size", "1000"]
+# 64 env steps of 2 combats learning from the 16th: 25 batched steps, the default's updates each
+TINY_UPDATES = 25 * cfgmod.TrainConfig().updates_per_step
 
 
 
@@ -115,7 +117,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
     assert whole.env_steps == resumed.env_steps == 64
     assert whole.learner.updates == resumed.learner.updates
     if "n_step" not in extra:  # n-step: the replay fills later (the first windows, the truncated ones)
-        assert whole.learner.updates == 50  # 25 batched steps, 2 updates each
+        assert whole.learner.updates == TINY_UPDATES
     assert len(whole.episodes) > 0  # combats ended and were reset inside the run (max_steps 20)
     a, b = whole.state_dict(), resumed.state_dict()
     # the split run also evaluated at its stop (32 steps), which may have become its best; the final
@@ -143,7 +145,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
     assert_same(a, saved, "checkpoint")
     if extra == STABILISERS:  # the twin critic and the policy average were trained and saved with the rest
         assert "critic2" in saved["learner"] and "actor_average" in saved["learner"]
-        assert whole.learner.averaged == 25  # 50 updates, an actor step every other one
+        assert whole.learner.averaged == TINY_UPDATES // 2  # an actor step every other update
     if model == "gmezo":  # rounds of episodes ended, and each moved the critic's last layer and its noise
         assert whole.updates.zero_order.baseline is not None and len(whole.episodes) >= cfg.num_envs
         assert whole.explorer.noise.sigma == 0.0  # parameter-space exploration: no OU noise
@@ -288,7 +290,7 @@ def cli_run(tmp_path_factory):
 def test_train_command_writes_the_run(cli_run):
     run_dir, code, out = cli_run
     assert code == 0
-    assert re.search(r"^bicnet on 3m_vs_1sz: 64 env steps, 50 updates in \d+ s$", out, re.M), out
+    assert re.search(rf"^bicnet on 3m_vs_1sz: 64 env steps, {TINY_UPDATES} updates in \d+ s$", out, re.M), out
     assert f"look at the run again: the curve {run_dir / 'win_rate.png'}" in out
     for name in ("checkpoint.pt", "config.toml", "win_rate.png", "evaluations.json", BEST_POLICY, "test.json"):
         assert (run_dir / name).is_file(), name
@@ -306,7 +308,7 @@ def test_train_command_writes_the_run(cli_run):
                                                                                   str(run_dir))
     payload = load_checkpoint(run_dir / "checkpoint.pt", expect_model="bicnet")
     assert payload["config"] == cfgmod.to_dict(cfg)
-    assert payload["state"]["env_steps"] == 64 and payload["state"]["learner"]["updates"] == 50
+    assert payload["state"]["env_steps"] == 64 and payload["state"]["learner"]["updates"] == TINY_UPDATES
 
 
 def test_eval_runs_a_bicnet_checkpoint_on_another_team_size(capsys, cli_run):
@@ -590,8 +592,8 @@ def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(
     assert took_off is not None, f"no evaluation reached {KEEP} by {TAKE_OFF_BY:,} env steps: {rates}"
     assert all(r >= KEEP for r in rates[took_off:]) and len(rates) - 1 - took_off == KEEP_EVALUATIONS, rates
     assert [e["env_steps"] for e in trainer.evaluations] == list(range(4_000, trainer.env_steps + 1, 4_000))
-    # from 1,000 stored transitions on, 2 updates per batched step of 8 combats
-    assert trainer.learner.updates == 2 * ((trainer.env_steps - 1_000) // 8 + 1)
+    # from 1,000 stored transitions on, the default's updates per batched step of 8 combats
+    assert trainer.learner.updates == cfg.updates_per_step * ((trainer.env_steps - 1_000) // 8 + 1)
     test = held_out_test(cfg, trainer.learner.delivered, trainer.evaluations[-1], trainer.best, tmp_path)
     assert test["final"]["test_win_rate"] >= KEEP, test  # the final policy, on games it was not chosen on
 
