@@ -815,9 +815,33 @@ def report(grid: Grid, runs_root: Path, found: tuple[list[Run], dict] | None = N
                 plot_bands(curves, png, f"{combat}: {quantity}, mean and range over seeds", ylabel=quantity)
                 lines += [f"![{combat}: {quantity}]({png.name})", ""]
                 written.append(png)
-    lines += _unfinished(grid, runs, results)
+    lines += _unfinished(grid, runs, results) + machine_lines(results)
     grid.report.write_text("\n".join(lines).rstrip() + "\n")
     return written
+
+
+def machine_lines(results: dict) -> list[str]:
+    """The machines the finished results trained on, by ``arithmetic`` fingerprint (bicnet/machine.py):
+    a run replays its results exactly only on a machine of the same fingerprint. Nothing before the
+    results record machines."""
+    seen: dict[str, tuple[dict, set]] = {}
+    unrecorded = set()
+    for (run, _budget), result in results.items():
+        for machine in result.get("machines") or []:
+            seen.setdefault(machine["arithmetic"], (machine, set()))[1].add(str(run))
+        if not result.get("machines"):
+            unrecorded.add(str(run))
+    if not seen:
+        return []
+    lines = ["## Machines", "", "The finished runs trained on these machines (a run resumed on another counts under "
+             "each); a run replays exactly only on a machine of the same arithmetic fingerprint.", "",
+             "| arithmetic | CPU | torch, capability | runs |", "|---|---|---|---|"]
+    for arithmetic, (machine, names) in seen.items():
+        lines.append(f"| `{arithmetic}` | {machine['cpu']} | {machine['torch']}, {machine['cpu_capability']} | "
+                     f"{len(names)} |")
+    if unrecorded:
+        lines.append(f"| - | not recorded (run before the record existed) | | {len(unrecorded)} |")
+    return lines + [""]
 
 
 def _finished_cells(grid: Grid, runs: list[Run], results: dict) -> list[tuple[str, str, list[dict]]]:

@@ -5,7 +5,8 @@
     python -m experiments.runs_table table OUT_DIR              # one row per variant and combat
 
 A run's JSON holds what the docs show and nothing heavy: its flags (config.toml), every evaluation
-with its diagnostics (evaluations.json) and the held-out test (test.json); never the checkpoints.
+with its diagnostics (evaluations.json), the held-out test (test.json) and the machines it trained on
+(machines.json); never the checkpoints.
 ``bicnet reproduce`` (experiments/reproduce.py) writes the same JSON, run by run, and summarises it
 with ``mean_interval`` and ``scheduled``.
 """
@@ -32,13 +33,16 @@ def run_result(run: Path, variant: str | None = None) -> dict | None:
     its variant unless ``variant`` says otherwise): None if it has not evaluated yet. A run without a
     held-out test (stopped, or still going) has ``test`` None."""
     match = RUN_NAME.match(run.name)
-    evaluations, test = run / "evaluations.json", run / "test.json"
+    evaluations, test, machines = run / "evaluations.json", run / "test.json", run / "machines.json"
     if match is None or not evaluations.exists():
         return None
-    return {"variant": variant or run.parent.name, "scenario": match["scenario"], "seed": int(match["seed"]),
-            "config": tomllib.loads((run / "config.toml").read_text()),
-            "evaluations": json.loads(evaluations.read_text()),
-            "test": json.loads(test.read_text()) if test.exists() else None}
+    result = {"variant": variant or run.parent.name, "scenario": match["scenario"], "seed": int(match["seed"]),
+              "config": tomllib.loads((run / "config.toml").read_text()),
+              "evaluations": json.loads(evaluations.read_text()),
+              "test": json.loads(test.read_text()) if test.exists() else None}
+    if machines.exists():  # older runs have none
+        result["machines"] = json.loads(machines.read_text())
+    return result
 
 
 def result_path(out: Path, variant: str, scenario: str, seed: int) -> Path:

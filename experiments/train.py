@@ -45,6 +45,8 @@ from bicnet.evaluation import (
 )
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
 from bicnet.learning import UpdateLoop
+from bicnet.machine import RECORD as MACHINES
+from bicnet.machine import fingerprint
 from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
 from bicnet.outputs import output_dir
@@ -175,6 +177,8 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     run_dir.mkdir(parents=True, exist_ok=True)
     cfgmod.save(cfg, run_dir / "config.toml")
     total = steps if steps is not None else cfg.total_steps
+    if trainer.env_steps < total:
+        record_machine(run_dir, trainer.env_steps)
     start, start_steps, start_updates = time.perf_counter(), trainer.env_steps, trainer.learner.updates
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
@@ -207,6 +211,23 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     except KeyboardInterrupt:
         print("stopped at once: no held-out test; the last checkpoint is the one saved before", flush=True)
     return trainer
+
+
+def record_machine(run_dir: Path, env_steps: int) -> None:
+    """Append this machine's fingerprint, from ``env_steps`` on, to the run's machines.json: a run
+    resumed elsewhere says from which step its arithmetic is another machine's."""
+    path = run_dir / MACHINES
+    try:
+        entries = json.loads(path.read_text()) if path.exists() else []
+        if not isinstance(entries, list):
+            raise ValueError("not a list")
+    except ValueError as error:  # a record cannot stop a run: kept aside, begun again
+        aside = path.with_name(MACHINES + ".unreadable")
+        path.replace(aside)
+        print(f"{path} is unreadable ({error}): moved to {aside.name}, a new record begun", flush=True)
+        entries = []
+    entries.append({"from_env_steps": int(env_steps), **fingerprint()})
+    path.write_text(json.dumps(entries, indent=1) + "\n")
 
 
 def iterate(trainer: SerialTrainer, run_dir: Path, total: int, stop: threading.Event | None = None):

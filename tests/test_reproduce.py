@@ -179,6 +179,11 @@ def assert_same_result(got: dict, want: dict, stopped_at: int) -> None:
     assert got["grid"] == want["grid"] and (got["variant"], got["scenario"], got["seed"]) == \
         (want["variant"], want["scenario"], want["seed"])
     assert got["test"]["final"] == want["test"]["final"]
+    # every start of the trainer recorded its machine: the killed and resumed run three times, from 0 on
+    assert [m["from_env_steps"] for m in want["machines"]] == [0]
+    starts = [m["from_env_steps"] for m in got["machines"]]
+    assert len(starts) == 3 and starts[0] == 0 and starts == sorted(starts), starts
+    assert all(m == dict(want["machines"][0], from_env_steps=m["from_env_steps"]) for m in got["machines"])
     assert got["test"]["builtin_win_rate"] == want["test"]["builtin_win_rate"]
     if got["test"]["best"]["env_steps"] != want["test"]["best"]["env_steps"]:
         assert got["test"]["best"]["env_steps"] == stopped_at, (got["test"], want["test"])
@@ -352,7 +357,8 @@ def test_a_larger_budget_is_no_difference_unless_the_learning_rates_decay_over_i
 
 
 # ---------------------------------------------------------------------- the report, from result files alone
-def fake_result(run, curve: list[float], *, final: float, best: float, extra: dict | None = None) -> dict:
+def fake_result(run, curve: list[float], *, final: float, best: float, extra: dict | None = None,
+                machines: list[dict] | None = None) -> dict:
     """A finished run's result file as reproduce writes it, with ``curve`` evaluated every EVERY steps."""
     evaluations = [{"env_steps": EVERY * (k + 1), "win_rate": w, "diagnostics": {}} for k, w in enumerate(curve)]
     if extra:  # an evaluation off the schedule (where a Ctrl-C stopped the run)
@@ -364,7 +370,12 @@ def fake_result(run, curve: list[float], *, final: float, best: float, extra: di
                      "final": {"env_steps": steps, "evaluation_win_rate": curve[-1], "test_win_rate": final},
                      "best": {"env_steps": steps, "evaluation_win_rate": max(curve), "test_win_rate": best}},
             "grid": {"name": "tiny", "model": run.model, "variant": run.variant, "label": run.label,
-                     "budget": steps}}
+                     "budget": steps}, **({"machines": machines} if machines else {})}
+
+
+def machine(arithmetic: str, cpu: str, from_env_steps: int = 0) -> dict:
+    return {"from_env_steps": from_env_steps, "cpu": cpu, "torch": "2.13.0+cpu", "numpy": "2.4.6",
+            "cpu_capability": "AVX2", "torch_threads": 1, "arithmetic": arithmetic}
 
 
 def test_the_report_renders_markdown_and_a_png_from_result_files_alone(tmp_path):
@@ -372,10 +383,12 @@ def test_the_report_renders_markdown_and_a_png_from_result_files_alone(tmp_path)
                                                                        'models = ["bicnet", "commnet"]')
     grid = write_grid(tmp_path, text + '\n[paper]\nsource = "the paper, Table 1"\n3m_vs_1sz = {bicnet = 0.64}\n')
     runs = {(r.model, r.seed): r for r in reproduce.load_grid(grid).runs(tmp_path / "runs")}
+    machines = {0: [machine("aaaaaaaaaaaa", "CPU A")], 1: [machine("aaaaaaaaaaaa", "CPU A"),
+                                                             machine("bbbbbbbbbbbb", "CPU B", 256)]}
     for seed, final, best in ((0, 0.6, 0.9), (1, 0.7, 1.0), (2, 0.8, 0.8)):
         extra = {"win_rate": 1.0} if seed == 0 else None
-        runs_table.write_result(fake_result(runs["bicnet", seed], [0.2, final], final=final, best=best, extra=extra),
-                                tmp_path / "results")
+        runs_table.write_result(fake_result(runs["bicnet", seed], [0.2, final], final=final, best=best, extra=extra,
+                                            machines=machines.get(seed)), tmp_path / "results")
     runs_table.write_result(fake_result(runs["commnet", 0], [0.1, 0.5], final=0.5, best=0.5), tmp_path / "results")
 
     argv = ["reproduce", str(grid), "--report", "--runs-dir", str(tmp_path / "runs")]
@@ -390,6 +403,10 @@ def test_the_report_renders_markdown_and_a_png_from_result_files_alone(tmp_path)
     assert f"- `commnet/3m_vs_1sz-s1` to {BUDGET} env steps: not started here" in report
     assert "![3m_vs_1sz](tiny-3m_vs_1sz.png)" in report
     assert (tmp_path / "report" / "tiny-3m_vs_1sz.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # seed 1 resumed on machine B: it counts under both; two results record no machine
+    assert "| `aaaaaaaaaaaa` | CPU A | 2.13.0+cpu, AVX2 | 2 |" in report, report
+    assert "| `bbbbbbbbbbbb` | CPU B | 2.13.0+cpu, AVX2 | 1 |" in report, report
+    assert "| - | not recorded (run before the record existed) | | 2 |" in report, report
 
 
 def test_the_report_draws_the_curves_the_grid_names(tmp_path):

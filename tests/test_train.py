@@ -18,7 +18,9 @@ from bicnet import algorithm, cli, diagnostics
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, evaluate_with_tactics, held_out_test
-from experiments.train import SerialTrainer, checkpoint_payload, iterate, train
+from bicnet.machine import RECORD as MACHINES
+from bicnet.machine import fingerprint
+from experiments.train import SerialTrainer, checkpoint_payload, iterate, record_machine, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -138,6 +140,12 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
     assert resumed.evaluations[-1]["diagnostics"]["aim_shift"] is not None  # and the saved aimed points
     assert_same(a, b)  # actor, critic, targets, Adam, replay, noise, RNGs, env and combats, episodes
     assert_same_env(whole.env, resumed.env)
+    # each start recorded its machine: the resumed run twice, from 0 and from 32 env steps, alike here
+    whole_machines, split_machines = (json.loads((tmp_path / name / MACHINES).read_text())
+                                      for name in ("whole", "split"))
+    assert [m["from_env_steps"] for m in whole_machines] == [0]
+    assert [m["from_env_steps"] for m in split_machines] == [0, 32]
+    assert split_machines[0] == dict(split_machines[1], from_env_steps=0) == whole_machines[0]
     # and the checkpoint the resumed run wrote at its end holds that state
     saved = load_checkpoint(tmp_path / "split" / "checkpoint.pt", expect_model=model)["state"]
     saved.pop("evaluations")
@@ -154,6 +162,20 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
     if extra.get("n_step"):  # the checkpoint held the two steps waiting in the window
         assert len(saved["n_step"]["window"]) == 2 and whole.learner.gamma == pytest.approx(cfg.gamma ** 3)
         assert whole.learner.updates > 0 and len(whole.replay) < whole.env_steps
+
+
+def test_the_machine_record_survives_an_unreadable_file_and_the_probe_leaves_the_rngs_alone(tmp_path, capsys):
+    torch.manual_seed(7)
+    before = torch.get_rng_state()
+    first = fingerprint()
+    assert torch.equal(torch.get_rng_state(), before)  # a run's seeded stream is not moved by its record
+    assert fingerprint() == first and re.fullmatch(r"[0-9a-f]{12}", first["arithmetic"])
+    assert first["torch"] == torch.__version__ and first["torch_threads"] == torch.get_num_threads()
+    (tmp_path / MACHINES).write_text("{half a record")
+    record_machine(tmp_path, 96)
+    assert "unreadable" in capsys.readouterr().out
+    assert (tmp_path / (MACHINES + ".unreadable")).read_text() == "{half a record"  # kept, not overwritten
+    assert [m["from_env_steps"] for m in json.loads((tmp_path / MACHINES).read_text())] == [96]
 
 
 def test_resume_mid_fight_before_learning_starts_steps_in_lockstep(tmp_path):
@@ -292,7 +314,8 @@ def test_train_command_writes_the_run(cli_run):
     assert code == 0
     assert re.search(rf"^bicnet on 3m_vs_1sz: 64 env steps, {TINY_UPDATES} updates in \d+ s$", out, re.M), out
     assert f"look at the run again: the curve {run_dir / 'win_rate.png'}" in out
-    for name in ("checkpoint.pt", "config.toml", "win_rate.png", "evaluations.json", BEST_POLICY, "test.json"):
+    for name in ("checkpoint.pt", "config.toml", "win_rate.png", "evaluations.json", BEST_POLICY, "test.json",
+                 MACHINES):
         assert (run_dir / name).is_file(), name
     assert (run_dir / "win_rate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     evaluations = json.loads((run_dir / "evaluations.json").read_text())
