@@ -119,6 +119,8 @@ class TrainConfig:
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     average_restart: float = 0.0
     """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
+    actor_rollback: float = 0.0
+    """the actor restarts from the average when the average's greedy evaluation wins by at least this (0: never)"""
     policy_choice: Literal["average", "better"] = "better"
     """with a policy average, what is delivered: the average, or whichever of it and the actor won more of each
     evaluation's games"""
@@ -296,6 +298,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 <= cfg.average_restart <= 1, f"average_restart must be in [0, 1], got {cfg.average_restart}")
     need(not cfg.average_restart or cfg.policy_average,
          f"average_restart {cfg.average_restart} needs a policy average (policy_average > 0)")
+    need(0 <= cfg.actor_rollback <= 1, f"actor_rollback must be in [0, 1], got {cfg.actor_rollback}")
+    need(not cfg.actor_rollback or cfg.policy_average,
+         f"actor_rollback {cfg.actor_rollback} needs a policy average (policy_average > 0)")
     need(0 <= cfg.noise_free_envs < cfg.num_envs,
          f"noise_free_envs must be in [0, num_envs) = [0, {cfg.num_envs}), got {cfg.noise_free_envs}")
     need(0 <= cfg.decision_flip < 0.5, f"decision_flip must be in [0, 0.5), got {cfg.decision_flip}")

@@ -156,20 +156,24 @@ def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | Non
 
 def actor_beside_average(actor: Policy, cfg, average_win: float, episodes: int) -> tuple[dict, dict]:
     """The actor plays the evaluation's games beside the average (the serial trainer's evaluations and the
-    evaluator's alike), for two options: ``average_restart``, the average restarts from the actor where it
+    evaluator's alike), for three options: ``average_restart``, the average restarts from the actor where it
     wins by at least that margin (the average lags a take-off, or mixes weights from before and after one);
-    ``policy_choice`` "better", the actor is delivered where it won more. ``(average_win_rate,
-    actor_win_rate, average_restarted, delivered: "actor" or "average"; the actor's tactic metrics)``."""
+    ``actor_rollback``, the other way round: the actor restarts from the average where the average wins by
+    that margin (the actor has wandered off what won); ``policy_choice`` "better", the actor is delivered
+    where it won more. ``(average_win_rate, actor_win_rate, average_restarted, actor_rolled_back,
+    delivered: "actor" or "average"; the actor's tactic metrics)``."""
     actor_win, tactics = evaluate_with_tactics(actor, cfg, episodes)
     restarted = bool(cfg.average_restart) and actor_win - average_win >= cfg.average_restart
+    rolled_back = bool(cfg.actor_rollback) and average_win - actor_win >= cfg.actor_rollback
     chosen = cfg.policy_choice == "better" and actor_win > average_win
     return {"average_win_rate": average_win, "actor_win_rate": actor_win, "average_restarted": restarted,
-            "delivered": "actor" if restarted or chosen else "average"}, tactics
+            "actor_rolled_back": rolled_back, "delivered": "actor" if restarted or chosen else "average"}, tactics
 
 
 def plays_the_actor_beside_the_average(cfg) -> bool:
     """Whether an evaluation of ``cfg``'s runs plays the actor too (``actor_beside_average``)."""
-    return bool(cfg.policy_average) and (bool(cfg.average_restart) or cfg.policy_choice == "better")
+    return bool(cfg.policy_average) and (bool(cfg.average_restart) or bool(cfg.actor_rollback)
+                                         or cfg.policy_choice == "better")
 
 
 @functools.lru_cache(maxsize=16)

@@ -65,7 +65,8 @@ def evaluation_line(entry: dict) -> str:
         return "-" if value is None or value != value else f"{value:+.2f}"
 
     actor = ("" if "actor_win_rate" not in entry else f", actor {entry['actor_win_rate']:.2f}"
-             + (": the average restarts from it" if entry.get("average_restarted") else ""))
+             + (": the average restarts from it" if entry.get("average_restarted") else "")
+             + (": it restarts from the average" if entry.get("actor_rolled_back") else ""))
     return (f"evaluation at {entry['env_steps']:,} env steps: win rate {entry['win_rate']:.2f} (exploring "
             f"{num_plain('train_win_rate')}{actor}) | Q {num('mean_q')} "
             f"vs return {num('mean_return')} (bias {num('q_bias')}) | attack {pct('attack_share')}, near 0.5 "

@@ -273,7 +273,7 @@ def _stop_at_a_step_boundary():
 def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
     """An evaluation of the delivered policy now, with the run's diagnostics and the tactic metrics of
     its games (``combat.tactics``): recorded, offered as the best, drawn and written; the evaluation's entry.
-    With ``average_restart`` or ``policy_choice`` "better" the actor plays beside the average."""
+    With ``average_restart``, ``actor_rollback`` or ``policy_choice`` "better" the actor plays beside the average."""
     cfg, learner = trainer.cfg, trainer.learner
     learner.deliver_actor = False  # the average plays first
     win, tactics = evaluate_with_tactics(learner.delivered, cfg, cfg.eval_episodes)
@@ -292,13 +292,16 @@ def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
 
 def _the_actor_beside_the_average(trainer: SerialTrainer, average_win: float) -> tuple[dict, dict | None]:
     """``bicnet.evaluation.actor_beside_average`` where an option asks for it, and what it decides: the
-    average restarts from the actor, or the actor is delivered until the next evaluation; ``({}, None)`` else."""
+    average restarts from the actor, the actor from the average, or the actor is delivered until the next
+    evaluation; ``({}, None)`` else."""
     cfg, learner = trainer.cfg, trainer.learner
     if not plays_the_actor_beside_the_average(cfg):
         return {}, None
     record, actor_tactics = actor_beside_average(learner.exploring, cfg, average_win, cfg.eval_episodes)
     if record["average_restarted"]:
         learner.restart_average()
+    if record["actor_rolled_back"]:
+        learner.rollback_actor()
     learner.deliver_actor = record["delivered"] == "actor" and not record["average_restarted"]
     return record, actor_tactics
 

@@ -402,7 +402,7 @@ def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_ma
     # the average's win rate as if measured: just short of the margin below the actor's, then past it
     short, _ = _the_actor_beside_the_average(trainer, actor_win - 0.49)
     assert short == {"average_win_rate": actor_win - 0.49, "actor_win_rate": actor_win, "average_restarted": False,
-                     "delivered": "average"}
+                     "actor_rolled_back": False, "delivered": "average"}
     assert all(torch.equal(p, q) for p, q in zip(params_of(trainer.learner.actor_average), average, strict=True))
     restart, tactics = _the_actor_beside_the_average(trainer, actor_win - 0.51)
     assert restart["average_restarted"] and tactics is not None
@@ -416,6 +416,34 @@ def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_ma
                                                       params_of(trainer.learner.actor), strict=True))
     off = SerialTrainer(tiny_cfg(tmp_path / "off", policy_average=0.05, policy_choice="average"))
     assert _the_actor_beside_the_average(off, -1.0) == ({}, None)  # neither option: the actor plays no extra games
+
+
+def test_the_actor_rolls_back_to_the_average_only_where_the_average_wins_by_the_margin(tmp_path):
+    """actor_rollback: short of the margin the actor is left as it was; at it the actor becomes the average
+    (the average untouched), and both learn on from there."""
+    from bicnet.report import evaluation_line
+    from experiments.train import _the_actor_beside_the_average
+
+    trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05, actor_rollback=0.5, policy_choice="better"))
+    for _ in range(25):
+        trainer.step()
+    learner = trainer.learner
+    actor, average = ([p.clone() for p in params_of(net)] for net in (learner.actor, learner.actor_average))
+    assert not all(torch.equal(p, q) for p, q in zip(actor, average, strict=True))
+    actor_win, _ = evaluate_with_tactics(learner.exploring, trainer.cfg, trainer.cfg.eval_episodes)
+    short, _ = _the_actor_beside_the_average(trainer, actor_win + 0.49)
+    assert not short["actor_rolled_back"] and short["delivered"] == "average"
+    assert all(torch.equal(p, q) for p, q in zip(params_of(learner.actor), actor, strict=True))
+    back, _ = _the_actor_beside_the_average(trainer, actor_win + 0.51)
+    assert back["actor_rolled_back"] and back["delivered"] == "average" and not back["average_restarted"]
+    assert f"actor {actor_win:.2f}: it restarts from the average" in evaluation_line(
+        {"env_steps": 50, "win_rate": actor_win + 0.51, **back})
+    assert all(torch.equal(p, q) for p, q in zip(params_of(learner.actor), average, strict=True))
+    assert all(torch.equal(p, q) for p, q in zip(params_of(learner.actor_average), average, strict=True))
+    trainer.step()  # the actor learns on from the average
+    assert not all(torch.equal(p, q) for p, q in zip(params_of(learner.actor), average, strict=True))
+    with pytest.raises(ValueError, match="actor_rollback 0.2 needs a policy average"):
+        cfgmod.from_dict({"policy_average": 0.0, "actor_rollback": 0.2})
 
 
 def test_with_policy_choice_better_the_run_delivers_whichever_won_more_and_a_checkpoint_keeps_it(tmp_path):
