@@ -23,6 +23,9 @@ joined into one buffer with ``proto.wire.join``); nothing is pickled. Keys, unde
     {ns}average_restart   string   Weights the evaluator asks the learner to restart its policy average
                                    from (config average_restart: their actor out-won the average); the
                                    learner takes it (read and deleted in one MULTI/EXEC) and loads the actor
+    {ns}actor_rollback    string   Weights the evaluator asks the learner to restart its actor from (config
+                                   actor_rollback: their average out-won the actor); taken the same way,
+                                   the learner loads their average into its actor
     {ns}delivered         hash     version, policy: "actor" or "average", whichever won more of that
                                    version's evaluation (config policy_choice "better"); the learner delivers it
     {ns}learner:status    hash     the learner's live numbers: state, env_steps, updates, updates_s,
@@ -106,7 +109,7 @@ class Coordinator:
         """Forget the run metadata of a stopped part (Redis kept it): the actors and the evaluator of
         the next part wait until its learner, resumed and ready, announces the run again, rather than
         play on the old weights while the learner starts and count those steps against the budget."""
-        self.redis.delete(self.key("run"), self.key("average_restart"), self.key("delivered"))
+        self.redis.delete(self.key("run"), *(self.key(kind) for kind in RESTARTS), self.key("delivered"))
 
     def run_metadata(self) -> proto.RunMetadata | None:
         return from_bytes(proto.RunMetadata, self.redis.get(self.key("run")))
@@ -225,15 +228,16 @@ class Coordinator:
         return None if raw is None else raw.decode()
 
     # ------------------------------------------------------------------ the end of a stopped run
-    def request_average_restart(self, weights: proto.Weights) -> None:
-        """The evaluator: the learner's policy average is to restart from the actor of ``weights``."""
-        self.redis.set(self.key("average_restart"), to_bytes(weights))
+    def request_restart(self, kind: str, weights: proto.Weights) -> None:
+        """The evaluator, ``kind`` one of ``RESTARTS``: the learner's policy average is to restart from the
+        actor of ``weights`` ("average_restart"), or its actor from their average ("actor_rollback")."""
+        self.redis.set(self.key(_restart_kind(kind)), to_bytes(weights))
 
-    def take_average_restart(self) -> proto.Weights | None:
-        """The learner: the weights a restart of the average was asked from, once (None if none)."""
+    def take_restart(self, kind: str) -> proto.Weights | None:
+        """The learner: the weights a restart of ``kind`` was asked from, once (None if none)."""
         pipe = self.redis.pipeline()
-        pipe.get(self.key("average_restart"))
-        pipe.delete(self.key("average_restart"))
+        pipe.get(self.key(_restart_kind(kind)))
+        pipe.delete(self.key(_restart_kind(kind)))
         raw, _ = pipe.execute()
         return from_bytes(proto.Weights, raw)
 
@@ -272,6 +276,14 @@ def _scalar(value: Any) -> str | int | float:
 
 # ---------------------------------------------------------------------- weights <-> networks
 AVERAGE_PREFIX = "average."  # a Weights tensor of the policy average (config policy_average), not the actor
+# what the evaluator may ask the learner to restart (config average_restart, actor_rollback): the key of each
+RESTARTS = ("average_restart", "actor_rollback")
+
+
+def _restart_kind(kind: str) -> str:
+    if kind not in RESTARTS:
+        raise ValueError(f"a restart is one of {RESTARTS}, not {kind!r}")
+    return kind
 
 
 def weights_message(module, *, version: int, model: str, average=None) -> proto.Weights:

@@ -70,7 +70,7 @@ class Evaluator:
         self.coord, self.out_dir, self.every, self.tracker, self.gif = coord, Path(out_dir), every, tracker, gif
         self.episodes = episodes or cfg.eval_episodes
         self.policy = build_policy(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
-        self.beside = plays_the_actor_beside_the_average(cfg)  # the actor plays too (average_restart, policy_choice)
+        self.beside = plays_the_actor_beside_the_average(cfg)  # the actor plays too (restarts, policy_choice)
         self.actor = None  # the actor's network, for that
         self.mlflow: tuple[str | None, str | None] = (None, None)  # (URI or None: the learner's, run id)
         self.last_version: int | None = None
@@ -145,7 +145,8 @@ class Evaluator:
     def _the_actor_beside_the_average(self, weights: proto.Weights, average_win: float) -> tuple[dict, dict | None]:
         """``bicnet.evaluation.actor_beside_average`` on the actor of ``weights`` where an option asks for it,
         and what it decides, told to the learner over Redis: restart the average from that actor
-        (``average_restart``), or deliver the actor or the average (``policy_choice`` "better"); where the
+        (``average_restart``), the actor from that average (``actor_rollback``), or deliver the actor or the
+        average (``policy_choice`` "better"); where the
         actor is delivered, this evaluator's policy is that actor. (At the run's last evaluation the learner
         has stopped: the decision is in the test and the best policy written here, not in the learner's
         checkpoint.) ``({}, None)`` when off."""
@@ -155,8 +156,10 @@ class Evaluator:
             self.actor = build_policy(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
         co.load_weights(self.actor.network, weights, model=self.cfg.model)
         record, actor_tactics = actor_beside_average(self.actor, self.cfg, average_win, self.episodes)
+        if record["actor_rolled_back"]:
+            self.coord.request_restart("actor_rollback", weights)
         if record["average_restarted"]:
-            self.coord.request_average_restart(weights)
+            self.coord.request_restart("average_restart", weights)
         elif self.cfg.policy_choice == "better":
             self.coord.set_delivered(weights.version, record["delivered"])
         if record["delivered"] == "actor":

@@ -102,6 +102,7 @@ class LearnerService:
         self.version = -1  # latest published weights version
         self.nonfinite_refused = 0
         self.average_restarts = 0  # of the policy average, asked by the evaluator (average_restart)
+        self.actor_rollbacks = 0  # of the actor to its average, asked by the evaluator (actor_rollback)
         self.episodes: list[dict] = []  # won, return, length, env_steps, actor_id, weights_version
         self.evaluations: list[dict] = []  # env_steps, win_rate, version
         self.cursors = {"episodes": "0-0", "evals": "0-0"}  # Redis stream positions read so far
@@ -276,7 +277,7 @@ class LearnerService:
             if self.redis_backoff.down or not self._announced or not self.coord.has_run():
                 self._announce()
             self._read_streams()
-            self._restart_average_if_asked()
+            self._restart_if_asked()
             self._deliver_as_the_evaluator_says()
             self.coord.set_status(self.status())
             self.redis_backoff.succeeded()
@@ -297,24 +298,32 @@ class LearnerService:
             log.info("evaluation of weights version %d (%d env steps): win rate %.2f over %d games", e["version"],
                      e["env_steps"], e["win_rate"], e["episodes"])
 
-    def _restart_average_if_asked(self) -> None:
-        """The evaluator's ``average_restart`` request: the policy average becomes the actor of the weights
-        it evaluated (checked first: this run's model, finite, this network's shapes), and averages on."""
-        weights = self.coord.take_average_restart()
-        if weights is None or self.learner.actor_average is None:
+    def _restart_if_asked(self) -> None:
+        """The evaluator's requests, each from the weights it evaluated (checked first: this run's model,
+        finite, this network's shapes): ``average_restart``, the policy average becomes their actor and
+        averages on; ``actor_rollback``, the actor becomes their average and learns on."""
+        if self.learner.actor_average is None:
             return
-        problem = ", ".join(co.nonfinite_tensors(weights)[:5])
-        if not problem:
-            try:
-                co.load_weights(self.learner.actor_average, weights, model=self.cfg.model)
-            except ValueError as err:
-                problem = str(err)
-        if problem:
-            log.error("not restarting the policy average from weights version %d: %s", weights.version, problem)
-            return
-        self.average_restarts += 1
-        log.info("the policy average restarts from the actor of weights version %d (it out-won the average)",
-                 weights.version)
+        for kind, into, what, why in (
+                ("average_restart", self.learner.actor_average, "the policy average", "the actor out-won it"),
+                ("actor_rollback", self.learner.actor, "the actor", "the average out-won it")):
+            weights = self.coord.take_restart(kind)
+            if weights is None:
+                continue
+            problem = ", ".join(co.nonfinite_tensors(weights)[:5])
+            if not problem:
+                try:  # the rollback loads the message's average, the restart its actor
+                    co.load_weights(into, weights, model=self.cfg.model, delivered=kind == "actor_rollback")
+                except ValueError as err:
+                    problem = str(err)
+            if problem:
+                log.error("not restarting %s from weights version %d: %s", what, weights.version, problem)
+                continue
+            if kind == "average_restart":
+                self.average_restarts += 1
+            else:
+                self.actor_rollbacks += 1
+            log.info("%s restarts from weights version %d (%s)", what, weights.version, why)
 
     def _deliver_as_the_evaluator_says(self) -> None:
         """``policy_choice`` "better": the actor or its average, whichever won more of the last evaluation,
@@ -350,7 +359,7 @@ class LearnerService:
             "eval_win_rate": self.evaluations[-1]["win_rate"] if self.evaluations else None,
             "weights_version": self.version, **self.actor_numbers(),
             "nonfinite_refused": self.nonfinite_refused, "skipped_updates": self.learner.skipped,
-            "average_restarts": self.average_restarts,
+            "average_restarts": self.average_restarts, "actor_rollbacks": self.actor_rollbacks,
             "replay_refused_values": self.replay_refused_values(), "time": time.time(),
         }
 
@@ -394,6 +403,7 @@ class LearnerService:
     def state_dict(self) -> dict:
         return {**self.updates.state_dict(), "env_steps": self.env_steps, "version": self.version,
                 "nonfinite_refused": self.nonfinite_refused, "average_restarts": self.average_restarts,
+                "actor_rollbacks": self.actor_rollbacks,
                 "episodes": self.episodes, "evaluations": self.evaluations, "cursors": dict(self.cursors),
                 "run_id": self.run_id, "mlflow_run_id": self.mlflow_run_id}
 
@@ -402,6 +412,7 @@ class LearnerService:
         self.env_steps, self.version = int(state["env_steps"]), int(state["version"])
         self.nonfinite_refused = int(state["nonfinite_refused"])
         self.average_restarts = int(state.get("average_restarts", 0))  # (none in older checkpoints)
+        self.actor_rollbacks = int(state.get("actor_rollbacks", 0))
         self.episodes, self.evaluations = list(state["episodes"]), list(state["evaluations"])
         self.cursors = dict(state["cursors"])
         self.run_id, self.mlflow_run_id = state["run_id"], state["mlflow_run_id"]

@@ -383,7 +383,7 @@ def test_with_policy_choice_better_the_learner_delivers_what_won_more_of_the_eva
     service.checkpoint()
     delivered = params(load_policy(service.checkpoint_path)[0].network)
     assert all(torch.equal(p, q) for p, q in zip(delivered, params(service.learner.actor), strict=True))
-    assert coord.take_average_restart() is None  # a choice is no restart
+    assert coord.take_restart("average_restart") is None  # a choice is no restart
 
     coord.redis.hset(coord.key("delivered"), "policy", "both")
     service._talk_to_redis()
@@ -413,7 +413,7 @@ def test_the_evaluator_restarts_the_learners_policy_average_from_the_actor_it_fo
     assert not all(torch.equal(p, q) for p, q in zip(service.learner.actor.parameters(), evaluated_actor,
                                                       strict=True))
     short, _ = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"] - 0.49)
-    assert not short["average_restarted"] and coord.take_average_restart() is None
+    assert not short["average_restarted"] and coord.take_restart("average_restart") is None
     assert not same(evaluator.policy.network, service.learner.actor)  # still the average
 
     record, tactics = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"] - 0.51)
@@ -424,14 +424,54 @@ def test_the_evaluator_restarts_the_learners_policy_average_from_the_actor_it_fo
     assert service.average_restarts == 1 and service.status()["average_restarts"] == 1
     assert all(torch.equal(p, q) for p, q in zip(service.learner.actor_average.parameters(), evaluated_actor,
                                                   strict=True))
-    assert coord.take_average_restart() is None  # taken once
+    assert coord.take_restart("average_restart") is None  # taken once
 
     bad = co.weights_message(service.learner.actor, version=99, model="commnet")
-    coord.request_average_restart(bad)
+    coord.request_restart("average_restart", bad)
     service._talk_to_redis()
     assert service.average_restarts == 1 and "not restarting the policy average from weights version 99" in caplog.text
     assert all(torch.equal(p, q) for p, q in zip(service.learner.actor_average.parameters(), evaluated_actor,
                                                   strict=True))
+
+
+def test_the_evaluator_rolls_the_learners_actor_back_to_the_average_it_found_better(
+        tmp_path, redis_server, mlflow_uri, caplog):
+    """actor_rollback through Redis: short of the margin nothing is asked; past it the learner's actor becomes
+    the average of the evaluated version (not its own newer one), counted, kept in the checkpoint's state; a
+    request that does not fit this run is refused, logged, and changes nothing; an unknown kind is an error."""
+    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri, policy_average=0.05,
+                                         actor_rollback=0.5)
+    _train(service, actor, 12)
+    assert service.publish()
+    coord = co.Coordinator(redis_server.url)
+    evaluator = Evaluator(cfg, coord, tmp_path / "eval", gif=False)
+    weights = coord.fetch_weights()
+    result = evaluator.poll(coord.watch_weights())
+    assert result["actor_rolled_back"] == (result["average_win_rate"] - result["actor_win_rate"] >= 0.5)
+    coord.take_restart("actor_rollback")  # whatever the first evaluation asked: the cases below are set by hand
+
+    def params(module):
+        return [p.detach().clone() for p in module.parameters()]
+    evaluated_average = params(service.learner.actor_average)
+    _train(service, actor, 14)  # the learner moves on before the evaluator asks
+    short, _ = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"] + 0.49)
+    assert not short["actor_rolled_back"] and coord.take_restart("actor_rollback") is None
+    record, _ = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"] + 0.51)
+    assert record["actor_rolled_back"] and record["delivered"] == "average"
+    assert coord.take_restart("average_restart") is None  # the other request is not made
+    service._talk_to_redis()
+    assert service.actor_rollbacks == 1 and service.status()["actor_rollbacks"] == 1
+    assert service.state_dict()["actor_rollbacks"] == 1
+    assert all(torch.equal(p, q) for p, q in zip(params(service.learner.actor), evaluated_average, strict=True))
+    assert coord.take_restart("actor_rollback") is None  # taken once
+
+    bad = co.weights_message(service.learner.actor, version=99, model="commnet")
+    coord.request_restart("actor_rollback", bad)
+    service._talk_to_redis()
+    assert service.actor_rollbacks == 1 and "not restarting the actor from weights version 99" in caplog.text
+    assert all(torch.equal(p, q) for p, q in zip(params(service.learner.actor), evaluated_average, strict=True))
+    with pytest.raises(ValueError, match="a restart is one of"):
+        coord.request_restart("critic_restart", bad)
 
 
 @pytest.mark.slow(6)
