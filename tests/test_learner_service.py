@@ -390,19 +390,25 @@ def test_with_policy_choice_better_the_learner_delivers_what_won_more_of_the_eva
     assert service.learner.deliver_actor and "'both' is neither actor nor average" in caplog.text
 
 
-def test_the_evaluator_restarts_the_learners_policy_average_from_the_actor_it_found_better(
-        tmp_path, redis_server, mlflow_uri, caplog):
-    """average_restart through Redis: short of the margin nothing is asked; past it the evaluator plays the
-    actor from then on and the learner's average becomes the actor of that version (not of its own newer one);
-    a request that does not fit this run is refused, logged, and changes nothing."""
-    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri, policy_average=0.05,
-                                         average_restart=0.5)
+def _evaluated_once(tmp_path, redis_server, mlflow_uri, **overrides):
+    """A learner with a policy average, trained 12 updates and published, and an evaluator that has played
+    those weights once: (service, actor, coordinator, evaluator, the weights, the evaluation's result)."""
+    cfg, _, service, actor = _setup(tmp_path, redis_server, mlflow_uri, policy_average=0.05, **overrides)
     _train(service, actor, 12)
     assert service.publish()
     coord = co.Coordinator(redis_server.url)
     evaluator = Evaluator(cfg, coord, tmp_path / "eval", gif=False)
     weights = coord.fetch_weights()
-    result = evaluator.poll(coord.watch_weights())
+    return service, actor, coord, evaluator, weights, evaluator.poll(coord.watch_weights())
+
+
+def test_the_evaluator_restarts_the_learners_policy_average_from_the_actor_it_found_better(
+        tmp_path, redis_server, mlflow_uri, caplog):
+    """average_restart through Redis: short of the margin nothing is asked; past it the evaluator plays the
+    actor from then on and the learner's average becomes the actor of that version (not of its own newer one);
+    a request that does not fit this run is refused, logged, and changes nothing."""
+    service, actor, coord, evaluator, weights, result = _evaluated_once(tmp_path, redis_server, mlflow_uri,
+                                                                        average_restart=0.5)
     assert result["version"] == weights.version and result["average_win_rate"] <= 1.0
     assert result["average_restarted"] == (result["actor_win_rate"] - result["average_win_rate"] >= 0.5)
 
@@ -439,14 +445,8 @@ def test_the_evaluator_rolls_the_learners_actor_back_to_the_average_it_found_bet
     """actor_rollback through Redis: short of the margin nothing is asked; past it the learner's actor becomes
     the average of the evaluated version (not its own newer one), counted, kept in the checkpoint's state; a
     request that does not fit this run is refused, logged, and changes nothing; an unknown kind is an error."""
-    cfg, buffer, service, actor = _setup(tmp_path, redis_server, mlflow_uri, policy_average=0.05,
-                                         actor_rollback=0.5)
-    _train(service, actor, 12)
-    assert service.publish()
-    coord = co.Coordinator(redis_server.url)
-    evaluator = Evaluator(cfg, coord, tmp_path / "eval", gif=False)
-    weights = coord.fetch_weights()
-    result = evaluator.poll(coord.watch_weights())
+    service, actor, coord, evaluator, weights, result = _evaluated_once(tmp_path, redis_server, mlflow_uri,
+                                                                        actor_rollback=0.5)
     assert result["actor_rolled_back"] == (result["average_win_rate"] - result["actor_win_rate"] >= 0.5)
     coord.take_restart("actor_rollback")  # whatever the first evaluation asked: the cases below are set by hand
 
