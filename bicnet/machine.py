@@ -9,6 +9,7 @@ way; two with different ones cannot be expected to replay each other's runs step
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import platform
 from pathlib import Path
@@ -61,4 +62,11 @@ def fingerprint() -> dict:
     threads, and ``arithmetic``, a short hash of ``arithmetic_probe()``."""
     return {"cpu": cpu_model(), "torch": torch.__version__, "numpy": np.__version__,
             "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads(),
-            "arithmetic": hashlib.sha256(arithmetic_probe()).hexdigest()[:12]}
+            "arithmetic": _arithmetic(torch.get_num_threads(), torch.backends.cpu.get_cpu_capability())}
+
+
+@functools.lru_cache(maxsize=8)
+def _arithmetic(threads: int, capability: str) -> str:
+    """The probe's hash, once per process for each thread count and CPU capability it runs under (every
+    start of a run records it; the probe builds two networks)."""
+    return hashlib.sha256(arithmetic_probe()).hexdigest()[:12]

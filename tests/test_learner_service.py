@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
+from tolerances import same_weights
 
 from actors.actor import ActorWorker
 from bicnet import config as cfgmod
@@ -462,14 +463,14 @@ def test_the_evaluator_rolls_the_learners_actor_back_to_the_average_it_found_bet
     service._talk_to_redis()
     assert service.actor_rollbacks == 1 and service.status()["actor_rollbacks"] == 1
     assert service.state_dict()["actor_rollbacks"] == 1
-    assert all(torch.equal(p, q) for p, q in zip(params(service.learner.actor), evaluated_average, strict=True))
+    assert same_weights(service.learner.actor, evaluated_average)
     assert coord.take_restart("actor_rollback") is None  # taken once
 
     bad = co.weights_message(service.learner.actor, version=99, model="commnet")
     coord.request_restart("actor_rollback", bad)
     service._talk_to_redis()
     assert service.actor_rollbacks == 1 and "not restarting the actor from weights version 99" in caplog.text
-    assert all(torch.equal(p, q) for p, q in zip(params(service.learner.actor), evaluated_average, strict=True))
+    assert same_weights(service.learner.actor, evaluated_average)
     with pytest.raises(ValueError, match="a restart is one of"):
         coord.request_restart("critic_restart", bad)
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 from summaries import assert_summary
-from tolerances import assert_float32_close
+from tolerances import assert_float32_close, same_weights
 
 from bicnet import algorithm, cli, diagnostics
 from bicnet import config as cfgmod
@@ -429,19 +429,19 @@ def test_the_actor_rolls_back_to_the_average_only_where_the_average_wins_by_the_
         trainer.step()
     learner = trainer.learner
     actor, average = ([p.clone() for p in params_of(net)] for net in (learner.actor, learner.actor_average))
-    assert not all(torch.equal(p, q) for p, q in zip(actor, average, strict=True))
+    assert not same_weights(actor, average)
     actor_win, _ = evaluate_with_tactics(learner.exploring, trainer.cfg, trainer.cfg.eval_episodes)
     short, _ = _the_actor_beside_the_average(trainer, actor_win + 0.49)
     assert not short["actor_rolled_back"] and short["delivered"] == "average"
-    assert all(torch.equal(p, q) for p, q in zip(params_of(learner.actor), actor, strict=True))
+    assert same_weights(learner.actor, actor)
     back, _ = _the_actor_beside_the_average(trainer, actor_win + 0.51)
     assert back["actor_rolled_back"] and back["delivered"] == "average" and not back["average_restarted"]
     assert f"actor {actor_win:.2f}: it restarts from the average" in evaluation_line(
         {"env_steps": 50, "win_rate": actor_win + 0.51, **back})
-    assert all(torch.equal(p, q) for p, q in zip(params_of(learner.actor), average, strict=True))
-    assert all(torch.equal(p, q) for p, q in zip(params_of(learner.actor_average), average, strict=True))
+    assert same_weights(learner.actor, average)
+    assert same_weights(learner.actor_average, average)
     trainer.step()  # the actor learns on from the average
-    assert not all(torch.equal(p, q) for p, q in zip(params_of(learner.actor), average, strict=True))
+    assert not same_weights(learner.actor, average)
     with pytest.raises(ValueError, match="actor_rollback 0.2 needs a policy average"):
         cfgmod.from_dict({"policy_average": 0.0, "actor_rollback": 0.2})
 
