@@ -19,7 +19,7 @@ from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, evaluate_with_tactics, held_out_test
 from bicnet.machine import RECORD as MACHINES
-from bicnet.machine import fingerprint
+from bicnet.machine import arithmetic_probe, fingerprint
 from experiments.train import SerialTrainer, checkpoint_payload, iterate, record_machine, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -169,6 +169,7 @@ def test_the_machine_record_survives_an_unreadable_file_and_the_probe_leaves_the
     before = torch.get_rng_state()
     first = fingerprint()
     assert torch.equal(torch.get_rng_state(), before)  # a run's seeded stream is not moved by its record
+    assert arithmetic_probe() == arithmetic_probe()  # one computation, repeated on one machine: bit for bit
     assert fingerprint() == first and re.fullmatch(r"[0-9a-f]{12}", first["arithmetic"])
     assert first["torch"] == torch.__version__ and first["torch_threads"] == torch.get_num_threads()
     (tmp_path / MACHINES).write_text("{half a record")
