@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import json
 import platform
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -70,3 +72,22 @@ def _arithmetic(threads: int, capability: str) -> str:
     """The probe's hash, once per process for each thread count and CPU capability it runs under (every
     start of a run records it; the probe builds two networks)."""
     return hashlib.sha256(arithmetic_probe()).hexdigest()[:12]
+
+
+def record(run_dir: Path, env_steps: int, warn: Callable[[str], None] = print) -> None:
+    """Append this machine's fingerprint, from ``env_steps`` on, to the run's machines.json (the serial
+    trainer and the learner service, at each start): a run resumed elsewhere says from which step its
+    arithmetic is another machine's. An unreadable record cannot stop a run: it is kept aside, ``warn``
+    says so, and a new one begins."""
+    path = Path(run_dir) / RECORD
+    try:
+        entries = json.loads(path.read_text()) if path.exists() else []
+        if not isinstance(entries, list):
+            raise ValueError("not a list")
+    except ValueError as error:  # json's errors and UnicodeDecodeError are ValueErrors
+        aside = path.with_name(RECORD + ".unreadable")
+        path.replace(aside)
+        warn(f"{path} is unreadable ({error}): moved to {aside.name}, a new record begun")
+        entries = []
+    entries.append({"from_env_steps": int(env_steps), **fingerprint()})
+    path.write_text(json.dumps(entries, indent=1) + "\n")

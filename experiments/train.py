@@ -30,7 +30,7 @@ import torch
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bicnet import config as cfgmod
-from bicnet import diagnostics
+from bicnet import diagnostics, machine
 from bicnet.agent import SERIAL_KEYS, build_env, build_learner
 from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bicnet.decision_noise import decision_noise
@@ -45,8 +45,6 @@ from bicnet.evaluation import (
 )
 from bicnet.exploration import TRAIN_WINDOW, Explorer, action_noise_sigma
 from bicnet.learning import UpdateLoop
-from bicnet.machine import RECORD as MACHINES
-from bicnet.machine import fingerprint
 from bicnet.noise import OUNoise
 from bicnet.nstep import NStepTransitions
 from bicnet.outputs import output_dir
@@ -178,7 +176,7 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     cfgmod.save(cfg, run_dir / "config.toml")
     total = steps if steps is not None else cfg.total_steps
     if trainer.env_steps < total:
-        record_machine(run_dir, trainer.env_steps)
+        machine.record(run_dir, trainer.env_steps, warn=lambda line: print(line, flush=True))
     start, start_steps, start_updates = time.perf_counter(), trainer.env_steps, trainer.learner.updates
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
@@ -211,23 +209,6 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     except KeyboardInterrupt:
         print("stopped at once: no held-out test; the last checkpoint is the one saved before", flush=True)
     return trainer
-
-
-def record_machine(run_dir: Path, env_steps: int) -> None:
-    """Append this machine's fingerprint, from ``env_steps`` on, to the run's machines.json: a run
-    resumed elsewhere says from which step its arithmetic is another machine's."""
-    path = run_dir / MACHINES
-    try:
-        entries = json.loads(path.read_text()) if path.exists() else []
-        if not isinstance(entries, list):
-            raise ValueError("not a list")
-    except ValueError as error:  # a record cannot stop a run: kept aside, begun again
-        aside = path.with_name(MACHINES + ".unreadable")
-        path.replace(aside)
-        print(f"{path} is unreadable ({error}): moved to {aside.name}, a new record begun", flush=True)
-        entries = []
-    entries.append({"from_env_steps": int(env_steps), **fingerprint()})
-    path.write_text(json.dumps(entries, indent=1) + "\n")
 
 
 def iterate(trainer: SerialTrainer, run_dir: Path, total: int, stop: threading.Event | None = None):

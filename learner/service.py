@@ -38,6 +38,7 @@ import numpy as np
 
 import proto
 from bicnet import config as cfgmod
+from bicnet import machine
 from bicnet.diagnostics import won_share
 from bicnet.exploration import TRAIN_WINDOW
 from control import coordination as co
@@ -136,6 +137,8 @@ class LearnerService:
         for window in (self._window, self._status_window):  # rates count from here, not from zero
             window.env_steps, window.updates = self.env_steps, self.learner.updates
         cfgmod.save(self.cfg, self.run_dir / "config.toml")
+        if self.env_steps < self.cfg.total_steps:  # the machine that trains from here (bicnet.machine)
+            machine.record(self.run_dir, self.env_steps, warn=log.warning)
         self._talk_to_redis()
 
     def metadata(self) -> proto.RunMetadata:

@@ -4,6 +4,7 @@ replay server and every service as its own process)."""
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from dataclasses import replace
@@ -16,6 +17,7 @@ from tolerances import same_weights
 
 from actors.actor import ActorWorker
 from bicnet import config as cfgmod
+from bicnet import machine
 from bicnet.checkpoint import CheckpointError, load_checkpoint
 from bicnet.replay_buffer import UniformReplay
 from control import coordination as co
@@ -126,6 +128,10 @@ def test_restarted_learner_resumes_its_run_counters_and_versions(tmp_path, redis
     _train(again, actor, updates + 5)
     again._talk_to_redis()
     assert again.env_steps > before["env_steps"]  # episodes read after the checkpoint's stream position
+    # each start recorded the machine it trained on from there (bicnet.machine), as the serial trainer does
+    record = json.loads((tmp_path / "run" / machine.RECORD).read_text())
+    assert [m["from_env_steps"] for m in record] == [0, before["env_steps"]] and before["env_steps"] > 0
+    assert record[1] == {**machine.fingerprint(), "from_env_steps": before["env_steps"]}
 
 
 def test_env_steps_played_after_the_last_update_label_the_last_weights_at_the_stop(tmp_path, redis_server,

@@ -14,13 +14,13 @@ import torch
 from summaries import assert_summary
 from tolerances import assert_float32_close, same_weights
 
-from bicnet import algorithm, cli, diagnostics
+from bicnet import algorithm, cli, diagnostics, machine
 from bicnet import config as cfgmod
 from bicnet.checkpoint import load_checkpoint, save_checkpoint
 from bicnet.evaluation import BEST_POLICY, TEST_SEED, BestPolicy, evaluate_policy, evaluate_with_tactics, held_out_test
 from bicnet.machine import RECORD as MACHINES
 from bicnet.machine import arithmetic_probe, fingerprint
-from experiments.train import SerialTrainer, checkpoint_payload, iterate, record_machine, train
+from experiments.train import SerialTrainer, checkpoint_payload, iterate, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -173,7 +173,7 @@ def test_the_machine_record_survives_an_unreadable_file_and_the_probe_leaves_the
     assert fingerprint() == first and re.fullmatch(r"[0-9a-f]{12}", first["arithmetic"])
     assert first["torch"] == torch.__version__ and first["torch_threads"] == torch.get_num_threads()
     (tmp_path / MACHINES).write_text("{half a record")
-    record_machine(tmp_path, 96)
+    machine.record(tmp_path, 96)
     assert "unreadable" in capsys.readouterr().out
     assert (tmp_path / (MACHINES + ".unreadable")).read_text() == "{half a record"  # kept, not overwritten
     assert [m["from_env_steps"] for m in json.loads((tmp_path / MACHINES).read_text())] == [96]
