@@ -111,10 +111,10 @@ services:
     <<: *bicnet
     # 100 000 transitions of 5m_vs_5m take about 0.9 GB (9.2 KB each), in memory and on disk.
     # Samples per inserted transition held at the serial trainer's ratio, as `bicnet up` does
-    # (batch_size 32 x updates_per_step 2 / num_envs 8 of the default config), so that actors
+    # (batch_size 32 x updates_per_step 4 / num_envs 8 of the default config), so that actors
     # never outrun the learner.
     command: ["replay", "--capacity", "${REPLAY_CAPACITY:-100000}", "--snapshot-every", "300",
-              "--samples-per-insert", "${SAMPLES_PER_INSERT:-8}"]
+              "--samples-per-insert", "${SAMPLES_PER_INSERT:-16}"]
     environment:
       <<: *endpoints
       BICNET_REPLAY_INGEST_BIND: tcp://*:5555

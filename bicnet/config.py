@@ -97,7 +97,7 @@ class TrainConfig:
     """soft target-network update rate, in (0, 1]"""
     n_step: int = 1
     """steps of reward per replay entry: n-step returns, bootstrapped with gamma^n (1: the paper)"""
-    updates_per_step: int = 2
+    updates_per_step: int = 4
     """gradient updates per batched env step once learning has started"""
     reward_scale: float = 10.0
     """factor on every reward before the critic's regression (Eq. 1 rewards are hundredths per step)"""
@@ -115,11 +115,11 @@ class TrainConfig:
     """TD3: the target policy's noise is clipped to +- this fraction of each action entry's range"""
     policy_delay: int = 1
     """TD3: critic updates per actor update and per soft update of the targets (1: the paper)"""
-    policy_average: float = 0.00025
+    policy_average: float = 0.000125
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     average_restart: float = 0.0
     """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
-    actor_rollback: float = 0.0
+    actor_rollback: float = 0.2
     """the actor restarts from the average when the average's greedy evaluation wins by at least this (0: never)"""
     policy_choice: Literal["average", "better"] = "better"
     """with a policy average, what is delivered: the average, or whichever of it and the actor won more of each
@@ -199,8 +199,9 @@ FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TrainConfig)
 FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(TrainConfig))
 DEFAULTS = TrainConfig()
 # What a saved config (a run's config.toml, a grid's result) that lacks a field ran with, where that is not
-# today's default: the field's value before it existed (runs saved before session 19 delivered the average alone)
-ABSENT_MEANS: dict[str, Any] = {"average_restart": 0.0, "policy_choice": "average"}
+# today's default: the field's value before it existed (runs saved before session 19 delivered the average alone,
+# runs saved before session 24 never rolled the actor back)
+ABSENT_MEANS: dict[str, Any] = {"average_restart": 0.0, "policy_choice": "average", "actor_rollback": 0.0}
 
 
 # ----------------------------------------------------------------------------- type checking

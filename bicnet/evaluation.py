@@ -258,7 +258,10 @@ def load_policy(checkpoint: str, scenario: str | None = None) -> tuple[Policy, o
     on its own scenario or on ``scenario`` (parameter sharing lets a BiCNet trained on 5 Marines
     command 15); ValueError naming the checkpoint when it cannot."""
     payload = load_checkpoint(checkpoint)
-    cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), payload["config"])
+    saved_config = dict(payload["config"])
+    if not saved_config.get("policy_average", 1):  # the service's evaluators before session 25 recorded a plain
+        saved_config.update(average_restart=0.0, actor_rollback=0.0)  # actor's config beside the run's options
+    cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), saved_config)
     if cfg.model != payload["model"]:
         raise ValueError(f"checkpoint {checkpoint}: its config says model {cfg.model!r} but it holds "
                          f"{payload['model']!r}")
@@ -266,7 +269,7 @@ def load_policy(checkpoint: str, scenario: str | None = None) -> tuple[Policy, o
     # the delivered policy (the weight average where the run kept one)
     saved = payload["state"]["learner"]
     delivered = saved["actor"] if saved.get("deliver_actor") else saved.get("actor_average", saved["actor"])
-    cfg = replace(cfg, scenario=scenario or cfg.scenario, device="cpu", policy_average=0.0)
+    cfg = replace(cfg, scenario=scenario or cfg.scenario, device="cpu")
     policy = build_policy(cfg, build_env(cfg, 1, seed=0, stochastic_attack=False))
     try:
         policy.network.load_state_dict(delivered)

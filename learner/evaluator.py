@@ -66,7 +66,7 @@ class Evaluator:
     def __init__(self, cfg, coord: co.Coordinator, out_dir: str | Path, *, every: int = 1,
                  episodes: int | None = None, tracker=None, gif: bool = True, run_id: str | None = None):
         # the weights it loads are the delivered policy (the average, if any) into a plain actor
-        self.cfg = replace(cfg, device="cpu", policy_average=0.0)
+        self.cfg = replace(cfg, device="cpu")  # the run's own (its best_policy.pt records it)
         self.coord, self.out_dir, self.every, self.tracker, self.gif = coord, Path(out_dir), every, tracker, gif
         self.episodes = episodes or cfg.eval_episodes
         self.policy = build_policy(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))

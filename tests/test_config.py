@@ -25,7 +25,7 @@ def test_paper_defaults_and_every_field_documented():
     # tuned on 3m_vs_1sz (docs/training.md): the paper gives none of these
     assert cfg.stochastic_attack is False
     tuned = (cfg.reward_scale, cfg.action_reg, cfg.grad_clip, cfg.hidden, cfg.updates_per_step)
-    assert tuned == (10.0, 0.003, 0.0, 32, 2)
+    assert tuned == (10.0, 0.003, 0.0, 32, 4)
     C.validate(cfg)
     names = [f.name for f in dataclasses.fields(TrainConfig)]
     for name in names:

@@ -18,7 +18,8 @@ from tolerances import same_weights
 from actors.actor import ActorWorker
 from bicnet import config as cfgmod
 from bicnet import machine
-from bicnet.checkpoint import CheckpointError, load_checkpoint
+from bicnet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from bicnet.evaluation import load_policy
 from bicnet.replay_buffer import UniformReplay
 from control import coordination as co
 from learner.evaluator import Evaluator
@@ -471,6 +472,15 @@ def test_the_evaluator_rolls_the_learners_actor_back_to_the_average_it_found_bet
     assert service.state_dict()["actor_rollbacks"] == 1
     assert same_weights(service.learner.actor, evaluated_average)
     assert coord.take_restart("actor_rollback") is None  # taken once
+    # the evaluator's best policy reads back (`bicnet eval`, the final test): it records the run's own config
+    # (a make up of session 25 lost its final test where it recorded none of the average and the rollback)
+    policy, saved = load_policy(str(evaluator.best.path))
+    assert (saved.actor_rollback, saved.policy_average) == (0.5, 0.05) and policy.network is not None
+    old = load_checkpoint(evaluator.best.path)  # as those evaluators wrote it: read back too, the same weights
+    old["config"].update(policy_average=0.0)
+    save_checkpoint(tmp_path / "old_best.pt", {k: v for k, v in old.items() if k not in ("format", "version")})
+    again, _ = load_policy(str(tmp_path / "old_best.pt"))
+    assert same_weights(again.network, params(policy.network))
 
     bad = co.weights_message(service.learner.actor, version=99, model="commnet")
     coord.request_restart("actor_rollback", bad)

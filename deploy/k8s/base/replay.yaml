@@ -42,8 +42,8 @@ spec:
           image: bicnet
           # A 5m_vs_5m transition is about 9.2 KB (two 5 x 227 float32 observations): 500 000 of
           # them take 4.6 GB in memory and on disk, twice that while a snapshot replaces the last.
-          # samples per insert: the serial trainer's ratio (32 x 2 / 8 transitions), as `bicnet up`
-          args: ["replay", "--capacity", "500000", "--snapshot-every", "300", "--samples-per-insert", "8"]
+          # samples per insert: the serial trainer's ratio (32 x 4 / 8 transitions), as `bicnet up`
+          args: ["replay", "--capacity", "500000", "--snapshot-every", "300", "--samples-per-insert", "16"]
           envFrom:
             - configMapRef:
                 name: bicnet-env
