@@ -202,7 +202,7 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
             print(f"stopping at {trainer.env_steps:,} env steps: evaluating the policy so far, a checkpoint, the "
                   "held-out test (Ctrl-C again to skip them) ...", flush=True)
             if not trainer.evaluations or trainer.evaluations[-1]["env_steps"] != trainer.env_steps:
-                _evaluate(trainer, run_dir)
+                _evaluate(trainer, run_dir, scheduled=False)
             save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
         if cfg.keep_best and trainer.best.record is not None:
             trainer.test = held_out_test(cfg, trainer.learner.delivered, trainer.evaluations[-1], trainer.best, run_dir)
@@ -251,14 +251,15 @@ def _stop_at_a_step_boundary():
         signal.signal(signal.SIGINT, previous)
 
 
-def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
+def _evaluate(trainer: SerialTrainer, run_dir: Path, scheduled: bool = True) -> dict:
     """An evaluation of the delivered policy now, with the run's diagnostics and the tactic metrics of
     its games (``combat.tactics``): recorded, offered as the best, drawn and written; the evaluation's entry.
-    With ``average_restart``, ``actor_rollback`` or ``policy_choice`` "better" the actor plays beside the average."""
+    With ``average_restart``, ``actor_rollback`` or ``policy_choice`` "better" the actor plays beside the average;
+    off the schedule (at a Ctrl-C) neither restart is made, so that the resumed run trains as an uninterrupted one."""
     cfg, learner = trainer.cfg, trainer.learner
     learner.deliver_actor = False  # the average plays first
     win, tactics = evaluate_with_tactics(learner.delivered, cfg, cfg.eval_episodes)
-    beside, actor_tactics = _the_actor_beside_the_average(trainer, win)
+    beside, actor_tactics = _the_actor_beside_the_average(trainer, win, restarts=scheduled)
     if beside.get("delivered") == "actor":
         win, tactics = beside["actor_win_rate"], actor_tactics
     entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose(), "tactics": tactics,
@@ -271,14 +272,17 @@ def _evaluate(trainer: SerialTrainer, run_dir: Path) -> dict:
     return entry
 
 
-def _the_actor_beside_the_average(trainer: SerialTrainer, average_win: float) -> tuple[dict, dict | None]:
+def _the_actor_beside_the_average(trainer: SerialTrainer, average_win: float,
+                                  restarts: bool = True) -> tuple[dict, dict | None]:
     """``bicnet.evaluation.actor_beside_average`` where an option asks for it, and what it decides: the
-    average restarts from the actor, the actor from the average, or the actor is delivered until the next
-    evaluation; ``({}, None)`` else."""
+    average restarts from the actor, the actor from the average (only with ``restarts``), or the actor is
+    delivered until the next evaluation; ``({}, None)`` else."""
     cfg, learner = trainer.cfg, trainer.learner
     if not plays_the_actor_beside_the_average(cfg):
         return {}, None
     record, actor_tactics = actor_beside_average(learner.exploring, cfg, average_win, cfg.eval_episodes)
+    if not restarts:
+        record.update(average_restarted=False, actor_rolled_back=False)
     if record["average_restarted"]:
         learner.restart_average()
     if record["actor_rolled_back"]:

@@ -435,6 +435,9 @@ def test_the_actor_rolls_back_to_the_average_only_where_the_average_wins_by_the_
     short, _ = _the_actor_beside_the_average(trainer, actor_win + 0.49)
     assert not short["actor_rolled_back"] and short["delivered"] == "average"
     assert same_weights(learner.actor, actor)
+    # off the schedule (the evaluation at a Ctrl-C) nothing is restarted: the resumed run trains as an unstopped one
+    stop, _ = _the_actor_beside_the_average(trainer, actor_win + 0.51, restarts=False)
+    assert not stop["actor_rolled_back"] and stop["delivered"] == "average" and same_weights(learner.actor, actor)
     back, _ = _the_actor_beside_the_average(trainer, actor_win + 0.51)
     assert back["actor_rolled_back"] and back["delivered"] == "average" and not back["average_restarted"]
     assert f"actor {actor_win:.2f}: it restarts from the average" in evaluation_line(
