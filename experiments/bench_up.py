@@ -71,6 +71,8 @@ class CpuMeter:
         argv = proc.cmdline()
         if proc.pid == self.root:
             return "command"
+        if not argv and proc.pid in self.seen:  # an ended process not yet reaped shows no argv: it keeps its label
+            return self.seen[proc.pid][0]
         if "bicnet.cli" in argv:  # a service (before the names below: its flags may name MLflow)
             return argv[argv.index("bicnet.cli") + 1]
         text = " ".join(argv)

@@ -380,7 +380,7 @@ def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
 
     trainer = train(tiny_cfg(tmp_path, policy_average=0.05), steps=64, progress=False)
     policy, cfg = load_policy(tmp_path / "checkpoint.pt")
-    assert cfg.policy_average == 0.0  # a plain actor network, holding the average
+    assert cfg.policy_average == 0.05  # the run's own config, and a plain actor network holding the average
     delivered = params_of(policy.network)
     assert all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor_average), strict=True))
     assert not all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor), strict=True))
@@ -415,7 +415,7 @@ def test_the_average_restarts_from_the_actor_only_where_the_actor_wins_by_the_ma
     trainer.step()  # and it goes on averaging from there
     assert not all(torch.equal(p, q) for p, q in zip(params_of(trainer.learner.actor_average),
                                                       params_of(trainer.learner.actor), strict=True))
-    off = SerialTrainer(tiny_cfg(tmp_path / "off", policy_average=0.05, policy_choice="average"))
+    off = SerialTrainer(tiny_cfg(tmp_path / "off", policy_average=0.05, policy_choice="average", actor_rollback=0.0))
     assert _the_actor_beside_the_average(off, -1.0) == ({}, None)  # neither option: the actor plays no extra games
 
 
