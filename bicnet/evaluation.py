@@ -259,8 +259,8 @@ def load_policy(checkpoint: str, scenario: str | None = None) -> tuple[Policy, o
     command 15); ValueError naming the checkpoint when it cannot."""
     payload = load_checkpoint(checkpoint)
     saved_config = dict(payload["config"])
-    if not saved_config.get("policy_average", 1):  # the service's evaluators before session 25 recorded a plain
-        saved_config.update(average_restart=0.0, actor_rollback=0.0)  # actor's config beside the run's options
+    if "policy_average" in saved_config and not saved_config["policy_average"]:  # the service's evaluators before
+        saved_config.update(average_restart=0.0, actor_rollback=0.0)  # session 25 wrote a plain actor's config
     cfg = cfgmod.apply_overrides(cfgmod.TrainConfig(), saved_config)
     if cfg.model != payload["model"]:
         raise ValueError(f"checkpoint {checkpoint}: its config says model {cfg.model!r} but it holds "

@@ -74,7 +74,11 @@ def _arithmetic(threads: int, capability: str) -> str:
     return hashlib.sha256(arithmetic_probe()).hexdigest()[:12]
 
 
-def record(run_dir: Path, env_steps: int, warn: Callable[[str], None] = print) -> None:
+def _say(line: str) -> None:
+    print(line, flush=True)
+
+
+def record(run_dir: Path, env_steps: int, warn: Callable[[str], None] = _say) -> None:
     """Append this machine's fingerprint, from ``env_steps`` on, to the run's machines.json (the serial
     trainer and the learner service, at each start): a run resumed elsewhere says from which step its
     arithmetic is another machine's. An unreadable record cannot stop a run: it is kept aside, ``warn``

@@ -176,7 +176,7 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
     cfgmod.save(cfg, run_dir / "config.toml")
     total = steps if steps is not None else cfg.total_steps
     if trainer.env_steps < total:
-        machine.record(run_dir, trainer.env_steps, warn=lambda line: print(line, flush=True))
+        machine.record(run_dir, trainer.env_steps)
     start, start_steps, start_updates = time.perf_counter(), trainer.env_steps, trainer.learner.updates
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f}"),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn()]

@@ -475,7 +475,7 @@ def test_the_evaluator_rolls_the_learners_actor_back_to_the_average_it_found_bet
     # the evaluator's best policy reads back (`bicnet eval`, the final test): it records the run's own config
     # (a make up of session 25 lost its final test where it recorded none of the average and the rollback)
     policy, saved = load_policy(str(evaluator.best.path))
-    assert (saved.actor_rollback, saved.policy_average) == (0.5, 0.05) and policy.network is not None
+    assert saved == evaluator.cfg and saved.actor_rollback and saved.policy_average  # the config round-trips
     old = load_checkpoint(evaluator.best.path)  # as those evaluators wrote it: read back too, the same weights
     old["config"].update(policy_average=0.0)
     save_checkpoint(tmp_path / "old_best.pt", {k: v for k, v in old.items() if k not in ("format", "version")})

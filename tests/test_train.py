@@ -380,7 +380,7 @@ def test_a_checkpoint_with_a_policy_average_delivers_the_average(tmp_path):
 
     trainer = train(tiny_cfg(tmp_path, policy_average=0.05), steps=64, progress=False)
     policy, cfg = load_policy(tmp_path / "checkpoint.pt")
-    assert cfg.policy_average == 0.05  # the run's own config, and a plain actor network holding the average
+    assert cfg == trainer.cfg and cfg.policy_average  # the run's own config; a plain actor network holds the average
     delivered = params_of(policy.network)
     assert all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor_average), strict=True))
     assert not all(torch.equal(p, q) for p, q in zip(delivered, params_of(trainer.learner.actor), strict=True))
