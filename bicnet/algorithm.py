@@ -331,10 +331,11 @@ class Learner:
         """The average becomes the actor as it is now, and goes on averaging from there."""
         self.actor_average.load_state_dict(self.actor.state_dict())
 
-    def rollback_actor(self) -> None:
-        """The actor becomes its average as it is now and learns on from there (its optimiser's moments and
-        its target network as they were: the target follows at ``tau``)."""
-        self.actor.load_state_dict(self.actor_average.state_dict())
+    def rollback_actor(self, weights: dict | None = None) -> None:
+        """The actor becomes ``weights`` (an actor's state dict: a run's best kept policy) or else its average
+        as it is now, and learns on from there (its optimiser's moments and its target network as they were:
+        the target follows at ``tau``)."""
+        self.actor.load_state_dict(self.actor_average.state_dict() if weights is None else weights)
 
     def _critic_noise(self, on: bool):
         """GMEZO's critic carries episodic noise (``networks.GMEZOCritic.perturbation``); others do not."""

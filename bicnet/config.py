@@ -120,7 +120,10 @@ class TrainConfig:
     average_restart: float = 0.0
     """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
     actor_rollback: float = 0.2
-    """the actor restarts from the average when the average's greedy evaluation wins by at least this (0: never)"""
+    """the actor restarts (from rollback_to) when that policy's greedy evaluation wins by at least this (0: never)"""
+    rollback_to: Literal["average", "best"] = "average"
+    """what actor_rollback restarts the actor from: its policy average, or the better of the average and the best
+    evaluated policy kept so far (keep_best)"""
     policy_choice: Literal["average", "better"] = "better"
     """with a policy average, what is delivered: the average, or whichever of it and the actor won more of each
     evaluation's games"""
@@ -302,6 +305,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 <= cfg.actor_rollback <= 1, f"actor_rollback must be in [0, 1], got {cfg.actor_rollback}")
     need(not cfg.actor_rollback or cfg.policy_average,
          f"actor_rollback {cfg.actor_rollback} needs a policy average (policy_average > 0)")
+    need(cfg.rollback_to != "best" or cfg.keep_best, "rollback_to 'best' needs the best policy kept (keep_best)")
     need(0 <= cfg.noise_free_envs < cfg.num_envs,
          f"noise_free_envs must be in [0, num_envs) = [0, {cfg.num_envs}), got {cfg.noise_free_envs}")
     need(0 <= cfg.decision_flip < 0.5, f"decision_flip must be in [0, 0.5), got {cfg.decision_flip}")

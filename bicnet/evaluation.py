@@ -154,20 +154,28 @@ def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | Non
     return float(won.mean()), None if meter is None else meter.result()
 
 
-def actor_beside_average(actor: Policy, cfg, average_win: float, episodes: int) -> tuple[dict, dict]:
+def actor_beside_average(actor: Policy, cfg, average_win: float, episodes: int,
+                         best_win: float | None = None) -> tuple[dict, dict]:
     """The actor plays the evaluation's games beside the average (the serial trainer's evaluations and the
     evaluator's alike), for three options: ``average_restart``, the average restarts from the actor where it
     wins by at least that margin (the average lags a take-off, or mixes weights from before and after one);
     ``actor_rollback``, the other way round: the actor restarts from the average where the average wins by
-    that margin (the actor has wandered off what won); ``policy_choice`` "better", the actor is delivered
-    where it won more. ``(average_win_rate, actor_win_rate, average_restarted, actor_rolled_back,
-    delivered: "actor" or "average"; the actor's tactic metrics)``."""
+    that margin (the actor has wandered off what won), or with ``rollback_to`` "best" from the better of the
+    average and the best policy kept so far (its evaluation won ``best_win``) where that one wins by the margin;
+    ``policy_choice`` "better", the actor is delivered where it won more. ``(average_win_rate, actor_win_rate,
+    average_restarted, actor_rolled_back, delivered: "actor" or "average", and where the actor is rolled back
+    rolled_back_to: "average" or "best"; the actor's tactic metrics)``."""
     actor_win, tactics = evaluate_with_tactics(actor, cfg, episodes)
     restarted = bool(cfg.average_restart) and actor_win - average_win >= cfg.average_restart
-    rolled_back = bool(cfg.actor_rollback) and average_win - actor_win >= cfg.actor_rollback
+    to_best = cfg.rollback_to == "best" and best_win is not None and best_win > average_win
+    target_win = best_win if to_best else average_win
+    rolled_back = bool(cfg.actor_rollback) and target_win - actor_win >= cfg.actor_rollback
     chosen = cfg.policy_choice == "better" and actor_win > average_win
-    return {"average_win_rate": average_win, "actor_win_rate": actor_win, "average_restarted": restarted,
-            "actor_rolled_back": rolled_back, "delivered": "actor" if restarted or chosen else "average"}, tactics
+    record = {"average_win_rate": average_win, "actor_win_rate": actor_win, "average_restarted": restarted,
+              "actor_rolled_back": rolled_back, "delivered": "actor" if restarted or chosen else "average"}
+    if rolled_back:
+        record["rolled_back_to"] = "best" if to_best else "average"
+    return record, tactics
 
 
 def plays_the_actor_beside_the_average(cfg) -> bool:

@@ -48,6 +48,9 @@ def summary_lines(*, model: str, scenario: str, env_steps: int, total_steps: int
     return lines
 
 
+_ROLLED_BACK_TO = {"average": "average", "best": "best policy kept"}  # what an actor_rollback restarted from
+
+
 def evaluation_line(entry: dict) -> str:
     """One evaluation and its diagnostics (``bicnet.diagnostics``) in one line of a run's output."""
     d = entry.get("diagnostics") or {}
@@ -66,7 +69,8 @@ def evaluation_line(entry: dict) -> str:
 
     actor = ("" if "actor_win_rate" not in entry else f", actor {entry['actor_win_rate']:.2f}"
              + (": the average restarts from it" if entry.get("average_restarted") else "")
-             + (": it restarts from the average" if entry.get("actor_rolled_back") else ""))
+             + (f": it restarts from the {_ROLLED_BACK_TO[entry.get('rolled_back_to', 'average')]}"
+                if entry.get("actor_rolled_back") else ""))
     return (f"evaluation at {entry['env_steps']:,} env steps: win rate {entry['win_rate']:.2f} (exploring "
             f"{num_plain('train_win_rate')}{actor}) | Q {num('mean_q')} "
             f"vs return {num('mean_return')} (bias {num('q_bias')}) | attack {pct('attack_share')}, near 0.5 "

@@ -289,16 +289,22 @@ def _restart_kind(kind: str) -> str:
 def weights_message(module, *, version: int, model: str, average=None) -> proto.Weights:
     """The float32 numpy copy of ``module``'s state dict as a Weights message; with ``average``
     (the learner's policy average) its tensors ride along, their names prefixed ``average.``."""
+    tensors = _arrays(module.state_dict())
+    if average is not None:
+        tensors.update(_arrays(average.state_dict(), AVERAGE_PREFIX))
+    return proto.Weights(version=int(version), model=model, tensors=tensors)
+
+
+def state_weights(state: dict, *, version: int, model: str) -> proto.Weights:
+    """A network's state dict (a run's best kept policy) as a Weights message of a plain actor."""
+    return proto.Weights(version=int(version), model=model, tensors=_arrays(state))
+
+
+def _arrays(state: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    """The float32 numpy copy of a state dict's tensors, their names prefixed."""
     import torch
 
-    def copy(net, prefix: str) -> dict[str, np.ndarray]:
-        state = net.state_dict().items()
-        return {prefix + name: t.detach().to("cpu", torch.float32).numpy().copy() for name, t in state}
-
-    tensors = copy(module, "")
-    if average is not None:
-        tensors.update(copy(average, AVERAGE_PREFIX))
-    return proto.Weights(version=int(version), model=model, tensors=tensors)
+    return {prefix + name: t.detach().to("cpu", torch.float32).numpy().copy() for name, t in state.items()}
 
 
 def nonfinite_tensors(weights: proto.Weights) -> list[str]:

@@ -275,18 +275,21 @@ def _evaluate(trainer: SerialTrainer, run_dir: Path, scheduled: bool = True) -> 
 def _the_actor_beside_the_average(trainer: SerialTrainer, average_win: float,
                                   restarts: bool = True) -> tuple[dict, dict | None]:
     """``bicnet.evaluation.actor_beside_average`` where an option asks for it, and what it decides: the
-    average restarts from the actor, the actor from the average (only with ``restarts``), or the actor is
-    delivered until the next evaluation; ``({}, None)`` else."""
+    average restarts from the actor, the actor from the average or the best kept (only with ``restarts``), or
+    the actor is delivered until the next evaluation; ``({}, None)`` else."""
     cfg, learner = trainer.cfg, trainer.learner
     if not plays_the_actor_beside_the_average(cfg):
         return {}, None
-    record, actor_tactics = actor_beside_average(learner.exploring, cfg, average_win, cfg.eval_episodes)
+    best = trainer.best
+    record, actor_tactics = actor_beside_average(learner.exploring, cfg, average_win, cfg.eval_episodes,
+                                                 best_win=None if best.record is None else best.record["win_rate"])
     if not restarts:
         record.update(average_restarted=False, actor_rolled_back=False)
+        record.pop("rolled_back_to", None)
     if record["average_restarted"]:
         learner.restart_average()
     if record["actor_rolled_back"]:
-        learner.rollback_actor()
+        learner.rollback_actor(best.weights if record["rolled_back_to"] == "best" else None)
     learner.deliver_actor = record["delivered"] == "actor" and not record["average_restarted"]
     return record, actor_tactics
 

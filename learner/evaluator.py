@@ -155,9 +155,12 @@ class Evaluator:
         if self.actor is None:
             self.actor = build_policy(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
         co.load_weights(self.actor.network, weights, model=self.cfg.model)
-        record, actor_tactics = actor_beside_average(self.actor, self.cfg, average_win, self.episodes)
+        best = self.best.record
+        record, actor_tactics = actor_beside_average(self.actor, self.cfg, average_win, self.episodes,
+                                                     best_win=None if best is None else best["win_rate"])
         if record["actor_rolled_back"]:
-            self.coord.request_restart("actor_rollback", weights)
+            self.coord.request_restart("actor_rollback", weights if record["rolled_back_to"] == "average"
+                                       else self._best_as_weights())
         if record["average_restarted"]:
             self.coord.request_restart("average_restart", weights)
         elif self.cfg.policy_choice == "better":
@@ -168,6 +171,11 @@ class Evaluator:
                      record["actor_win_rate"], average_win,
                      "the average restarts from the actor" if record["average_restarted"] else "the actor is delivered")
         return record, actor_tactics
+
+    def _best_as_weights(self) -> proto.Weights:
+        """The best policy kept, as the weights a rollback to it loads."""
+        return co.state_weights(self.best.weights, version=self.best.record.get("weights_version", 0),
+                                model=self.cfg.model)
 
     def _log_diagnostics(self, env_steps: int) -> None:
         """The policy's decisions on fixed states (``bicnet.diagnostics``) to MLflow, ``diagnostics/``."""

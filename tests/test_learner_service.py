@@ -491,6 +491,26 @@ def test_the_evaluator_rolls_the_learners_actor_back_to_the_average_it_found_bet
         coord.request_restart("critic_restart", bad)
 
 
+def test_with_rollback_to_best_the_evaluator_sends_the_learner_the_best_policy_it_kept(
+        tmp_path, redis_server, mlflow_uri):
+    """rollback_to "best" through Redis: where the kept policy out-won the actor by the margin, and the average
+    by anything, the learner's actor becomes the kept policy (sent as a plain actor's weights), counted."""
+    service, actor, coord, evaluator, weights, result = _evaluated_once(tmp_path, redis_server, mlflow_uri,
+                                                                        actor_rollback=0.5, rollback_to="best")
+    coord.take_restart("actor_rollback")  # whatever the first evaluation asked: the case below is set by hand
+    kept = {k: v.clone() for k, v in evaluator.best.weights.items()}
+    evaluator.best.weights = {k: v + 0.25 for k, v in kept.items()}  # a kept policy unlike this version's
+    evaluator.best.record["win_rate"] = result["actor_win_rate"] + 0.6
+    _train(service, actor, 14)
+    rollbacks = service.actor_rollbacks
+    record, _ = evaluator._the_actor_beside_the_average(weights, result["actor_win_rate"] + 0.51)
+    assert record["actor_rolled_back"] and record["rolled_back_to"] == "best"
+    service._talk_to_redis()
+    assert service.actor_rollbacks == rollbacks + 1
+    assert same_weights(service.learner.actor, [p + 0.25 for name, p in kept.items()
+                                                 if name in dict(service.learner.actor.named_parameters())])
+
+
 @pytest.mark.slow(6)
 def test_poisoned_batches_are_refused_by_a_real_replay_server_and_training_goes_on(tmp_path, redis_server,
                                                                                    mlflow_uri):

@@ -450,6 +450,49 @@ def test_the_actor_rolls_back_to_the_average_only_where_the_average_wins_by_the_
         cfgmod.from_dict({"policy_average": 0.0, "actor_rollback": 0.2})
 
 
+def test_with_rollback_to_best_the_actor_restarts_from_the_better_of_the_best_kept_and_the_average(tmp_path):
+    """rollback_to "best" (hypothesis 30): where the best kept policy won more than the average, the actor
+    restarts from it once it out-wins the actor by the margin; where the average won more, from the average;
+    short of the margin, from neither. The average and the kept policy are untouched."""
+    from bicnet.report import evaluation_line
+    from experiments.train import _the_actor_beside_the_average
+
+    trainer = SerialTrainer(tiny_cfg(tmp_path, policy_average=0.05, actor_rollback=0.5, policy_choice="better",
+                                     rollback_to="best"))
+    for _ in range(25):
+        trainer.step()
+    learner, best = trainer.learner, trainer.best
+    kept = learner.actor_target  # an actor unlike the actor and the average, offered as the best kept
+    best.offer(0.0, trainer.env_steps, trainer.cfg, kept)
+    kept_weights, average = params_of(kept), params_of(learner.actor_average)
+    actor = params_of(learner.actor)
+    assert not same_weights(kept_weights, actor) and not same_weights(average, actor)
+
+    def actor_win() -> float:
+        return evaluate_with_tactics(learner.exploring, trainer.cfg, trainer.cfg.eval_episodes)[0]
+
+    won = actor_win()
+    best.record["win_rate"] = won + 0.49  # short of the margin, the average lower still
+    short, _ = _the_actor_beside_the_average(trainer, won + 0.2)
+    assert not short["actor_rolled_back"] and "rolled_back_to" not in short and same_weights(learner.actor, actor)
+    best.record["win_rate"] = won + 0.6  # the kept policy won more than the average, by the margin
+    back, _ = _the_actor_beside_the_average(trainer, won + 0.51)
+    assert back["actor_rolled_back"] and back["rolled_back_to"] == "best" and back["delivered"] == "average"
+    assert same_weights(learner.actor, kept_weights) and same_weights(learner.actor_average, average)
+    assert f"actor {won:.2f}: it restarts from the best policy kept" in evaluation_line(
+        {"env_steps": 50, "win_rate": won + 0.51, **back})
+    won = actor_win()  # the kept policy's, now
+    best.record["win_rate"] = won + 0.3  # the average won more than the kept policy: the actor takes the average
+    to_average, _ = _the_actor_beside_the_average(trainer, won + 0.5)
+    assert to_average["actor_rolled_back"] and to_average["rolled_back_to"] == "average"
+    assert same_weights(learner.actor, average)
+    assert_same(best.weights, {k: v.detach().clone() for k, v in kept.state_dict().items()})  # the kept one as it was
+    with pytest.raises(ValueError, match="rollback_to 'best' needs the best policy kept"):
+        tiny_cfg(tmp_path, rollback_to="best", keep_best=False)
+    with pytest.raises(ValueError, match="rollback_to"):
+        tiny_cfg(tmp_path, rollback_to="newest")
+
+
 def test_with_policy_choice_better_the_run_delivers_whichever_won_more_and_a_checkpoint_keeps_it(tmp_path):
     from bicnet.evaluation import load_policy
     from experiments.train import _the_actor_beside_the_average
