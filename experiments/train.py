@@ -202,7 +202,7 @@ def train(cfg, *, steps: int | None = None, resume: str | None = None, progress:
             print(f"stopping at {trainer.env_steps:,} env steps: evaluating the policy so far, a checkpoint, the "
                   "held-out test (Ctrl-C again to skip them) ...", flush=True)
             if not trainer.evaluations or trainer.evaluations[-1]["env_steps"] != trainer.env_steps:
-                _evaluate(trainer, run_dir, scheduled=False)
+                _evaluate(trainer, run_dir, restarts=False)
             save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
         if cfg.keep_best and trainer.best.record is not None:
             trainer.test = held_out_test(cfg, trainer.learner.delivered, trainer.evaluations[-1], trainer.best, run_dir)
@@ -221,7 +221,7 @@ def iterate(trainer: SerialTrainer, run_dir: Path, total: int, stop: threading.E
     while trainer.env_steps < total and not (stop is not None and stop.is_set()):
         metrics, evaluation = trainer.step(), None
         if trainer.env_steps >= next_eval or trainer.env_steps >= total:
-            evaluation = _evaluate(trainer, run_dir)
+            evaluation = _evaluate(trainer, run_dir, restarts=trainer.env_steps < cfg.total_steps)
             next_eval += cfg.eval_every
         if trainer.env_steps >= next_ckpt or trainer.env_steps >= total:
             save_checkpoint(run_dir / "checkpoint.pt", checkpoint_payload(trainer))
@@ -251,15 +251,17 @@ def _stop_at_a_step_boundary():
         signal.signal(signal.SIGINT, previous)
 
 
-def _evaluate(trainer: SerialTrainer, run_dir: Path, scheduled: bool = True) -> dict:
+def _evaluate(trainer: SerialTrainer, run_dir: Path, restarts: bool = True) -> dict:
     """An evaluation of the delivered policy now, with the run's diagnostics and the tactic metrics of
     its games (``combat.tactics``): recorded, offered as the best, drawn and written; the evaluation's entry.
     With ``average_restart``, ``actor_rollback`` or ``policy_choice`` "better" the actor plays beside the average;
-    off the schedule (at a Ctrl-C) neither restart is made, so that the resumed run trains as an uninterrupted one."""
+    without ``restarts`` neither restart is made: off the schedule (at a Ctrl-C), so that the resumed run trains
+    as an uninterrupted one, and at the run's last evaluation, since nothing trains after it (the final policy
+    is the one evaluated there, as in the service, whose learner has stopped by then)."""
     cfg, learner = trainer.cfg, trainer.learner
     learner.deliver_actor = False  # the average plays first
     win, tactics = evaluate_with_tactics(learner.delivered, cfg, cfg.eval_episodes)
-    beside, actor_tactics = _the_actor_beside_the_average(trainer, win, restarts=scheduled)
+    beside, actor_tactics = _the_actor_beside_the_average(trainer, win, restarts=restarts)
     if beside.get("delivered") == "actor":
         win, tactics = beside["actor_win_rate"], actor_tactics
     entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose(), "tactics": tactics,

@@ -493,6 +493,22 @@ def test_with_rollback_to_best_the_actor_restarts_from_the_better_of_the_best_ke
         tiny_cfg(tmp_path, rollback_to="newest")
 
 
+def test_the_runs_last_evaluation_restarts_nothing_so_the_final_policy_is_the_one_it_evaluated(tmp_path):
+    """A rollback asked at the run's last evaluation is not made (nothing trains after it, and the service's
+    learner has stopped by then): the final test plays the policy that evaluation measured, not the best kept
+    one an actor rolled back to (a run of hypothesis 30 ended on its best that way). Earlier ones are made."""
+    cfg = tiny_cfg(tmp_path, policy_average=0.05, actor_rollback=0.2, rollback_to="best", eval_every=32,
+                   total_steps=64)
+    trainer = SerialTrainer(cfg)
+    trainer.best.offer(2.0, 0, cfg, trainer.learner.actor_target)  # a kept policy no evaluation can match
+    for _ in iterate(trainer, tmp_path, cfg.total_steps):
+        pass
+    assert [e["actor_rolled_back"] for e in trainer.evaluations] == [True, False]
+    actor_after = params_of(trainer.learner.actor)
+    assert not same_weights(actor_after, list(trainer.best.weights[name] for name, _ in
+                                              trainer.learner.actor.named_parameters()))
+
+
 def test_with_policy_choice_better_the_run_delivers_whichever_won_more_and_a_checkpoint_keeps_it(tmp_path):
     from bicnet.evaluation import load_policy
     from experiments.train import _the_actor_beside_the_average
