@@ -8,6 +8,10 @@
 - ``flip_share``: the share of (state, agent) attack decisions that changed since the last
   evaluation, on the same states; ``aim_shift``: how far the agents' aimed points moved since then
   (for an attack the point picks the target, for a move it is where to), the mean in aim radii;
+- ``best_q_gain``, ``best_preferred`` (serial trainer, once a best policy is kept): on the replay's states,
+  what the critic says the best kept policy's actions are worth against the actor's, the mean
+  Q_i(s, a_best(s)) - Q_i(s, a_actor(s)) over living agents and the share of states where the sum over
+  agents is higher for the best: whether the critic the actor climbs ranks a policy that won above it;
 - ``replay_won_share``: the share of the replay's transitions that come from won episodes;
 - ``train_win_rate``: the share of the training (exploring) episodes won since the last evaluation:
   the behaviour policy's win rate, beside the greedy one's;
@@ -20,11 +24,15 @@ docs/training.md says what they showed.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 
 # what counts since the previous evaluation (an extra evaluation, as at a Ctrl-C, changes the next one's)
 SINCE_LAST_EVALUATION = ("flip_share", "aim_shift", "noise_flip_share", "train_win_rate")
+# of the best policy kept so far, which an extra evaluation may have become (it changes every later one's)
+OF_THE_BEST_KEPT = ("best_q_gain", "best_preferred")
 SATURATED = 4.0  # |pre-sigmoid| beyond which the sigmoid's slope is under 2 % of its peak
 NEAR = 0.1  # |p - 0.5| under which an attack decision is "near the threshold"
 
@@ -119,6 +127,22 @@ def q_bias(learner, env, gamma: float, episodes: int) -> dict:
         return {"mean_q": None, "mean_return": None, "q_bias": None}  # JSON has no NaN
     return {"mean_q": float(q[keep].mean()), "mean_return": float(returns[keep].mean()),
             "q_bias": float((q[keep] - returns[keep]).mean())}
+
+
+def critic_preference(learner, best_weights: dict, batch: dict) -> dict:
+    """``best_q_gain`` and ``best_preferred`` (the module docstring) of ``learner``'s first critic on the
+    states of ``batch`` (obs, alive), the best kept policy given by its actor state dict."""
+    best = copy.deepcopy(learner.actor)
+    best.load_state_dict(best_weights)
+    with torch.no_grad():
+        obs = torch.as_tensor(batch["obs"], dtype=torch.float32, device=learner.device)
+        alive = torch.as_tensor(batch["alive"], dtype=torch.bool, device=learner.device)
+        gain = learner.critic(obs, best(obs, alive), alive) - learner.critic(obs, learner.actor(obs, alive), alive)
+    living = alive.float()
+    if not living.any():
+        return {"best_q_gain": None, "best_preferred": None}
+    return {"best_q_gain": float((gain * living).sum() / living.sum()),
+            "best_preferred": float(((gain * living).sum(1) > 0).float().mean())}
 
 
 def train_win_rate(episodes: list[dict], since: int) -> float | None:

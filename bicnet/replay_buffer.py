@@ -103,8 +103,17 @@ class UniformReplay:
 
     def oldest_first(self) -> Batch:
         """Copies of the stored transitions in insertion order, oldest first."""
+        return self._copies(np.arange(self._size))
+
+    def evenly_spaced(self, n: int) -> Batch:
+        """Copies of ``n`` stored transitions (all, if fewer are stored) spread evenly over the insertion
+        order, oldest first: states like a uniform sample's, drawn without the run's random numbers."""
+        return self._copies(np.unique(np.linspace(0, self._size - 1, min(n, self._size)).astype(np.int64)))
+
+    def _copies(self, ages: np.ndarray) -> Batch:
+        """The transitions at these places in the insertion order (0: the oldest stored)."""
         start = self._pos if self.full else 0
-        order = (start + np.arange(self._size)) % self.capacity
+        order = (start + ages) % self.capacity
         return {name: store[order] for name, store in self._storage.items()}
 
     # -- checkpointing

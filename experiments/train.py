@@ -55,6 +55,7 @@ from bicnet.report import evaluation_line, summary_lines
 from combat.env import CombatEnv
 
 DIAGNOSTIC_GAMES = 20  # greedy games of the actor for the critic's bias, games of the built-in AI for the probe
+PREFERENCE_STATES = 2048  # replay states on which the critic compares the best kept policy with the actor
 
 
 class SerialTrainer:
@@ -116,6 +117,14 @@ class SerialTrainer:
                     self.episodes, self.evaluations[-1]["env_steps"] if self.evaluations else 0),
                 "noise_flip_share": self.explorer.noise_flip_share(),
                 "noise_std": self.explorer.noise.stationary_std, **self._param_noise_stats()}
+
+    def critic_preference(self) -> dict:
+        """``bicnet.diagnostics.critic_preference`` of the best kept policy against the actor now, on states
+        spread over the replay ({} before a best is kept)."""
+        if self.best.weights is None or not len(self.replay):
+            return {}
+        return diagnostics.critic_preference(self.learner, self.best.weights,
+                                             self.replay.evenly_spaced(PREFERENCE_STATES))
 
     def _param_noise_stats(self) -> dict:
         """The weight noise's latest draw: its distance from the actor and the decisions it changed."""
@@ -261,11 +270,12 @@ def _evaluate(trainer: SerialTrainer, run_dir: Path, restarts: bool = True) -> d
     cfg, learner = trainer.cfg, trainer.learner
     learner.deliver_actor = False  # the average plays first
     win, tactics = evaluate_with_tactics(learner.delivered, cfg, cfg.eval_episodes)
+    preference = trainer.critic_preference()  # of the actor as evaluated, before a rollback replaces it
     beside, actor_tactics = _the_actor_beside_the_average(trainer, win, restarts=restarts)
     if beside.get("delivered") == "actor":
         win, tactics = beside["actor_win_rate"], actor_tactics
-    entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": trainer.diagnose(), "tactics": tactics,
-             **beside}
+    entry = {"env_steps": trainer.env_steps, "win_rate": win, "diagnostics": {**trainer.diagnose(), **preference},
+             "tactics": tactics, **beside}
     trainer.evaluations.append(entry)
     if cfg.keep_best:
         trainer.best.offer(win, trainer.env_steps, cfg, learner.policy)

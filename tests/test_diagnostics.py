@@ -95,6 +95,31 @@ def test_the_critics_bias_is_its_q_against_the_returns_that_followed(tmp_path):
     assert got["q_bias"] == pytest.approx(got["mean_q"] - got["mean_return"])
 
 
+def test_the_critics_preference_for_the_best_kept_policy_is_its_q_of_their_actions_against_the_actors(tmp_path):
+    """The best kept policy against the actor on the same states: no gain where it is the actor; swapped, the
+    gain changes sign and the states the critic prefers change sides; a critic that says a constant prefers
+    neither."""
+    cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "hidden": 16, "run_dir": str(tmp_path)})
+    env = CombatEnv(cfg.scenario, 16, seed=3)
+    states = {"obs": env.observe(), "alive": env.alive}
+    torch.manual_seed(0)
+    learner = build_learner(cfg, env)
+    torch.manual_seed(1)
+    other = build_learner(cfg, env).actor.state_dict()
+    actor = {k: v.clone() for k, v in learner.actor.state_dict().items()}
+    assert diagnostics.critic_preference(learner, actor, states) == {"best_q_gain": 0.0, "best_preferred": 0.0}
+    forward = diagnostics.critic_preference(learner, other, states)
+    learner.actor.load_state_dict(other)
+    back = diagnostics.critic_preference(learner, actor, states)
+    assert forward["best_q_gain"] != 0.0
+    assert back["best_q_gain"] == pytest.approx(-forward["best_q_gain"], rel=1e-5)
+    assert back["best_preferred"] + forward["best_preferred"] == pytest.approx(1.0)
+    with torch.no_grad():
+        for p in learner.critic.parameters():
+            p.zero_()
+    assert diagnostics.critic_preference(learner, actor, states) == {"best_q_gain": 0.0, "best_preferred": 0.0}
+
+
 def test_the_replays_won_share_counts_the_newest_transitions():
     episodes = [{"won": True, "length": 50}, {"won": False, "length": 30}, {"won": True, "length": 20}]
     assert diagnostics.won_share(episodes, 1000) == pytest.approx(70 / 100)

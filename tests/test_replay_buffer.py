@@ -30,6 +30,14 @@ def stored_ids(replay: UniformReplay) -> list[int]:
     return [int(r) for r in replay.oldest_first()["reward"][:, 0]]
 
 
+def test_evenly_spaced_transitions_span_the_stored_ones_oldest_first():
+    replay = UniformReplay(8, SPEC)
+    replay.insert(batch(0, 11))  # wrapped: 3-10 stored
+    assert [int(r) for r in replay.evenly_spaced(3)["reward"][:, 0]] == [3, 6, 10]
+    assert [int(r) for r in replay.evenly_spaced(100)["reward"][:, 0]] == list(range(3, 11))  # all, once each
+    assert set(replay.evenly_spaced(2)) == set(FIELDS)
+
+
 def test_protocol():
     assert isinstance(UniformReplay(4, SPEC), Replay)
 

@@ -199,16 +199,34 @@ def assert_same_result(got: dict, want: dict, stopped_at: int) -> None:
         theirs = want["evaluations"][k]
         before_mine = got_steps[got_steps.index(step) - 1] if got_steps.index(step) else None
         before_theirs = want_steps[k - 1] if k else None
+        same = True
         if before_mine != before_theirs:
-            mine, theirs = without_since_last(mine), without_since_last(theirs)
-        else:
-            whole += 1
+            mine, theirs, same = without_since_last(mine), without_since_last(theirs), False
+        if kept_before(got["evaluations"], step) != kept_before(want["evaluations"], step):  # the stop's is kept
+            mine, theirs, same = without_the_best_kept(mine), without_the_best_kept(theirs), False
+        whole += same
         assert mine == theirs, step
     assert whole >= 1  # the last evaluation follows the same one in both runs: equal in everything
 
 
 def without_since_last(evaluation: dict) -> dict:
     return dict(evaluation, diagnostics={k: v for k, v in evaluation["diagnostics"].items() if k not in SINCE_LAST})
+
+
+def kept_before(evaluations: list[dict], step: int) -> int | None:
+    """The env steps of the best policy a run kept when it evaluated at ``step`` (ties go to the later)."""
+    best = None
+    for e in evaluations:
+        if e["env_steps"] >= step:
+            break
+        if best is None or e["win_rate"] >= best["win_rate"]:
+            best = e
+    return None if best is None else best["env_steps"]
+
+
+def without_the_best_kept(evaluation: dict) -> dict:
+    return dict(evaluation, diagnostics={k: v for k, v in evaluation["diagnostics"].items()
+                                         if k not in diagnostics.OF_THE_BEST_KEPT})
 
 
 # ---------------------------------------------------------------------- finished runs are skipped

@@ -128,12 +128,15 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
     assert [e["env_steps"] for e in a.pop("evaluations")] == [64]
     assert a.pop("best_policy")["record"]["env_steps"] == 64
     assert b.pop("best_policy")["record"]["env_steps"] in (32, 64)
-    # ... except what counts since the previous evaluation, which the split run had at 32 steps
-    since_last = diagnostics.SINCE_LAST_EVALUATION
+    # ... except what counts since the previous evaluation, which the split run had at 32 steps, and what
+    # the critic says of the best kept so far, which the whole run had none of
     last_whole, last_resumed = (dict(e, diagnostics=dict(e["diagnostics"])) for e in
                                 (whole.evaluations[-1], resumed.evaluations[-1]))
-    for key in since_last:
+    for key in diagnostics.SINCE_LAST_EVALUATION:
         last_whole["diagnostics"].pop(key), last_resumed["diagnostics"].pop(key)
+    assert set(diagnostics.OF_THE_BEST_KEPT) <= set(last_resumed["diagnostics"])
+    for key in diagnostics.OF_THE_BEST_KEPT:
+        last_whole["diagnostics"].pop(key, None), last_resumed["diagnostics"].pop(key)
     assert last_whole == last_resumed
     assert whole.evaluations[-1]["diagnostics"]["flip_share"] is None  # its first evaluation
     assert resumed.evaluations[-1]["diagnostics"]["flip_share"] is not None  # counted from the saved decisions
@@ -504,6 +507,8 @@ def test_the_runs_last_evaluation_restarts_nothing_so_the_final_policy_is_the_on
     for _ in iterate(trainer, tmp_path, cfg.total_steps):
         pass
     assert [e["actor_rolled_back"] for e in trainer.evaluations] == [True, False]
+    # beside, the critic's view of that kept policy against the actor, measured before the rollback
+    assert all(isinstance(e["diagnostics"]["best_q_gain"], float) for e in trainer.evaluations)
     actor_after = params_of(trainer.learner.actor)
     assert not same_weights(actor_after, list(trainer.best.weights[name] for name, _ in
                                               trainer.learner.actor.named_parameters()))
