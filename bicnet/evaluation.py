@@ -155,24 +155,26 @@ def _evaluate(policy: Policy, cfg, episodes: int, seed: int, scenario: str | Non
 
 
 def actor_beside_average(actor: Policy, cfg, average_win: float, episodes: int,
-                         best_win: float | None = None) -> tuple[dict, dict]:
+                         best_win: float | None = None, restarts: bool = True) -> tuple[dict, dict]:
     """The actor plays the evaluation's games beside the average (the serial trainer's evaluations and the
     evaluator's alike), for three options: ``average_restart``, the average restarts from the actor where it
     wins by at least that margin (the average lags a take-off, or mixes weights from before and after one);
     ``actor_rollback``, the other way round: the actor restarts from the average where the average wins by
     that margin (the actor has wandered off what won), or with ``rollback_to`` "best" from the better of the
     average and the best policy kept so far (its evaluation won ``best_win``) where that one wins by the margin;
-    ``policy_choice`` "better", the actor is delivered where it won more. ``(average_win_rate, actor_win_rate,
-    average_restarted, actor_rolled_back, delivered: "actor" or "average", and where the actor is rolled back
-    rolled_back_to: "average" or "best"; the actor's tactic metrics)``."""
+    ``policy_choice`` "better", the actor is delivered where it won more. Without ``restarts`` neither restart
+    is made (the actor is still delivered where it won by the restart's margin). ``(average_win_rate,
+    actor_win_rate, average_restarted, actor_rolled_back, delivered: "actor" or "average", and where the actor
+    is rolled back rolled_back_to: "average" or "best"; the actor's tactic metrics)``."""
     actor_win, tactics = evaluate_with_tactics(actor, cfg, episodes)
-    restarted = bool(cfg.average_restart) and actor_win - average_win >= cfg.average_restart
+    actor_by_margin = bool(cfg.average_restart) and actor_win - average_win >= cfg.average_restart
+    restarted = restarts and actor_by_margin
     to_best = cfg.rollback_to == "best" and best_win is not None and best_win > average_win
     target_win = best_win if to_best else average_win
-    rolled_back = bool(cfg.actor_rollback) and target_win - actor_win >= cfg.actor_rollback
+    rolled_back = restarts and bool(cfg.actor_rollback) and target_win - actor_win >= cfg.actor_rollback
     chosen = cfg.policy_choice == "better" and actor_win > average_win
     record = {"average_win_rate": average_win, "actor_win_rate": actor_win, "average_restarted": restarted,
-              "actor_rolled_back": rolled_back, "delivered": "actor" if restarted or chosen else "average"}
+              "actor_rolled_back": rolled_back, "delivered": "actor" if actor_by_margin or chosen else "average"}
     if rolled_back:
         record["rolled_back_to"] = "best" if to_best else "average"
     return record, tactics
@@ -205,6 +207,11 @@ class BestPolicy:
         self.path = Path(path)
         self.record: dict | None = None  # env_steps, win_rate (and whatever else the keeper noted)
         self.weights: dict | None = None  # the policy's state_dict
+
+    @property
+    def win_rate(self) -> float | None:
+        """The kept policy's evaluation win rate (None before one is kept)."""
+        return None if self.record is None else self.record["win_rate"]
 
     def offer(self, win_rate: float, env_steps: int, cfg, policy: torch.nn.Module, **notes) -> bool:
         """Keep ``policy`` (and write the file) if ``win_rate`` is at least the best so far."""

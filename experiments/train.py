@@ -292,16 +292,12 @@ def _the_actor_beside_the_average(trainer: SerialTrainer, average_win: float,
     cfg, learner = trainer.cfg, trainer.learner
     if not plays_the_actor_beside_the_average(cfg):
         return {}, None
-    best = trainer.best
     record, actor_tactics = actor_beside_average(learner.exploring, cfg, average_win, cfg.eval_episodes,
-                                                 best_win=None if best.record is None else best.record["win_rate"])
-    if not restarts:
-        record.update(average_restarted=False, actor_rolled_back=False)
-        record.pop("rolled_back_to", None)
+                                                 best_win=trainer.best.win_rate, restarts=restarts)
     if record["average_restarted"]:
         learner.restart_average()
     if record["actor_rolled_back"]:
-        learner.rollback_actor(best.weights if record["rolled_back_to"] == "best" else None)
+        learner.rollback_actor(trainer.best.weights if record["rolled_back_to"] == "best" else None)
     learner.deliver_actor = record["delivered"] == "actor" and not record["average_restarted"]
     return record, actor_tactics
 

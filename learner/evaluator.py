@@ -155,9 +155,8 @@ class Evaluator:
         if self.actor is None:
             self.actor = build_policy(self.cfg, build_env(self.cfg, 1, seed=0, stochastic_attack=False))
         co.load_weights(self.actor.network, weights, model=self.cfg.model)
-        best = self.best.record
         record, actor_tactics = actor_beside_average(self.actor, self.cfg, average_win, self.episodes,
-                                                     best_win=None if best is None else best["win_rate"])
+                                                     best_win=self.best.win_rate)
         if record["actor_rolled_back"]:
             self.coord.request_restart("actor_rollback", weights if record["rolled_back_to"] == "average"
                                        else self._best_as_weights())
