@@ -25,6 +25,7 @@ from bicnet.outputs import output_file
 from combat.render import render_frame
 
 COMBATS = 10  # played side by side
+MIN_DISTINCT = 4  # hidden vectors t-SNE is given to place
 
 
 def final_layer(critic: nn.Module) -> nn.Linear:
@@ -86,6 +87,11 @@ def embed(hidden: np.ndarray, seed: int = 0) -> np.ndarray:
     """t-SNE of the hidden vectors (perplexity 30, PCA start), (n, 2)."""
     from sklearn.manifold import TSNE
 
+    distinct = len(np.unique(hidden, axis=0))
+    if distinct < MIN_DISTINCT:  # sklearn's Barnes-Hut t-SNE crashes the process on identical points
+        raise ValueError(f"the critic's last hidden layer takes {distinct} distinct value(s) over {len(hidden):,} "
+                         f"states (at least {MIN_DISTINCT} needed to embed): its ReLUs are dead on them")
+
     return TSNE(n_components=2, perplexity=min(30.0, len(hidden) - 1.0), init="pca", random_state=seed).fit_transform(
         hidden.astype(np.float64))
 
@@ -130,10 +136,10 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
         learner, cfg, state = load_learner(args.checkpoint)
         data = collect(learner, cfg, args.steps)
+        points = embed(data["hidden"])
     except ValueError as err:
         print(f"python -m experiments.critic_embedding: error: {err}", file=sys.stderr)
         return 2
-    points = embed(data["hidden"])
     title = (f"{cfg.model} on {cfg.scenario}, {int(state['env_steps']):,} env steps: the critic's last hidden "
              f"layer over {len(points):,} states (t-SNE)")
     draw(points, data["q"], data["frames"], out, title)

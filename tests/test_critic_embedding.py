@@ -11,16 +11,19 @@ import torch
 from test_train import tiny_cfg
 
 from bicnet.agent import build_env, build_learner, load_learner
+from bicnet.checkpoint import save_checkpoint
 from bicnet.config import TrainConfig
 from experiments import critic_embedding
-from experiments.train import train
+from experiments.train import SerialTrainer, checkpoint_payload, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.slow(8)
 def test_the_embedding_of_a_trained_critic_is_drawn_with_its_extreme_states(tmp_path, capsys):
-    train(tiny_cfg(tmp_path / "run"), steps=64, progress=False)
+    # one-step returns: in this tiny run (64 steps) the default's three-step ones left the layer dead, which
+    # t-SNE cannot embed (the next test)
+    train(tiny_cfg(tmp_path / "run", n_step=1), steps=64, progress=False)
     checkpoint = str(tmp_path / "run" / "checkpoint.pt")
     learner, cfg, _ = load_learner(checkpoint)
     data = critic_embedding.collect(learner, cfg, 60)
@@ -60,3 +63,19 @@ def test_a_team_of_several_unit_types_and_a_bad_step_count_are_refused(tmp_path,
         critic_embedding.final_layer(learner.critic)
     assert critic_embedding.main(["whatever.pt", "--steps", "5"]) == 2
     assert "--steps must be at least 10" in capsys.readouterr().err
+
+
+def test_a_layer_dead_on_every_state_is_refused_with_the_reason_not_embedded(tmp_path, capsys):
+    trainer = SerialTrainer(tiny_cfg(tmp_path / "run"))
+    with torch.no_grad():  # a critic of zeros: every hidden ReLU gives 0 on every state
+        for p in trainer.learner.critic.parameters():
+            p.zero_()
+    checkpoint = str(save_checkpoint(tmp_path / "dead.pt", checkpoint_payload(trainer)))
+    out = tmp_path / "fig4.png"
+    assert critic_embedding.main([checkpoint, "--steps", "60", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "takes 1 distinct value(s) over 60 states" in err and "dead" in err, err
+    assert not out.exists()
+    with pytest.raises(ValueError, match="3 distinct value"):
+        critic_embedding.embed(np.repeat(np.eye(3), 5, axis=0))
+    assert critic_embedding.embed(np.random.default_rng(0).normal(size=(12, 4)), seed=0).shape == (12, 2)
