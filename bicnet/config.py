@@ -95,7 +95,7 @@ class TrainConfig:
     """discount factor (the paper's lambda), in (0, 1)"""
     tau: float = 0.01
     """soft target-network update rate, in (0, 1]"""
-    n_step: int = 1
+    n_step: int = 3
     """steps of reward per replay entry: n-step returns, bootstrapped with gamma^n (1: the paper)"""
     updates_per_step: int = 4
     """gradient updates per batched env step once learning has started"""
@@ -203,8 +203,8 @@ FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(TrainCon
 DEFAULTS = TrainConfig()
 # What a saved config (a run's config.toml, a grid's result) that lacks a field ran with, where that is not
 # today's default: the field's value before it existed (runs saved before session 19 delivered the average alone,
-# runs saved before session 24 never rolled the actor back)
-ABSENT_MEANS: dict[str, Any] = {"average_restart": 0.0, "policy_choice": "average", "actor_rollback": 0.0}
+# runs saved before session 24 never rolled the actor back, runs saved before session 6 had one-step returns)
+ABSENT_MEANS: dict[str, Any] = {"average_restart": 0.0, "policy_choice": "average", "actor_rollback": 0.0, "n_step": 1}
 
 
 # ----------------------------------------------------------------------------- type checking

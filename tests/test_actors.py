@@ -21,7 +21,8 @@ from proto.transitions import ReplaySpec, check_batch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-CFG = cfgmod.from_dict({"scenario": "3m_vs_1sz", "num_envs": 4, "max_steps": 12, "hidden": 16, "seed": 3})
+# one-step entries: the tests count what is sent by the env step (test_nstep.py has actors with n-step ones)
+CFG = cfgmod.from_dict({"scenario": "3m_vs_1sz", "num_envs": 4, "max_steps": 12, "hidden": 16, "seed": 3, "n_step": 1})
 
 
 class BufferAdder:

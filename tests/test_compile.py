@@ -13,6 +13,7 @@ import json
 
 import pytest
 import torch
+from test_train import default_updates
 from tolerances import assert_float32_close
 from torch._dynamo.utils import counters
 
@@ -99,8 +100,7 @@ def test_bench_train_runs_the_eager_and_the_compiled_run_to_the_same_step(tmp_pa
     r = bench_train("3m_vs_1sz", steps=48, chunk=20, run_dir=str(tmp_path), show_progress=False, **tiny)
     for name in ("eager", "compiled"):
         x = r[name]
-        # the default's updates per batched step of 2 combats, from the 16th env step
-        assert x["updates"] == TrainConfig().updates_per_step * ((48 - 16) // 2 + 1)
+        assert x["updates"] == default_updates(48, 2, 16)
         assert len(x["evaluations"]) == 2 and x["seconds"] > 0 and x["first_update_s"] > 0
         assert (tmp_path / name / "test.json").exists()
     assert r["speedup"] == pytest.approx(r["eager"]["seconds"] / r["compiled"]["seconds"])

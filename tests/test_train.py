@@ -30,10 +30,18 @@ TINY = dict(scenario="3m_vs_1sz", num_envs=2, batch_size=8, learning_starts=16, 
 TINY_FLAGS = ["--scenario", "3m_vs_1sz", "--num-envs", "2", "--batch-size", "8", "--learning-starts", "16",
               "--hidden", "16", "--max-steps", "30", "--eval-every", "1000000", "--checkpoint-every", "1000000",
               "--eval-episodes", "4", "--test-episodes", "4", "--replay-size", "1000"]
-# 64 env steps of 2 combats learning from the 16th: 25 batched steps, the default's updates each
-TINY_UPDATES = 25 * cfgmod.TrainConfig().updates_per_step
 
 
+def default_updates(env_steps: int, num_envs: int, learning_starts: int) -> int:
+    """The default config's updates in a short run: n-step entries are stored from the n-th batched step on,
+    ``num_envs`` a step (before any combat ends), and from the step that brings ``learning_starts`` of them
+    every batched step makes ``updates_per_step``."""
+    default = cfgmod.TrainConfig()
+    first = learning_starts // num_envs + default.n_step - 1
+    return (env_steps // num_envs - first + 1) * default.updates_per_step
+
+
+TINY_UPDATES = default_updates(64, 2, 16)  # TINY_FLAGS' run of 64 env steps
 
 
 def tiny_cfg(run_dir, **changes) -> cfgmod.TrainConfig:
@@ -98,7 +106,7 @@ STABILISERS = {"twin_critic": True, "target_noise": 0.1, "policy_delay": 2, "pol
 # policy delay and the policy average
 @pytest.mark.slow(6)
 @pytest.mark.parametrize("model, extra", [("bicnet", {}), ("gmezo", {}), ("bicnet", STABILISERS),
-                                          ("bicnet", {"circular_angle": True}), ("bicnet", {"n_step": 3}),
+                                          ("bicnet", {"circular_angle": True}), ("bicnet", {"n_step": 1}),
                                           ("bicnet", {"param_noise": 0.1, "param_noise_every": 5}),
                                           ("bicnet", {"decision_noise": 0.1, "decision_noise_every": 5}),
                                           pytest.param("bicnet", {"compile": True},
@@ -118,7 +126,7 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
 
     assert whole.env_steps == resumed.env_steps == 64
     assert whole.learner.updates == resumed.learner.updates
-    if "n_step" not in extra:  # n-step: the replay fills later (the first windows, the truncated ones)
+    if "n_step" not in extra:  # the default's n-step entries (TINY_UPDATES counts for them)
         assert whole.learner.updates == TINY_UPDATES
     assert len(whole.episodes) > 0  # combats ended and were reset inside the run (max_steps 20)
     a, b = whole.state_dict(), resumed.state_dict()
@@ -162,9 +170,12 @@ def test_resume_from_train_checkpoint_equals_an_uninterrupted_run(tmp_path, monk
         assert whole.explorer.noise.sigma == 0.0  # parameter-space exploration: no OU noise
     if extra.get("circular_angle"):
         assert whole.learner.actor.periodic == (False, True, False)
-    if extra.get("n_step"):  # the checkpoint held the two steps waiting in the window
-        assert len(saved["n_step"]["window"]) == 2 and whole.learner.gamma == pytest.approx(cfg.gamma ** 3)
+    if cfg.n_step > 1:  # the checkpoint held the n - 1 steps waiting in the window
+        assert len(saved["n_step"]["window"]) == cfg.n_step - 1
+        assert whole.learner.gamma == pytest.approx(cfg.gamma ** cfg.n_step)
         assert whole.learner.updates > 0 and len(whole.replay) < whole.env_steps
+    else:  # one-step entries: one stored per combat and env step
+        assert saved["n_step"]["window"] == [] and len(whole.replay) == whole.env_steps
 
 
 def test_the_machine_record_survives_an_unreadable_file_and_the_probe_leaves_the_rngs_alone(tmp_path, capsys):
@@ -294,7 +305,8 @@ def test_train_resume_refuses_a_checkpoint_of_other_networks(capsys, tmp_path, b
 
 def test_train_resume_refuses_a_checkpoint_of_another_n_step(capsys, tmp_path):
     """Its replay holds one-step entries: mixing them with three-step ones would bootstrap them wrongly."""
-    save_checkpoint(tmp_path / "n1.pt", checkpoint_payload(SerialTrainer(tiny_cfg(tmp_path / "n1", hidden=16))))
+    save_checkpoint(tmp_path / "n1.pt", checkpoint_payload(SerialTrainer(tiny_cfg(tmp_path / "n1", hidden=16,
+                                                                                   n_step=1))))
     code, out, err = run_cli(capsys, "train", "--serial", *TINY_FLAGS, "--n-step", "3", "--steps", "64",
                              "--run-dir", tmp_path / "run", "--resume", tmp_path / "n1.pt")
     assert code == 2
@@ -681,21 +693,22 @@ def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(
     6,000 updates later) falls to 0.3 or under, the last of them is back at 0.8 or above, and the final
     policy wins at least 0.8 of the held-out games.
 
-    Measured (seed 0, evaluations of 100 games every 4,000 steps; docs/results/issue18-grid/; the test's
-    budget is the grid's 40,000, so on one machine it plays the grid's run): the default (hypothesis 28:
-    twice the updates per env step, the better of the actor and its average delivered, the actor rolled
-    back to the average where the average wins by 0.2) 0.00, **0.89** (8k, the actor), 0.72, 0.78, 0.94
-    (20k); without the rollback (hypothesis 25) the same to 20k, then 0.76 and 0.09 at 28k; the default
-    of session 19 (hypothesis 24) 0.00, 0.00, 0.04, **1.00** (16k), 1.00, 1.00, 1.00; the default
-    before the policy average (the actor itself, `bicnet` in the grid) 0.00, 0.16, 0.00, 0.63, **0.88**
-    (20k), then **0.01** at 24k: the collapse this test fails on. The step at which DDPG takes off is
-    sensitive to float rounding (a change that only reordered the actor's backward pass moved it by
-    4,000 steps), so the budget leaves room to reach 0.8 (``TAKE_OFF_BY``).
+    Measured (evaluations of 100 games every 4,000 steps; docs/results/issue18-grid/; the test's budget is the
+    grid's 40,000, so on one machine it plays the grid's run): the default (hypothesis 31: three-step returns,
+    twice the updates per env step, the better of the actor and its average delivered, the actor rolled back to
+    the average where the average wins by 0.2) passes on each of the grid's ten seeds, the first evaluation at
+    0.8 coming at 8k-24k; seed 2, one of the two first to take off, keeps it short: 0.00, **1.00** (8k), 1.00, 1.00,
+    1.00 (20k); seed 0 0.00, 0.00, 0.01, 0.53, **1.00** (20k), 1.00, 1.00, 0.99. Under the default before it
+    (hypothesis 28, one-step returns) seed 0 went 0.00, **0.89** (8k), 0.72, 0.78, 0.94; without the rollback
+    (hypothesis 25) the same to 20k, then 0.76 and 0.09 at 28k; the default before the policy average (the actor
+    itself, `bicnet` in the grid) 0.00, 0.16, 0.00, 0.63, **0.88** (20k), then **0.01** at 24k: the collapse this
+    test fails on. The step at which DDPG takes off is sensitive to float rounding (a change that only reordered
+    the actor's backward pass moved it by 4,000 steps), so the budget leaves room to reach 0.8 (``TAKE_OFF_BY``).
     """
     cfg = cfgmod.from_dict({"scenario": "3m_vs_1sz", "total_steps": TAKE_OFF_BY + 4_000 * KEEP_EVALUATIONS,
                             "eval_every": 4_000, "checkpoint_every": 100_000, "eval_episodes": 100,
-                            "test_episodes": 100, "seed": 0, "run_dir": str(tmp_path)})
-    assert cfg.policy_average > 0 and cfg.actor_rollback > 0  # the default's delivered policy, its rollback
+                            "test_episodes": 100, "seed": 2, "run_dir": str(tmp_path)})
+    assert cfg.policy_average > 0 and cfg.actor_rollback > 0 and cfg.n_step == 3  # the default's average, rollback
     trainer = SerialTrainer(cfg)
     untrained = evaluate_policy(trainer.learner.delivered, cfg, 100)
     rates, took_off = [], None
@@ -714,8 +727,11 @@ def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(
     after = rates[took_off + 1:]
     assert len(after) == KEEP_EVALUATIONS and min(after) > COLLAPSE and after[-1] >= KEEP, rates
     assert [e["env_steps"] for e in trainer.evaluations] == list(range(4_000, trainer.env_steps + 1, 4_000))
-    # from 1,000 stored transitions on, the default's updates per batched step of 8 combats
-    assert trainer.learner.updates == cfg.updates_per_step * ((trainer.env_steps - 1_000) // 8 + 1)
+    # from 1,000 stored transitions on, the default's updates per batched step of 8 combats; the n-step entries
+    # are stored up to n - 1 steps after their step (less where a combat has just been reset)
+    learning_steps, rest = divmod(trainer.learner.updates, cfg.updates_per_step)
+    whole = (trainer.env_steps - 1_000) // 8 + 1
+    assert rest == 0 and whole - (cfg.n_step - 1) <= learning_steps < whole
     test = held_out_test(cfg, trainer.learner.delivered, trainer.evaluations[-1], trainer.best, tmp_path)
     assert test["final"]["test_win_rate"] >= KEEP, test  # the final policy, on games it was not chosen on
 
