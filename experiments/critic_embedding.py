@@ -25,7 +25,7 @@ from bicnet.outputs import output_file
 from combat.render import render_frame
 
 COMBATS = 10  # played side by side
-MIN_DISTINCT = 4  # hidden vectors t-SNE is given to place
+MIN_DISTINCT = 4  # the fewest distinct hidden vectors that embed() places
 
 
 def final_layer(critic: nn.Module) -> nn.Linear:

@@ -727,11 +727,11 @@ def test_bicnet_learns_to_kite_the_super_zergling_and_its_final_policy_keeps_it(
     after = rates[took_off + 1:]
     assert len(after) == KEEP_EVALUATIONS and min(after) > COLLAPSE and after[-1] >= KEEP, rates
     assert [e["env_steps"] for e in trainer.evaluations] == list(range(4_000, trainer.env_steps + 1, 4_000))
-    # from 1,000 stored transitions on, the default's updates per batched step of 8 combats; the n-step entries
-    # are stored up to n - 1 steps after their step (less where a combat has just been reset)
-    learning_steps, rest = divmod(trainer.learner.updates, cfg.updates_per_step)
-    whole = (trainer.env_steps - 1_000) // 8 + 1
-    assert rest == 0 and whole - (cfg.n_step - 1) <= learning_steps < whole
+    # the default's updates per batched step from 1,000 stored entries on; a combat just reset stores its
+    # n-step entries sooner, so learning may start up to n - 2 steps before default_updates counts
+    fewest = default_updates(trainer.env_steps, cfg.num_envs, cfg.learning_starts)
+    assert trainer.learner.updates % cfg.updates_per_step == 0
+    assert fewest <= trainer.learner.updates < fewest + cfg.updates_per_step * (cfg.n_step - 1)
     test = held_out_test(cfg, trainer.learner.delivered, trainer.evaluations[-1], trainer.best, tmp_path)
     assert test["final"]["test_win_rate"] >= KEEP, test  # the final policy, on games it was not chosen on
 
