@@ -33,7 +33,8 @@ def build_learner(cfg, env: CombatEnv) -> Learner:
                    grad_clip=cfg.grad_clip or None, action_reg=cfg.action_reg, critic2=critic2,
                    target_noise=cfg.target_noise,
                    target_noise_clip=cfg.target_noise_clip, policy_delay=cfg.policy_delay,
-                   policy_average=cfg.policy_average, compile=cfg.compile,
+                   policy_average=cfg.policy_average, average_anchor=cfg.average_anchor,
+                   compile=cfg.compile,
                    decisions=space.decisions if cfg.executed_decisions and not cfg.stochastic_attack else None)
 
 

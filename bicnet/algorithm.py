@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 import os
 import shutil
 from dataclasses import dataclass
@@ -116,6 +117,18 @@ def saturation_penalty(actor: nn.Module, actions: torch.Tensor, alive: torch.Ten
     return _masked_mean(torch.logit(unit, eps=1e-6).pow(2).mean(-1), alive)
 
 
+def anchor_distance(actor: nn.Module, actions: torch.Tensor, anchor: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+    """Mean square of ``actions - anchor`` over the living agents, each entry in units of its range.
+
+    A circular entry (``actor.periodic``) spans two turns, so its difference is taken the short way
+    round one turn (half its range): at most a quarter of the range, half a turn."""
+    unit = (actions - anchor) / (actor.high - actor.low)
+    if actor.periodic is not None:
+        short = (torch.remainder(2.0 * unit + 0.5, 1.0) - 0.5) / 2.0  # in turns, wrapped; then back in ranges
+        unit = torch.where(actor.periodic_mask, short, unit)
+    return _masked_mean(unit.pow(2).mean(-1), alive)
+
+
 class Learner:
     """Actor, critic, their targets and optimisers, and the update of Algorithm 1."""
 
@@ -123,7 +136,8 @@ class Learner:
                  gamma: float = 0.99, tau: float = 0.01, device: str | torch.device = "cpu",
                  reward_scale: float = 1.0, grad_clip: float | None = None, action_reg: float = 0.0,
                  critic2: nn.Module | None = None, target_noise: float = 0.0, target_noise_clip: float = 0.25,
-                 policy_delay: int = 1, policy_average: float = 0.0, decisions=None, compile: bool = False):
+                 policy_delay: int = 1, policy_average: float = 0.0, average_anchor: float = 0.0, decisions=None,
+                 compile: bool = False):
         """``reward_scale`` multiplies every reward before the critic sees it (Eq. 1 rewards are
         hundredths per step); ``grad_clip`` caps each network's gradient norm; ``action_reg``
         weighs ``saturation_penalty`` in the actor's loss. TD3's stabilisers: ``critic2``, a second
@@ -132,6 +146,9 @@ class Learner:
         on ``a'(s')`` as a fraction of each entry's range, clipped at ``± target_noise_clip`` of it;
         ``policy_delay``: critic updates per actor update (and per soft update of the targets).
         ``policy_average``: the rate of the weight average that ``policy`` returns (0: the actor).
+        ``average_anchor``: weight of ``anchor_distance`` from the actor's actions to its average's in
+        the actor's loss, in units of the batch's mean |Σ_i Q_i| (TD3+BC's scaling, Fujimoto & Gu 2021,
+        with the average in place of the data's actions), so that it means the same on every combat.
         ``decisions`` (A bools, or None): entries that the replay holds as the executed 0 or 1 (the
         attack decision); the target action's are snapped the same way, so that Q' values the
         choice the target policy would execute. ``compile``: the update runs the networks compiled
@@ -139,6 +156,9 @@ class Learner:
         The defaults change nothing."""
         if not 0.0 <= policy_average < 1.0:
             raise ValueError(f"policy_average must be in [0, 1), got {policy_average}")
+        if not (average_anchor >= 0 and math.isfinite(average_anchor)) or (average_anchor and not policy_average):
+            raise ValueError(f"average_anchor must be a number >= 0, and needs a policy average; got {average_anchor}"
+                             f" with policy_average {policy_average}")
         if policy_delay < 1:
             raise ValueError(f"policy_delay must be >= 1, got {policy_delay}")
         if not (target_noise >= 0 and target_noise_clip >= 0):
@@ -161,6 +181,7 @@ class Learner:
         self.policy_delay = int(policy_delay)
         self.policy_average = float(policy_average)
         self.actor_average = copy.deepcopy(self.actor).requires_grad_(False) if policy_average else None
+        self.average_anchor = float(average_anchor)
         self.averaged = 0  # actor steps in the average
         self.deliver_actor = False  # the actor rather than its average (policy_choice "better", at an evaluation)
         self.gamma, self.tau = gamma, tau
@@ -313,6 +334,11 @@ class Learner:
             actor_loss = -((q_pi * alive).sum(1)).mean()
             if self.action_reg:
                 actor_loss = actor_loss + self.action_reg * saturation_penalty(self.actor, pi, alive)
+            if self.average_anchor:  # a pull back toward the slow average: the actor cannot run far off it
+                with torch.no_grad():
+                    anchor = self.actor_average(b["obs"], b["alive"])
+                    scale = (q_pi * alive).sum(1).abs().mean()
+                actor_loss = actor_loss + self.average_anchor * scale * anchor_distance(self.actor, pi, anchor, alive)
             actor_norm = _step(self.actor_opt, actor_loss, self.actor.parameters(), self.grad_clip)
         finally:
             self.critic.requires_grad_(True)

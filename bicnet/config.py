@@ -117,6 +117,9 @@ class TrainConfig:
     """TD3: critic updates per actor update and per soft update of the targets (1: the paper)"""
     policy_average: float = 0.000125
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
+    average_anchor: float = 0.0
+    """weight of a pull of the actor's actions toward its policy average's, in units of the batch's mean |Q|
+    (0: none)"""
     average_restart: float = 0.0
     """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
     actor_rollback: float = 0.2
@@ -302,6 +305,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     need(0 <= cfg.average_restart <= 1, f"average_restart must be in [0, 1], got {cfg.average_restart}")
     need(not cfg.average_restart or cfg.policy_average,
          f"average_restart {cfg.average_restart} needs a policy average (policy_average > 0)")
+    need(math.isfinite(cfg.average_anchor) and cfg.average_anchor >= 0,
+         f"average_anchor must be a number >= 0, got {cfg.average_anchor}")
+    need(not cfg.average_anchor or cfg.policy_average,
+         f"average_anchor {cfg.average_anchor} needs a policy average (policy_average > 0)")
     need(0 <= cfg.actor_rollback <= 1, f"actor_rollback must be in [0, 1], got {cfg.actor_rollback}")
     need(not cfg.actor_rollback or cfg.policy_average,
          f"actor_rollback {cfg.actor_rollback} needs a policy average (policy_average > 0)")

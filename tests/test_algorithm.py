@@ -13,7 +13,7 @@ import torch
 from tolerances import FLOAT32_ATOL, assert_float32_close
 from torch import nn
 
-from bicnet.algorithm import Learner, saturation_penalty, soft_update
+from bicnet.algorithm import Learner, anchor_distance, saturation_penalty, soft_update
 from bicnet.networks import make_actor, make_critic
 from combat.actions import ACTION_HIGH, ACTION_LOW
 
@@ -511,6 +511,46 @@ def test_the_policy_average_leaves_training_as_it_was():
     assert plain.policy is plain.actor
 
 
+def test_the_anchor_distance_is_the_mean_squared_difference_in_ranges_over_living_agents():
+    torch.manual_seed(0)
+    actor = make_actor("bicnet", D, LOW, HIGH, n_agents=N, hidden=H, periodic=ANGLE)
+    span = torch.as_tensor(HIGH - LOW, dtype=torch.float32)
+    anchor = torch.as_tensor(LOW, dtype=torch.float32) + 0.5 * span * torch.ones(2, N, A)
+    alive = torch.ones(2, N, dtype=torch.bool)
+    alive[1, 2] = False
+    moved = anchor.clone()
+    moved[..., 0] += 0.25 * span[0]  # a plain entry a quarter of its range off: 0.0625 / A of the mean
+    moved[1, 2] = anchor[1, 2] + 0.4 * span  # a dead agent's difference counts for nothing
+    assert float(anchor_distance(actor, moved, anchor, alive)) == pytest.approx(0.0625 / A)
+    round_the_circle = anchor.clone()  # the angle 0.45 of its range on: nine tenths of a turn, a tenth back
+    round_the_circle[..., 1] += 0.45 * span[1]
+    assert float(anchor_distance(actor, round_the_circle, anchor, alive)) == pytest.approx(0.05 ** 2 / A)
+
+
+def test_the_average_anchor_changes_nothing_where_the_actor_is_its_average_and_pulls_it_back_where_it_is_not():
+    batch = make_batch()
+    plain, anchored = make_learner(policy_average=0.01), make_learner(policy_average=0.01, average_anchor=5.0)
+    plain.update(batch)  # the first step: the average is the actor, so no pull (the average's forward runs
+    anchored.update(batch)  # without autograd, another kernel path: equal to float32 rounding)
+    for p, q in zip(params(plain.actor), params(anchored.actor), strict=True):
+        assert_float32_close(q, p)
+    obs, alive = (torch.as_tensor(batch[k]) for k in ("obs", "alive"))
+    for learner in (plain, anchored):  # the actor carried away from its average, the same way in both
+        perturb(learner.actor, seed=7)
+    with torch.no_grad():
+        away = {id(m): float(anchor_distance(m.actor, m.actor(obs, alive), m.actor_average(obs, alive), alive))
+                for m in (plain, anchored)}
+    for _ in range(20):
+        plain.update(batch)
+        anchored.update(batch)
+    with torch.no_grad():
+        after = {id(m): float(anchor_distance(m.actor, m.actor(obs, alive), m.actor_average(obs, alive), alive))
+                 for m in (plain, anchored)}
+    assert away[id(plain)] == away[id(anchored)] > 0
+    assert after[id(anchored)] < 0.5 * away[id(anchored)], (away, after)  # pulled most of the way back
+    assert after[id(anchored)] < 0.5 * after[id(plain)], (away, after)  # where the plain actor stays away
+
+
 def test_td3_options_are_checked():
     with pytest.raises(ValueError, match="policy_delay"):
         make_learner(policy_delay=0)
@@ -518,6 +558,10 @@ def test_td3_options_are_checked():
         make_learner(target_noise=-0.1)
     with pytest.raises(ValueError, match="policy_average"):
         make_learner(policy_average=1.0)
+    with pytest.raises(ValueError, match="average_anchor"):
+        make_learner(average_anchor=1.0)  # an anchor needs an average to pull toward
+    with pytest.raises(ValueError, match="average_anchor"):
+        make_learner(policy_average=0.01, average_anchor=-1.0)
 
 
 # ---------------------------------------------------------------------------- save / restore

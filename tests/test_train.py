@@ -546,9 +546,12 @@ def test_with_policy_choice_better_the_run_delivers_whichever_won_more_and_a_che
     assert not all(torch.equal(p, q) for p, q in zip(delivered, params_of(learner.actor_average), strict=True))
 
 
-def test_average_restart_needs_a_policy_average():
-    with pytest.raises(ValueError, match="average_restart 0.2 needs a policy average"):
-        cfgmod.from_dict({"policy_average": 0.0, "average_restart": 0.2})
+@pytest.mark.parametrize("field", ["average_restart", "average_anchor"])
+def test_what_works_on_the_policy_average_needs_one(field):
+    with pytest.raises(ValueError, match=f"{field} 0.2 needs a policy average"):
+        cfgmod.from_dict({"policy_average": 0.0, field: 0.2})
+    with pytest.raises(ValueError, match=f"{field} must be"):
+        cfgmod.from_dict({field: -0.1})
 
 
 def test_a_run_keeps_the_policy_of_its_best_evaluation(tmp_path):
