@@ -331,13 +331,14 @@ class Learner:
         try:
             with self._critic_noise(True):  # GMEZO: the actor climbs the episode's perturbed Q
                 q_pi = self._run(self.critic)(b["obs"], pi, b["alive"])
-            actor_loss = -((q_pi * alive).sum(1)).mean()
+            team_q = (q_pi * alive).sum(1)
+            actor_loss = -team_q.mean()
             if self.action_reg:
                 actor_loss = actor_loss + self.action_reg * saturation_penalty(self.actor, pi, alive)
             if self.average_anchor:  # a pull back toward the slow average: the actor cannot run far off it
                 with torch.no_grad():
                     anchor = self.actor_average(b["obs"], b["alive"])
-                    scale = (q_pi * alive).sum(1).abs().mean()
+                    scale = team_q.abs().mean()
                 actor_loss = actor_loss + self.average_anchor * scale * anchor_distance(self.actor, pi, anchor, alive)
             actor_norm = _step(self.actor_opt, actor_loss, self.actor.parameters(), self.grad_clip)
         finally:

@@ -118,8 +118,8 @@ class TrainConfig:
     policy_average: float = 0.000125
     """rate of the moving average of the actor's weights that is evaluated and delivered (0: the actor itself)"""
     average_anchor: float = 0.0
-    """weight of a pull of the actor's actions toward its policy average's, in units of the batch's mean |Q|
-    (0: none)"""
+    """weight of a pull of the actor's actions toward its policy average's, in units of the batch's mean
+    |sum_i Q_i| (0: none)"""
     average_restart: float = 0.0
     """the average restarts from the actor when the actor's greedy evaluation wins by at least this (0: never)"""
     actor_rollback: float = 0.2
